@@ -48,7 +48,8 @@ def synthetic_batch(model, navigation: int, videoqa: int, num_tokens: int, seed:
         return out
 
     batch = {"navigation": part(navigation, c, lambda b: {
-        "trajectory": rng.normal(size=(b, model.num_waypoints, 3)).astype(np.float32)})}
+        "trajectory": rng.normal(size=(b, model.num_waypoints, 3)).astype(np.float32),
+        "roadbook": rng.normal(0.0, 10.0, (b, model.roadbook_waypoints, 2)).astype(np.float32)})}
     if videoqa:
         batch["videoqa"] = part(videoqa, 1, lambda b: {"loss_mask": np.ones((b, num_tokens), bool)})
     return batch

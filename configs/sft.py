@@ -41,12 +41,16 @@ def _optimizer(size: str) -> ml_collections.ConfigDict:
 
 
 def _data(size: str) -> ml_collections.ConfigDict:
-    episodes, max_steps = {"tiny": (2, 12), "small": (40, 0), "navfom7b": (2000, 0)}[size]
+    episodes, noisy, max_steps = {"tiny": (2, 1, 12), "small": (32, 16, 0), "navfom7b": (2000, 1000, 0)}[size]
     return ml_collections.ConfigDict(
         {
             # Simulator datasets are collected once into the cache and reused by later runs.
             "cache_dir": "~/.cache/urbanvla_jax/datasets",
             "episodes": {"pointnav": episodes, "socialnav": episodes},   # train split, expert
+            # Episodes driven by the perturbed expert, labelled with the expert's plan (DART,
+            # Laskey et al. 2017): the recoveries from off-route states that the policy's own
+            # errors lead to, which expert-only demonstrations never show.
+            "noisy_episodes": {"pointnav": noisy, "socialnav": noisy},
             "videoqa_episodes": max(1, episodes // 4),   # sim episodes turned into VideoQA
             "collect_seed": 0,
             "max_steps": max_steps,             # decisions per collected episode (0: the env's horizon)

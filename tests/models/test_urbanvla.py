@@ -36,6 +36,8 @@ def _inputs(seed=0, batch=2, frames=2, cameras=4, length=6, config=CFG):
         "camera_mask": np.ones((batch, cameras), bool),
         "tokens": rng.integers(4, config.llm.vocab_size, (batch, length), dtype=np.int32),
         "token_mask": np.ones((batch, length), bool),
+        **({"roadbook": rng.normal(0.0, 5.0, (batch, config.roadbook_waypoints, 2)).astype(np.float32)}
+           if config.roadbook_waypoints else {}),
     }
 
 
@@ -88,7 +90,8 @@ def test_every_parameter_is_logically_partitioned(abstract):
     leaves = jax.tree.leaves(abstract, is_leaf=lambda x: isinstance(x, nn.Partitioned))
     unnamed = [x for x in leaves if not isinstance(x, nn.Partitioned)]
     assert leaves and not unnamed
-    assert set(abstract) == {"visual", "llm", "action_query", "action_head", "q_head", "v_head"}
+    assert set(abstract) == {"visual", "llm", "action_query", "action_head", "q_head", "v_head",
+                             "roadbook_token"}
 
 
 def test_padded_frame_camera_token_content_is_ignored(params):
@@ -123,6 +126,7 @@ def test_padding_equals_leaving_it_out(params):
         "camera_mask": padded["camera_mask"][:, :3],
         "tokens": padded["tokens"][:, :4],
         "token_mask": padded["token_mask"][:, :4],
+        "roadbook": padded["roadbook"],
     }
     _assert_same_nav(_navigate(params, padded), _navigate(params, compact))
 
@@ -133,7 +137,7 @@ def test_mask_and_positions_by_hand():
     frame_mask = np.array([[False, True], [True, True]])
     camera_mask = np.array([[True, True], [True, False]])
     token_mask = np.array([[True, True, False], [True, True, True]])
-    mask, positions = sequence_mask_and_positions(frame_mask, camera_mask, block_index, token_mask, True)
+    mask, positions = sequence_mask_and_positions(frame_mask, camera_mask, block_index, token_mask, 1)
     np.testing.assert_array_equal(mask, [
         [0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1, 0, 1],
         [1, 1, 0, 0, 1, 1, 1, 0, 0, 0, 1, 1, 1, 1],

@@ -270,8 +270,9 @@ def collect(config: CollectConfig, *, progress: bool = True) -> dict:
 
 def cache_key(config: CollectConfig) -> str:
     """A directory name that identifies everything that shapes the collected data (not `out`,
-    `workers`)."""
+    `workers`; the simulator's version included)."""
     fields = {k: v for k, v in dataclasses.asdict(config).items() if k not in ("out", "workers")}
+    fields["sim_version"] = env_lib.SIM_VERSION
     digest = hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:10]
     policy = config.policy.split(":", 1)[0]                # the run's path is in the digest
     return f"{config.task}_{config.split}_{policy}_{config.episodes}ep_{digest}"

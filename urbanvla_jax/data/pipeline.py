@@ -13,6 +13,7 @@ A navigation sample at step t of an episode (keys as CONTRACTS.md "Batches", no 
   frame_mask (T,) bool, frame_time (T,) float32 seconds relative to the newest frame
   azimuth (C,) float32 radians, camera_mask (C,) bool
   tokens (L,) int32 / token_mask (L,) bool: the roadbook instruction, right-padded with pad_id
+  roadbook (R, 2) float32: the roadbook's egocentric waypoints, metres (R = horizon / step)
   trajectory (N, 3) float32: the expert's future trajectory (egocentric) / trajectory_scale
 The route of the roadbook is, with probability `htl_probability`, an HTL-lifted route of the
 episode's driven path from step t on (falling back to the nav-app route when HTL rejects it,
@@ -41,7 +42,8 @@ from urbanvla_jax.route.roadbook import make_roadbook, turns_from_corners
 from urbanvla_jax.text.tokenizer import Tokenizer
 
 MODES = ("sft", "iql")
-STATE_KEYS = ("images", "frame_mask", "frame_time", "azimuth", "camera_mask", "tokens", "token_mask")  # model inputs
+STATE_KEYS = ("images", "frame_mask", "frame_time", "azimuth", "camera_mask", "tokens", "token_mask",
+              "roadbook")  # model inputs
 
 
 @dataclasses.dataclass(frozen=True)
@@ -232,7 +234,8 @@ class NavigationSampler:
                             roadbook.text)
         tokens, token_mask = pad_tokens(ids, cfg.max_tokens, self.tokenizer.pad_id)
         state = {"images": images, "frame_mask": valid, "frame_time": frame_time, "azimuth": self.azimuth,
-                 "camera_mask": self.camera_mask, "tokens": tokens, "token_mask": token_mask}
+                 "camera_mask": self.camera_mask, "tokens": tokens, "token_mask": token_mask,
+                 "roadbook": roadbook.waypoints.astype(np.float32)}
         return state, current
 
     def sample(self, index: int, rng: np.random.Generator) -> dict | None:

@@ -23,6 +23,9 @@ from urbanvla_jax.models.vision import VisionConfig
 from urbanvla_jax.models.vit import ViTConfig
 
 SIM_TRAJECTORY_SCALE = (8.0, 8.0, math.pi)
+# The roadbook's R = 40 m / 2 m waypoints, also as a numeric token for the decoders trained
+# from scratch (models.roadbook_token); navfom7b reads the roadbook as text only, as in the paper.
+ROADBOOK_WAYPOINTS = 20
 
 
 def _toy_vision(width: int, layers: int, heads: int, mlp: int, image: int, patch: int,
@@ -59,6 +62,7 @@ def tiny() -> UrbanVLAConfig:
         trajectory_scale=SIM_TRAJECTORY_SCALE,
         action_head_hidden=64,
         value_head_hidden=64,
+        roadbook_waypoints=ROADBOOK_WAYPOINTS,
     )
 
 
@@ -78,6 +82,7 @@ def small() -> UrbanVLAConfig:
         trajectory_scale=SIM_TRAJECTORY_SCALE,
         action_head_hidden=256,
         value_head_hidden=256,
+        roadbook_waypoints=ROADBOOK_WAYPOINTS,
     )
 
 

@@ -2,7 +2,8 @@
 
 One sequence per sample (paper §III-B, NavFoM layout)::
 
-    [visual blocks, frames oldest -> newest, cameras in order][instruction tokens][action token]
+    [visual blocks, frames oldest -> newest, cameras in order][instruction tokens]
+    [roadbook token, if configured][action token]
 
 Each (frame, camera) block is an indicator token followed by its pooled patch
 tokens (fine grid for the newest frame, coarse for history). Instruction tokens
@@ -22,7 +23,10 @@ Input keys (the navigation batch of ``CONTRACTS.md``):
   frame_time  (B, T) float32 seconds relative to the newest frame (<= 0);
   azimuth     (B, C) float32 radians, camera yaw in the egocentric frame;
   camera_mask (B, C) bool;
-  tokens      (B, L) int32 instruction ids, right-padded; token_mask (B, L) bool.
+  tokens      (B, L) int32 instruction ids, right-padded; token_mask (B, L) bool;
+  roadbook    (B, R, 2) float32 the roadbook's egocentric waypoints (x forward, y left,
+              metres), needed by the navigation pass when ``config.roadbook_waypoints = R > 0``
+              (``models.roadbook_token``); VideoQA never reads it.
 """
 from __future__ import annotations
 
@@ -37,10 +41,12 @@ import numpy as np
 
 from urbanvla_jax.models import heads
 from urbanvla_jax.models.qwen2 import KVCache, Qwen2Config, Qwen2Model, init_cache
+from urbanvla_jax.models.roadbook_token import RoadbookToken
 from urbanvla_jax.models.vision import VisionConfig, VisualTokenizer
 from urbanvla_jax.models.vit import ViTConfig
 
 INPUT_KEYS = ("images", "frame_mask", "frame_time", "azimuth", "camera_mask", "tokens", "token_mask")
+ROADBOOK_KEY = "roadbook"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,6 +66,9 @@ class UrbanVLAConfig:
         trajectories.
       action_head_hidden: hidden width of the action MLP.
       value_head_hidden: hidden width of the Q and V MLPs.
+      roadbook_waypoints: R of the numeric roadbook token (``models.roadbook_token``);
+        0 leaves the token out (the paper's text-only roadbook).
+      roadbook_scale_m: metres per input unit of the roadbook token's MLP.
     """
 
     vision: VisionConfig
@@ -72,6 +81,8 @@ class UrbanVLAConfig:
     trajectory_scale: tuple[float, float, float] = (4.0, 4.0, float(np.pi))
     action_head_hidden: int = 256
     value_head_hidden: int = 256
+    roadbook_waypoints: int = 0
+    roadbook_scale_m: float = 10.0
 
     def __post_init__(self):
         if self.vision.llm_width != self.llm.hidden_size:
@@ -94,6 +105,11 @@ class UrbanVLAConfig:
                      "value_head_hidden"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"UrbanVLAConfig.{name}: expected > 0, got {getattr(self, name)}")
+        if self.roadbook_waypoints < 0 or self.roadbook_scale_m <= 0:
+            raise ValueError(
+                "UrbanVLAConfig.roadbook_waypoints / roadbook_scale_m: expected >= 0 / > 0, got "
+                f"{self.roadbook_waypoints} / {self.roadbook_scale_m}"
+            )
 
     def to_dict(self) -> dict:
         """Plain nested dict (JSON-serialisable)."""
@@ -162,16 +178,23 @@ def _is_concrete(x: Any) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
-def validate_inputs(config: UrbanVLAConfig, **inputs: Any) -> None:
+def navigation_keys(config: UrbanVLAConfig) -> tuple[str, ...]:
+    """Input keys of the navigation pass: ``INPUT_KEYS``, plus ``roadbook`` when configured."""
+    return INPUT_KEYS + ((ROADBOOK_KEY,) if config.roadbook_waypoints else ())
+
+
+def validate_inputs(config: UrbanVLAConfig, navigation: bool = False, **inputs: Any) -> None:
     """Raises ``ValueError`` (argument, expected vs got) unless ``inputs`` fit the model.
 
     Shapes and dtypes are checked always (also on tracers); token id ranges when the
-    ids are concrete. Keys: ``INPUT_KEYS``.
+    ids are concrete. Keys: ``INPUT_KEYS``, and ``roadbook`` (optional; required when
+    ``navigation`` and ``config.roadbook_waypoints > 0``).
     """
-    missing = [k for k in INPUT_KEYS if k not in inputs]
-    unknown = sorted(set(inputs) - set(INPUT_KEYS))
+    required = navigation_keys(config) if navigation else INPUT_KEYS
+    missing = [k for k in required if k not in inputs]
+    unknown = sorted(set(inputs) - set(INPUT_KEYS) - {ROADBOOK_KEY})
     if missing or unknown:
-        raise ValueError(f"inputs: expected keys {list(INPUT_KEYS)}, missing {missing}, unknown {unknown}")
+        raise ValueError(f"inputs: expected keys {list(required)}, missing {missing}, unknown {unknown}")
     images = inputs["images"]
     shape = tuple(np.shape(images))
     h, w = config.image_size
@@ -201,6 +224,14 @@ def validate_inputs(config: UrbanVLAConfig, **inputs: Any) -> None:
         got = tuple(np.shape(inputs[name]))
         if got != want:
             raise ValueError(f"{name}: expected shape {want}, got {got}")
+    if ROADBOOK_KEY in inputs and config.roadbook_waypoints:
+        want = (batch, config.roadbook_waypoints, 2)
+        got = tuple(np.shape(inputs[ROADBOOK_KEY]))
+        if got != want or not jnp.issubdtype(jnp.result_type(inputs[ROADBOOK_KEY]), jnp.floating):
+            raise ValueError(
+                f"roadbook: expected float waypoints of shape {want} (config.roadbook_waypoints), got "
+                f"{got} {jnp.result_type(inputs[ROADBOOK_KEY])}"
+            )
     for name in ("frame_mask", "camera_mask", "token_mask"):
         dtype = jnp.result_type(inputs[name])
         if not (dtype == jnp.bool_ or jnp.issubdtype(dtype, jnp.integer)):
@@ -223,12 +254,13 @@ def dummy_inputs(
     config: UrbanVLAConfig, batch_size: int = 1, num_tokens: int = 8,
     num_frames: int | None = None, num_cameras: int | None = None,
 ) -> dict[str, np.ndarray]:
-    """All-valid zero inputs of the given sizes (for ``init`` / ``jax.eval_shape``)."""
+    """All-valid zero navigation inputs of the given sizes (for ``init`` / ``jax.eval_shape``)."""
     b = batch_size
     t = config.max_frames if num_frames is None else num_frames
     c = config.num_cameras if num_cameras is None else num_cameras
     h, w = config.image_size
-    return {
+    roadbook = {ROADBOOK_KEY: np.zeros((b, config.roadbook_waypoints, 2), np.float32)}
+    return {**(roadbook if config.roadbook_waypoints else {}),
         "images": np.zeros((b, t, c, h, w, 3), np.uint8),
         "frame_mask": np.ones((b, t), bool),
         "frame_time": np.zeros((b, t), np.float32),
@@ -241,15 +273,15 @@ def dummy_inputs(
 
 def sequence_mask_and_positions(
     frame_mask: jax.Array, camera_mask: jax.Array, block_index: np.ndarray,
-    token_mask: jax.Array, with_action: bool,
+    token_mask: jax.Array, trailing_tokens: int,
 ) -> tuple[jax.Array, jax.Array]:
-    """Key mask and RoPE positions of ``[visual][text][action?]``.
+    """Key mask and RoPE positions of ``[visual][text][trailing]``.
 
     Args:
       frame_mask: (B, T) bool; camera_mask: (B, C) bool.
       block_index: (S_vis,) int, ``t*C + c`` of each visual token.
       token_mask: (B, L) bool.
-      with_action: append the (always valid) action token.
+      trailing_tokens: always-valid tokens after the text (roadbook and action tokens).
     Returns:
       mask (B, S) bool and positions (B, S) int32 = ``cumsum(mask) - 1`` (clipped at 0),
       so valid tokens are numbered 0, 1, ... whatever padding lies between them.
@@ -258,8 +290,8 @@ def sequence_mask_and_positions(
     camera_mask = jnp.asarray(camera_mask, bool)
     block_valid = (frame_mask[:, :, None] & camera_mask[:, None, :]).reshape(frame_mask.shape[0], -1)
     masks = [jnp.take(block_valid, jnp.asarray(block_index), axis=1), jnp.asarray(token_mask, bool)]
-    if with_action:
-        masks.append(jnp.ones((frame_mask.shape[0], 1), bool))
+    if trailing_tokens:
+        masks.append(jnp.ones((frame_mask.shape[0], int(trailing_tokens)), bool))
     mask = jnp.concatenate(masks, axis=1)
     positions = jnp.maximum(jnp.cumsum(mask, axis=1, dtype=jnp.int32) - 1, 0)
     return mask, positions
@@ -269,7 +301,8 @@ class UrbanVLA(nn.Module):
     """The route-conditioned VLA; methods share one set of parameters.
 
     Parameter subtrees: ``visual`` (encoders, projector, indicators), ``llm`` (Qwen2),
-    ``action_query`` (D,), ``action_head``, ``q_head``, ``v_head``. Initialise with
+    ``action_query`` (D,), ``action_head``, ``q_head``, ``v_head``, and ``roadbook_token``
+    when ``config.roadbook_waypoints > 0``. Initialise with
     ``init`` (``__call__`` touches every parameter).
     """
 
@@ -288,19 +321,28 @@ class UrbanVLA(nn.Module):
         self.action_head = heads.ActionHead(cfg.num_waypoints, cfg.action_head_hidden)
         self.q_head = heads.QHead(cfg.value_head_hidden)
         self.v_head = heads.VHead(cfg.value_head_hidden)
+        if cfg.roadbook_waypoints:
+            self.roadbook_token = RoadbookToken(cfg.llm.hidden_size, cfg.action_head_hidden,
+                                                cfg.roadbook_scale_m)
 
     def _sequence(self, inputs: dict, with_action: bool):
-        """Embeddings (B, S, D), key mask (B, S) bool, positions (B, S) int32, visual length."""
-        validate_inputs(self.config, **inputs)
+        """Embeddings (B, S, D), key mask (B, S) bool, positions (B, S) int32, visual length.
+
+        ``with_action``: the navigation sequence (roadbook token if configured, action token).
+        """
+        validate_inputs(self.config, navigation=with_action, **inputs)
         dtype = self.config.llm.compute_dtype
         visual, block_index = self.visual(inputs["images"], inputs["frame_time"], inputs["azimuth"])
         parts = [visual.astype(dtype), self.llm.embed(inputs["tokens"]).astype(dtype)]
         if with_action:
             batch, width = visual.shape[0], visual.shape[-1]
+            if self.config.roadbook_waypoints:
+                parts.append(self.roadbook_token(inputs[ROADBOOK_KEY]).astype(dtype))
             parts.append(jnp.broadcast_to(self.action_query.astype(dtype), (batch, 1, width)))
         embeds = nn.with_logical_constraint(jnp.concatenate(parts, axis=1), ("batch", "length", "embed"))
+        trailing = (1 + bool(self.config.roadbook_waypoints)) if with_action else 0
         mask, positions = sequence_mask_and_positions(
-            inputs["frame_mask"], inputs["camera_mask"], block_index, inputs["token_mask"], with_action
+            inputs["frame_mask"], inputs["camera_mask"], block_index, inputs["token_mask"], trailing
         )
         return embeds, mask, positions, visual.shape[1]
 

@@ -14,8 +14,9 @@ tangent (reversed when the waypoint yaws point backwards: it can back up), or tu
 to the last waypoint's yaw when the polyline is shorter than 5 cm. Each substep checks contacts
 with objects (exact footprint-vs-disc / separating-axis box tests against the decision's nearest
 objects), pedestrians (footprint vs disc), buildings and the road (footprint samples on the
-raster; crosswalks are walkable). Contacts never end an episode; reaching the goal (within
-goal_radius_m), leaving the 5 m route corridor (distance to the reference route near the
+raster; crosswalks are walkable). Contacts never end an episode; arriving (within goal_radius_m
+of the goal, or past arrival_completion of the reference route: MetaUrban's success threshold,
+so that an agent that has succeeded cannot fail by driving on), leaving the 5 m route corridor (distance to the reference route near the
 current progress), or the horizon do. A malformed trajectory (wrong shape, NaN/inf) makes the
 agent stop for that decision and sets `info["invalid_action"]`; the state stays finite.
 
@@ -41,6 +42,9 @@ from urbanvla_jax.sim import render as render_lib
 from urbanvla_jax.sim import world as world_lib
 
 TASKS = ("pointnav", "socialnav")
+# Bumped whenever a change makes the same seeds simulate differently (collected datasets are
+# cached under it); 2: arrival at arrival_completion of the route.
+SIM_VERSION = 2
 ROUTE_NOISES = ("sim", "app")
 SPLITS = tuple(world_lib.SPLITS) + ("c_turn",)
 CONTACT_KINDS = ("object", "pedestrian", "building", "road")
@@ -61,6 +65,8 @@ class EnvConfig:
     gnss_noise_m, gnss_yaw_noise_rad: std of white noise on `Observation.gnss_pose`.
     horizon_factor: episode time limit = factor x the expert's nominal time for the route
         (route length / expert_speed_mps) + horizon_margin_steps.
+    goal_radius_m, arrival_completion: the agent has arrived (`reached_goal`, the episode ends)
+        within goal_radius_m of the goal or once its route completion exceeds arrival_completion.
     """
 
     task: str = "pointnav"
@@ -84,6 +90,7 @@ class EnvConfig:
     footprint_m: tuple[float, float] = (1.5, 1.0)     # length (x), width (y)
     corridor_m: float = 5.0
     goal_radius_m: float = 1.0
+    arrival_completion: float = 0.95
     horizon_factor: float = 1.3
     expert_speed_mps: float = 2.0      # below the expert's mean (~2.9 PointNav, ~2.4 SocialNav)
     horizon_margin_steps: int = 10
@@ -444,7 +451,8 @@ def _substep(params: EnvParams, nearby, carry, target_pose):
                           out_of_corridor=state.out_of_corridor | (lateral > config.corridor_m),
                           reached_goal=state.reached_goal | (
                               jnp.sqrt(jnp.sum((target_pose[:2] - params.goal_xy) ** 2))
-                              < config.goal_radius_m))
+                              < config.goal_radius_m)
+                          | (progress > config.arrival_completion * params.reference_length_m))
     return (state, contacts | hit, jnp.minimum(min_ped, ped_gap)), lateral
 
 

@@ -33,13 +33,16 @@ def collect_config(config, model: UrbanVLAConfig, task: str, episodes: int, seed
     )
 
 
-def navigation_dataset(config, model: UrbanVLAConfig, task: str, episodes: int) -> Path:
-    """Directory of the expert ``task`` dataset of the train split, collected if missing."""
+def navigation_dataset(config, model: UrbanVLAConfig, task: str, episodes: int,
+                       policy: str = "expert") -> Path:
+    """Directory of the ``task`` dataset of the train split driven by ``policy`` (``expert`` or
+    ``noisy_expert``; the target is the expert's plan either way), collected if missing."""
     from urbanvla_jax.data import collect
     from urbanvla_jax.data import episodes as E
 
     d = config.data
-    root = collect.cached(collect_config(config, model, task, episodes, d.collect_seed), d.cache_dir)
+    seed = d.collect_seed + (0 if policy == "expert" else 2)    # other scenes than the expert's
+    root = collect.cached(collect_config(config, model, task, episodes, seed, policy=policy), d.cache_dir)
     E.validate(root)
     return Path(root)
 
@@ -56,7 +59,9 @@ def videoqa_dataset(config, model: UrbanVLAConfig, episodes: int) -> Path:
 def ensure_sft_datasets(config, model: UrbanVLAConfig) -> tuple[list[Path], list[Path]]:
     """(navigation dataset dirs, VideoQA dataset dirs) of an SFT config, collected if missing."""
     navigation = [
-        navigation_dataset(config, model, task, int(n)) for task, n in config.data.episodes.items() if int(n) > 0
+        navigation_dataset(config, model, task, int(n), policy)
+        for policy, per_task in (("expert", config.data.episodes), ("noisy_expert", config.data.noisy_episodes))
+        for task, n in per_task.items() if int(n) > 0
     ]
     if not navigation:
         raise ValueError(f"data.episodes: expected at least one task with episodes > 0, got {dict(config.data.episodes)}")

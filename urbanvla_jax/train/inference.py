@@ -15,7 +15,7 @@ import jax
 import numpy as np
 
 from urbanvla_jax.models import heads
-from urbanvla_jax.models.urbanvla import UrbanVLA, UrbanVLAConfig
+from urbanvla_jax.models.urbanvla import ROADBOOK_KEY, UrbanVLA, UrbanVLAConfig
 
 
 class CheckpointPolicy:
@@ -75,7 +75,8 @@ class CheckpointPolicy:
         self._history = np.zeros((batch_size, span, c, h, w, 3), np.uint8)
         self._valid = np.zeros((batch_size, span), bool)
 
-    def _instruction(self, nav_route: np.ndarray, length: int, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _instruction(self, nav_route: np.ndarray, length: int, pose: np.ndarray):
+        """(tokens (L,), token_mask (L,), roadbook waypoints (R, 2) metres) of one episode."""
         from urbanvla_jax.data.pipeline import pad_tokens
         from urbanvla_jax.route.roadbook import make_roadbook
 
@@ -83,7 +84,8 @@ class CheckpointPolicy:
             nav_route[: max(int(length), 2)], pose,
             horizon_m=self.roadbook_horizon_m, step_m=self.roadbook_step_m,
         )
-        return pad_tokens(self.tokenizer.encode(roadbook.text), self.max_tokens, self.tokenizer.pad_id)
+        tokens, token_mask = pad_tokens(self.tokenizer.encode(roadbook.text), self.max_tokens, self.tokenizer.pad_id)
+        return tokens, token_mask, roadbook.waypoints.astype(np.float32)
 
     def inputs(self, observation) -> dict[str, np.ndarray]:
         """Model inputs for a batched observation (advances the camera history)."""
@@ -106,9 +108,10 @@ class CheckpointPolicy:
         pose = np.asarray(jax.device_get(observation.gnss_pose), np.float64)
         routes = np.asarray(jax.device_get(observation.nav_route), np.float64)
         lengths = np.asarray(jax.device_get(observation.nav_route_len))
-        tokens, token_mask = zip(*(self._instruction(routes[b], lengths[b], pose[b]) for b in range(batch)))
+        tokens, token_mask, waypoints = zip(*(self._instruction(routes[b], lengths[b], pose[b]) for b in range(batch)))
         c = len(self.azimuths)
-        return {
+        roadbook = {ROADBOOK_KEY: np.stack(waypoints)} if self.config.roadbook_waypoints else {}
+        return {**roadbook,
             "images": self._history[:, picks],
             "frame_mask": self._valid[:, picks],
             "frame_time": np.broadcast_to(

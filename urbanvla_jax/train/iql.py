@@ -169,13 +169,14 @@ def iql_loss(params: dict, model, batch: dict, config: IQLConfig):
       batch: an IQL batch (CONTRACTS "Batches"): navigation inputs for s, ``next_``-prefixed
         inputs for s', ``action`` (B, N, 3) normalised, ``reward`` (B,), ``done`` (B,).
     """
-    from urbanvla_jax.models.urbanvla import INPUT_KEYS, UrbanVLA
+    from urbanvla_jax.models.urbanvla import UrbanVLA, navigation_keys
 
     model_params = {k: v for k, v in params.items() if k != TARGET_Q}
     variables = {"params": model_params}
-    nav = model.apply(variables, **{k: batch[k] for k in INPUT_KEYS}, method=UrbanVLA.navigate)
+    keys = navigation_keys(model.config)
+    nav = model.apply(variables, **{k: batch[k] for k in keys}, method=UrbanVLA.navigate)
     next_nav = model.apply(
-        variables, **{k: batch["next_" + k] for k in INPUT_KEYS}, method=UrbanVLA.navigate
+        variables, **{k: batch["next_" + k] for k in keys}, method=UrbanVLA.navigate
     )
     state = jax.lax.stop_gradient(nav.value_state)
     next_state = jax.lax.stop_gradient(next_nav.value_state)

@@ -17,14 +17,14 @@ import jax.numpy as jnp
 import optax
 
 from urbanvla_jax.models import heads, presets
-from urbanvla_jax.models.urbanvla import INPUT_KEYS, UrbanVLA, UrbanVLAConfig, init_params
+from urbanvla_jax.models.urbanvla import INPUT_KEYS, UrbanVLA, UrbanVLAConfig, init_params, navigation_keys
 from urbanvla_jax.train import loop, optim
 from urbanvla_jax.train.state import TrainState
 
 
-def model_inputs(batch: dict) -> dict:
-    """The model's keyword inputs (``INPUT_KEYS``) of a navigation or VideoQA batch."""
-    return {k: batch[k] for k in INPUT_KEYS}
+def model_inputs(batch: dict, keys=INPUT_KEYS) -> dict:
+    """The model's keyword inputs of a batch: ``INPUT_KEYS`` (VideoQA) or ``navigation_keys``."""
+    return {k: batch[k] for k in keys}
 
 
 def answer_cross_entropy(logits: jax.Array, tokens: jax.Array, loss_mask: jax.Array) -> jax.Array:
@@ -70,7 +70,8 @@ def sft_loss(
     """
     variables = {"params": params}
     nav = batch["navigation"]
-    prediction = model.apply(variables, **model_inputs(nav), method=UrbanVLA.navigate).trajectory
+    prediction = model.apply(variables, **model_inputs(nav, navigation_keys(model.config)),
+                             method=UrbanVLA.navigate).trajectory
     mse = heads.trajectory_mse(prediction, nav["trajectory"])
     ade, fde = waypoint_errors(prediction, nav["trajectory"], model.config.trajectory_scale)
     ce = jnp.zeros((), jnp.float32)
