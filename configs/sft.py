@@ -53,6 +53,9 @@ def _data(size: str) -> ml_collections.ConfigDict:
             "noisy_episodes": {"pointnav": noisy, "socialnav": noisy},
             "videoqa_episodes": max(1, episodes // 4),   # sim episodes turned into VideoQA
             "collect_seed": 0,
+            # Nav-app route of the collected episodes: "app" (coarse, offset, noisy) or "sim"
+            # (the accurate route; the paper's "without HTL" ablation trains on these).
+            "route_noise": "app",
             "max_steps": max_steps,             # decisions per collected episode (0: the env's horizon)
             # Pipeline (data.pipeline.PipelineConfig); frames, cameras, image size and
             # trajectory scales come from the model preset.
@@ -87,6 +90,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
                 # (data.collect statistics, max over PointNav/SocialNav), so that lateral and
                 # heading targets are O(1) and weigh in the MSE as much as the forward one.
                 "trajectory_scale": () if size == "navfom7b" else (1.5, 0.4, 0.85),
+                # R of the numeric roadbook token (models.roadbook_token); 0 = the roadbook as
+                # text only, as in the paper; -1 = the preset's (20 tiny/small, 0 navfom7b).
+                "roadbook_waypoints": -1,
             },
             # Mesh axis sizes; one may be -1 (filled with the remaining devices).
             "mesh": {"data": -1, "fsdp": 1, "tensor": 1}

@@ -103,6 +103,13 @@ def test_cached_reuses_a_complete_dataset(tmp_path):
     assert C.cache_key(config) == C.cache_key(_config("elsewhere", episodes=1, max_steps=2, workers=2))
 
 
+def test_cache_key_changes_with_the_simulator_version(monkeypatch):
+    config = _config("unused", episodes=1, max_steps=2)
+    before = C.cache_key(config)
+    monkeypatch.setattr(C.env_lib, "SIM_VERSION", C.env_lib.SIM_VERSION + 1)
+    assert C.cache_key(config) != before
+
+
 def test_cached_sim_videoqa(tmp_path):
     from urbanvla_jax.data import videoqa
 

@@ -72,6 +72,9 @@ def test_roadbook_and_trajectory_match_the_poses(hand_dataset, hand):
     pairs = np.array(re.findall(r"\((-?\d+), (-?\d+)\)", text), float)
     assert pairs.shape == (20, 2)
     assert np.all(np.abs(pairs - hand) <= 0.5 + 1e-6), (pairs, hand)
+    # The same waypoints unrounded, for the numeric roadbook token.
+    assert s["roadbook"].shape == (20, 2) and s["roadbook"].dtype == np.float32
+    np.testing.assert_allclose(s["roadbook"], hand, atol=1e-4)
     turn = re.search(r"Turn (left|right) in (\d+) meters", text)
     assert turn.group(1) == "left" and abs(int(turn.group(2)) - (20.0 - 7.8)) <= 1.5
     assert not s["token_mask"][len(Tokenizer.default().encode(text)):].any()

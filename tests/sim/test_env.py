@@ -159,6 +159,21 @@ def test_reaching_goal_ends_episode():
     assert float(info["route_completion"]) > 0.95
 
 
+def test_arrival_at_95_percent_route_completion_ends_episode():
+    """70 m route; the goal disc shrunk to 1 cm: arrival is route completion > 0.95 (66.5 m)."""
+    config = dataclasses.replace(CONFIG, goal_radius_m=0.01)
+    params = episode(hand_world(), config=config)
+    state, _ = reset(params, jax.random.key(0))
+    for decision in range(1, 50):
+        state, _, _, done, info = step(params, state, STRAIGHT)
+        if bool(done):
+            break
+    # 1.5 m per decision: 44 decisions reach 66.0 m (0.943), the 45th 67.5 m (0.964).
+    assert decision == 45 and bool(state.reached_goal) and not bool(state.out_of_corridor)
+    assert float(info["route_completion"]) == pytest.approx(67.5 / 70.0, abs=1e-3)
+    assert float(state.pose[0]) == pytest.approx(72.5, abs=1e-3)          # 2.5 m short of the goal
+
+
 def test_time_limit_is_horizon_factor_times_nominal_expert_time():
     params = episode(hand_world())
     # 70 m at 2.0 m/s = 35 s = 70 decisions; x 1.3 = 91 + 10 margin.

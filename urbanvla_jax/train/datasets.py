@@ -22,14 +22,14 @@ def _image_size(model: UrbanVLAConfig) -> int:
 
 def collect_config(config, model: UrbanVLAConfig, task: str, episodes: int, seed: int, *,
                    policy: str = "expert", render: bool = True):
-    """The simulator collection (train split, nav-app routes) behind a dataset of this run."""
+    """The simulator collection (train split, ``data.route_noise`` routes) behind a dataset of this run."""
     from urbanvla_jax.data import collect
 
     d = config.data
     return collect.CollectConfig(
         task=task, split="train", episodes=episodes, out="-",  # cached() picks the directory
         policy=policy, seed=seed, batch_size=min(8, episodes), image_size=_image_size(model),
-        route_noise="app", max_steps=d.max_steps, num_waypoints=model.num_waypoints, render=render,
+        route_noise=d.route_noise, max_steps=d.max_steps, num_waypoints=model.num_waypoints, render=render,
     )
 
 

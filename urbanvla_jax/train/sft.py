@@ -113,8 +113,12 @@ def make_sft_step(
 
 def model_config(config) -> UrbanVLAConfig:
     """The model of ``config.model``: the named preset, with ``dtype`` overriding compute
-    dtypes and ``trajectory_scale`` (when not empty) the target scales."""
+    dtypes, ``trajectory_scale`` (when not empty) the target scales and ``roadbook_waypoints``
+    (when >= 0) the roadbook token's size."""
     model = presets.get(config.model.preset)
+    roadbook_waypoints = config.model.get("roadbook_waypoints", -1)   # absent in older runs' configs
+    if roadbook_waypoints >= 0:
+        model = dataclasses.replace(model, roadbook_waypoints=int(roadbook_waypoints))
     if config.model.trajectory_scale:
         model = dataclasses.replace(model, trajectory_scale=tuple(float(s) for s in config.model.trajectory_scale))
     if config.model.dtype:
