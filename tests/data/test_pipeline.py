@@ -31,7 +31,8 @@ def test_batch_shapes_and_dtypes(hand_dataset):
     expected = {"images": ((4, 3, 4, 16, 16, 3), np.uint8), "frame_mask": ((4, 3), np.bool_),
                 "frame_time": ((4, 3), np.float32), "azimuth": ((4, 4), np.float32),
                 "camera_mask": ((4, 4), np.bool_), "tokens": ((4, 160), np.int32),
-                "token_mask": ((4, 160), np.bool_), "trajectory": ((4, N, 3), np.float32)}
+                "token_mask": ((4, 160), np.bool_), "roadbook": ((4, 20, 2), np.float32),
+                "trajectory": ((4, N, 3), np.float32)}
     assert {k: (v.shape, v.dtype) for k, v in batch.items()} == expected
     np.testing.assert_allclose(batch["azimuth"][0], [0.0, np.pi / 2, 0.0, 0.0], atol=1e-7)
     assert batch["camera_mask"].tolist() == [[True, True, False, False]] * 4

@@ -25,6 +25,7 @@ def navigation_sample(index: int, model, num_tokens: int) -> dict:
         "camera_mask": np.ones((c,), bool),
         "tokens": np.where(np.arange(num_tokens) < length, rng.integers(3, model.llm.vocab_size, num_tokens), 0).astype(np.int32),
         "token_mask": np.arange(num_tokens) < length,
+        "roadbook": rng.normal(0.0, 10.0, (model.roadbook_waypoints, 2)).astype(np.float32),
         "trajectory": (0.3 * rng.normal(size=(model.num_waypoints, 3))).astype(np.float32),
     }
 

@@ -259,8 +259,7 @@ def dummy_inputs(
     t = config.max_frames if num_frames is None else num_frames
     c = config.num_cameras if num_cameras is None else num_cameras
     h, w = config.image_size
-    roadbook = {ROADBOOK_KEY: np.zeros((b, config.roadbook_waypoints, 2), np.float32)}
-    return {**(roadbook if config.roadbook_waypoints else {}),
+    inputs = {
         "images": np.zeros((b, t, c, h, w, 3), np.uint8),
         "frame_mask": np.ones((b, t), bool),
         "frame_time": np.zeros((b, t), np.float32),
@@ -269,6 +268,9 @@ def dummy_inputs(
         "tokens": np.zeros((b, num_tokens), np.int32),
         "token_mask": np.ones((b, num_tokens), bool),
     }
+    if config.roadbook_waypoints:
+        inputs[ROADBOOK_KEY] = np.zeros((b, config.roadbook_waypoints, 2), np.float32)
+    return inputs
 
 
 def sequence_mask_and_positions(
