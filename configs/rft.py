@@ -39,7 +39,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         "max_weight": 100.0,         # AWR weight clip
         "target_update_rate": 0.005,  # Polyak τ of the target Q
     })
-    config.steps, config.batch_size = {"tiny": (4, 4), "small": (150, 8), "navfom7b": (5000, 128)}[size]
+    config.steps, config.batch_size = {"tiny": (4, 4), "small": (600, 8), "navfom7b": (5000, 128)}[size]
     config.optimizer.learning_rate = {"tiny": 1e-3, "small": 1e-4, "navfom7b": 5e-6}[size]
     config.optimizer.warmup_steps = {"tiny": 1, "small": 10, "navfom7b": 100}[size]
     # Value heads train now; the target copy and (7B) the vision encoders do not.
