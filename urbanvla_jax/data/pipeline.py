@@ -149,6 +149,24 @@ def pad_tokens(ids: Sequence[int], length: int, pad_id: int) -> tuple[np.ndarray
     return tokens, np.arange(length) < len(ids)
 
 
+def roadbook_inputs(route_xy: np.ndarray, pose: np.ndarray, tokenizer: Tokenizer, *, max_tokens: int,
+                    horizon_m: float, step_m: float, turns=None) -> dict[str, np.ndarray]:
+    """The roadbook's model inputs at `pose` (3,) on the world route `route_xy` (M, 2) metres.
+
+    Returns tokens (L,) int32 / token_mask (L,) bool (the instruction text, right-padded) and
+    roadbook (R, 2) float32 egocentric waypoints, metres. Training samples and the deployed
+    policy (`train.inference`) both build them here, so the two agree. `turns`: as
+    `make_roadbook` (None: corner detection on the route).
+    """
+    roadbook = make_roadbook(route_xy, pose, horizon_m=horizon_m, step_m=step_m, turns=turns)
+    ids = tokenizer.encode(roadbook.text)
+    if len(ids) > max_tokens:
+        logging.warning("roadbook of %d tokens truncated to max_tokens=%d: %r", len(ids), max_tokens,
+                        roadbook.text)
+    tokens, token_mask = pad_tokens(ids, max_tokens, tokenizer.pad_id)
+    return {"tokens": tokens, "token_mask": token_mask, "roadbook": roadbook.waypoints.astype(np.float32)}
+
+
 def reward(terms: E.RewardTerms, weights: Sequence[float]) -> float:
     """r = λc·Δcompletion − λcol·collision − λdev·deviation."""
     return float(weights[0] * terms.completion - weights[1] * terms.collision - weights[2] * terms.deviation)
@@ -226,16 +244,10 @@ class NavigationSampler:
             else:
                 frame_time[j] = -(cfg.num_frames - 1 - j) * cfg.frame_stride * dt
         pose = current.gnss_pose if current.gnss_pose is not None else current.pose
-        roadbook = make_roadbook(route_xy, pose, horizon_m=cfg.roadbook_horizon_m, step_m=cfg.roadbook_step_m,
-                                 turns=turns)
-        ids = self.tokenizer.encode(roadbook.text)
-        if len(ids) > cfg.max_tokens:
-            logging.warning("roadbook of %d tokens truncated to max_tokens=%d: %r", len(ids), cfg.max_tokens,
-                            roadbook.text)
-        tokens, token_mask = pad_tokens(ids, cfg.max_tokens, self.tokenizer.pad_id)
         state = {"images": images, "frame_mask": valid, "frame_time": frame_time, "azimuth": self.azimuth,
-                 "camera_mask": self.camera_mask, "tokens": tokens, "token_mask": token_mask,
-                 "roadbook": roadbook.waypoints.astype(np.float32)}
+                 "camera_mask": self.camera_mask,
+                 **roadbook_inputs(route_xy, pose, self.tokenizer, max_tokens=cfg.max_tokens,
+                                   horizon_m=cfg.roadbook_horizon_m, step_m=cfg.roadbook_step_m, turns=turns)}
         return state, current
 
     def sample(self, index: int, rng: np.random.Generator) -> dict | None:

@@ -16,8 +16,8 @@ with objects (exact footprint-vs-disc / separating-axis box tests against the de
 objects), pedestrians (footprint vs disc), buildings and the road (footprint samples on the
 raster; crosswalks are walkable). Contacts never end an episode; arriving (within goal_radius_m
 of the goal, or past arrival_completion of the reference route: MetaUrban's success threshold,
-so that an agent that has succeeded cannot fail by driving on), leaving the 5 m route corridor (distance to the reference route near the
-current progress), or the horizon do. A malformed trajectory (wrong shape, NaN/inf) makes the
+so that an agent that has succeeded cannot fail by driving on), leaving the 5 m route corridor
+(distance to the reference route near the current progress), or the horizon do. A malformed trajectory (wrong shape, NaN/inf) makes the
 agent stop for that decision and sets `info["invalid_action"]`; the state stays finite.
 
 Pedestrians (SocialNav) walk stretches of the agent's route both ways and, unlike MetaUrban's,
@@ -37,6 +37,7 @@ import numpy as np
 import scipy.ndimage
 
 from urbanvla_jax import geometry
+from urbanvla_jax.sim import metrics as metrics_lib
 from urbanvla_jax.sim import pedestrians as peds_lib
 from urbanvla_jax.sim import render as render_lib
 from urbanvla_jax.sim import world as world_lib
@@ -90,7 +91,7 @@ class EnvConfig:
     footprint_m: tuple[float, float] = (1.5, 1.0)     # length (x), width (y)
     corridor_m: float = 5.0
     goal_radius_m: float = 1.0
-    arrival_completion: float = 0.95
+    arrival_completion: float = metrics_lib.SUCCESS_COMPLETION
     horizon_factor: float = 1.3
     expert_speed_mps: float = 2.0      # below the expert's mean (~2.9 PointNav, ~2.4 SocialNav)
     horizon_margin_steps: int = 10

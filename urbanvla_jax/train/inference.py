@@ -75,17 +75,12 @@ class CheckpointPolicy:
         self._history = np.zeros((batch_size, span, c, h, w, 3), np.uint8)
         self._valid = np.zeros((batch_size, span), bool)
 
-    def _instruction(self, nav_route: np.ndarray, length: int, pose: np.ndarray):
-        """(tokens (L,), token_mask (L,), roadbook waypoints (R, 2) metres) of one episode."""
-        from urbanvla_jax.data.pipeline import pad_tokens
-        from urbanvla_jax.route.roadbook import make_roadbook
+    def _instruction(self, nav_route: np.ndarray, length: int, pose: np.ndarray) -> dict[str, np.ndarray]:
+        """tokens (L,), token_mask (L,) and roadbook (R, 2) metres of one episode, as in training."""
+        from urbanvla_jax.data.pipeline import roadbook_inputs
 
-        roadbook = make_roadbook(
-            nav_route[: max(int(length), 2)], pose,
-            horizon_m=self.roadbook_horizon_m, step_m=self.roadbook_step_m,
-        )
-        tokens, token_mask = pad_tokens(self.tokenizer.encode(roadbook.text), self.max_tokens, self.tokenizer.pad_id)
-        return tokens, token_mask, roadbook.waypoints.astype(np.float32)
+        return roadbook_inputs(nav_route[: max(int(length), 2)], pose, self.tokenizer, max_tokens=self.max_tokens,
+                               horizon_m=self.roadbook_horizon_m, step_m=self.roadbook_step_m)
 
     def inputs(self, observation) -> dict[str, np.ndarray]:
         """Model inputs for a batched observation (advances the camera history)."""
@@ -108,10 +103,9 @@ class CheckpointPolicy:
         pose = np.asarray(jax.device_get(observation.gnss_pose), np.float64)
         routes = np.asarray(jax.device_get(observation.nav_route), np.float64)
         lengths = np.asarray(jax.device_get(observation.nav_route_len))
-        tokens, token_mask, waypoints = zip(*(self._instruction(routes[b], lengths[b], pose[b]) for b in range(batch)))
+        instructions = [self._instruction(routes[b], lengths[b], pose[b]) for b in range(batch)]
         c = len(self.azimuths)
-        roadbook = {ROADBOOK_KEY: np.stack(waypoints)} if self.config.roadbook_waypoints else {}
-        return {**roadbook,
+        inputs = {
             "images": self._history[:, picks],
             "frame_mask": self._valid[:, picks],
             "frame_time": np.broadcast_to(
@@ -119,9 +113,9 @@ class CheckpointPolicy:
             ).astype(np.float32),
             "azimuth": np.broadcast_to(self.azimuths, (batch, c)).copy(),
             "camera_mask": np.ones((batch, c), bool),
-            "tokens": np.stack(tokens),
-            "token_mask": np.stack(token_mask),
         }
+        keys = ("tokens", "token_mask") + ((ROADBOOK_KEY,) if self.config.roadbook_waypoints else ())
+        return {**inputs, **{k: np.stack([one[k] for one in instructions]) for k in keys}}
 
     def __call__(self, observation) -> np.ndarray:
         """(B, N, 3) egocentric trajectory (x m, y m, yaw rad) for a batched observation."""

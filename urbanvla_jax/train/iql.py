@@ -212,12 +212,12 @@ def make_iql_step(model, tx, config: IQLConfig, schedule=None):
             state.params, model, batch, config
         )
         skipped_before = state.skipped
+        learning_rate = schedule(state.step - state.skipped) if schedule is not None else jnp.zeros(())
         state, opt_metrics = optim.apply_gradients(state, grads, loss, tx)
         updated = state.skipped == skipped_before
         target = polyak_update(state.params[TARGET_Q], state.params["q_head"], config.target_update_rate)
         target = jax.tree.map(lambda n, o: jnp.where(updated, n, o), target, state.params[TARGET_Q])
         state = state.replace(params={**state.params, TARGET_Q: target})
-        learning_rate = schedule(state.step - 1) if schedule is not None else jnp.zeros(())
         metrics = {"loss": loss, **losses._asdict(), **opt_metrics, "learning_rate": learning_rate}
         metrics.pop("total")
         return state, metrics
@@ -303,10 +303,7 @@ def make_task(config, make_data=None):
     model_cfg = sft.model_config(config)
     model = UrbanVLA(model_cfg)
     iql_cfg = IQLConfig(**config.iql.to_dict())
-    schedule = optim.warmup_cosine(
-        config.optimizer.learning_rate, config.optimizer.warmup_steps, config.steps,
-        config.optimizer.end_lr_ratio,
-    )
+    schedule = optim.learning_rate(config.optimizer, config.steps)
     tx = optim.make_optimizer(config.optimizer, config.steps)
     if not any(TARGET_Q in pattern for pattern in config.optimizer.freeze):
         raise ValueError(f"optimizer.freeze: must freeze {TARGET_Q!r} (Polyak-updated only), got {config.optimizer.freeze}")
