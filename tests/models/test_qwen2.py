@@ -108,6 +108,32 @@ def test_kv_cache_prefill_then_extend_equals_full_forward(remat):
     np.testing.assert_allclose(decoded[mask], np.asarray(full)[mask], atol=1e-5, rtol=0)
 
 
+@pytest.mark.parametrize("remat", ["none", "full"])
+def test_last_token_states_match_hf_hidden_states(remat):
+    """The per-layer states at the last position alone, without stacking (B, L, D) per layer."""
+    name = "gqa_untied"
+    module, params = load(name)
+    ref = reference(name)
+    model = qwen2.Qwen2Model(dataclasses.replace(module.config, remat=remat))
+    rows = [0, 2]  # row 1 is right-padded in the fixture: its last position is a pad
+    ids, mask = ref["input_ids"][rows], ref["attention_mask"][rows]
+
+    def forward(m, **flags):
+        return m(m.embed(ids), mask, **flags)
+
+    out = model.apply({"params": params["model"]}, method=functools.partial(forward, return_last_token_states=True))
+    assert out.hidden_states is None
+    assert len(out.last_token_states) == model.config.num_layers + 1
+    for index, ours in enumerate(out.last_token_states):
+        assert ours.shape == (2, model.config.hidden_size)
+        np.testing.assert_allclose(np.asarray(ours), ref["hidden_states"][index][rows, -1], atol=1e-4, rtol=0,
+                                   err_msg=f"last_token_states[{index}]")
+    both = model.apply({"params": params["model"]}, method=functools.partial(
+        forward, return_hidden_states=True, return_last_token_states=True))
+    for ours, full in zip(both.last_token_states, both.hidden_states):
+        np.testing.assert_array_equal(np.asarray(ours), np.asarray(full)[:, -1])
+
+
 def test_padding_does_not_change_valid_outputs():
     """A left-padded copy of a sequence gives the same logits as the unpadded one."""
     module, params = load("mha")

@@ -175,11 +175,15 @@ class Qwen2Output(NamedTuple):
       embeddings, [i] the output of layer i for 0 < i < num_layers, [num_layers] the
       final-normed output; ``None`` unless requested.
     cache: the updated cache when one was given, else ``None``.
+    last_token_states: the same ``num_layers + 1`` states at the last position only, (B, D)
+      each; ``None`` unless requested (the per-layer (B, L, D) outputs are then never
+      stacked, which at 7B scale is as much memory as the layers' saved activations).
     """
 
     last_hidden_state: jax.Array
     hidden_states: tuple[jax.Array, ...] | None
     cache: KVCache | None
+    last_token_states: tuple[jax.Array, ...] | None = None
 
 
 def _is_concrete(x: Any) -> bool:
@@ -344,8 +348,12 @@ class DecoderLayer(nn.Module):
     config: Qwen2Config
 
     @nn.compact
-    def __call__(self, carry, layer_index, mask, cos, sin, cache_index, collect_hidden):
-        """carry (x (B, L, D), kv_cache or None); returns (carry, x if collect_hidden else None)."""
+    def __call__(self, carry, layer_index, mask, cos, sin, cache_index, collect):
+        """carry (x (B, L, D), kv_cache or None); returns (carry, per-layer output).
+
+        collect: what the layer emits for stacking, ``"none"`` (None), ``"all"`` (x) or
+        ``"last_token"`` (x[:, -1], (B, D)).
+        """
         cfg = self.config
         x, kv_cache = carry
         attn, kv_cache = Attention(cfg, name="self_attn")(
@@ -357,7 +365,8 @@ class DecoderLayer(nn.Module):
             RMSNorm(cfg.rms_norm_eps, cfg.compute_dtype, name="post_attention_layernorm")(x)
         )
         x = nn.with_logical_constraint(x, ("batch", "length", "embed"))
-        return (x, kv_cache), (x if collect_hidden else None)
+        emitted = {"none": None, "all": x, "last_token": x[:, -1]}[collect]
+        return (x, kv_cache), emitted
 
 
 def _layer_stack(config: Qwen2Config) -> type[nn.Module]:
@@ -365,7 +374,7 @@ def _layer_stack(config: Qwen2Config) -> type[nn.Module]:
     layer = DecoderLayer
     policy = _REMAT_POLICIES[config.remat]
     if config.remat != "none":
-        # Argument 7 (counting self) is the Python bool ``collect_hidden``.
+        # Argument 7 (counting self) is the Python string ``collect``.
         layer = nn.remat(layer, policy=policy, prevent_cse=False, static_argnums=(7,))
     return nn.scan(
         layer,
@@ -421,6 +430,7 @@ class Qwen2Model(nn.Module):
         positions: jax.Array | None = None,
         cache: KVCache | None = None,
         return_hidden_states: bool = False,
+        return_last_token_states: bool = False,
     ) -> Qwen2Output:
         """Runs the decoder on (B, L, D) embeddings.
 
@@ -463,19 +473,29 @@ class Qwen2Model(nn.Module):
         full_mask = (causal[None] & key_mask[:, None, :])[:, None, None]
 
         x = nn.with_logical_constraint(inputs_embeds.astype(cfg.compute_dtype), ("batch", "length", "embed"))
+        collect = "all" if return_hidden_states else "last_token" if return_last_token_states else "none"
         (x, kv_cache), per_layer = self.layers(
-            (x, kv_cache), jnp.arange(cfg.num_layers), full_mask, cos, sin, cache_index, return_hidden_states
+            (x, kv_cache), jnp.arange(cfg.num_layers), full_mask, cos, sin, cache_index, collect
         )
         last = self.norm(x)
 
-        hidden_states = None
-        if return_hidden_states:
+        states = None
+        if collect != "none":
             after_layers = tuple(per_layer[i] for i in range(cfg.num_layers - 1))
-            hidden_states = (inputs_embeds.astype(cfg.compute_dtype),) + after_layers + (last,)
+            embedded = inputs_embeds.astype(cfg.compute_dtype)
+            if collect == "all":
+                states = (embedded,) + after_layers + (last,)
+            else:
+                states = (embedded[:, -1],) + after_layers + (last[:, -1],)
+        hidden_states = states if collect == "all" else None
+        last_token_states = None
+        if return_last_token_states:
+            last_token_states = states if collect == "last_token" else tuple(h[:, -1] for h in states)
         new_cache = None
         if cache is not None:
             new_cache = KVCache(key=kv_cache[0], value=kv_cache[1], mask=key_mask, index=cache_index + length)
-        return Qwen2Output(last_hidden_state=last, hidden_states=hidden_states, cache=new_cache)
+        return Qwen2Output(last_hidden_state=last, hidden_states=hidden_states, cache=new_cache,
+                           last_token_states=last_token_states)
 
     def logits(self, hidden: jax.Array) -> jax.Array:
         """LM-head logits (B, L, V) float32 of (B, L, D) final-normed hidden states."""

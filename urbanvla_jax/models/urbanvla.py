@@ -350,9 +350,9 @@ class UrbanVLA(nn.Module):
 
     def _navigate(self, inputs: dict):
         embeds, mask, positions, num_visual = self._sequence(inputs, with_action=True)
-        out = self.llm(embeds, mask, positions, return_hidden_states=True)
+        out = self.llm(embeds, mask, positions, return_last_token_states=True)
         action_hidden = out.last_hidden_state[:, -1]
-        value_state = out.hidden_states[self.config.value_layer][:, -1].astype(jnp.float32)
+        value_state = out.last_token_states[self.config.value_layer].astype(jnp.float32)
         nav = NavOutput(self.action_head(action_hidden), value_state)
         return nav, out.last_hidden_state, num_visual
 
