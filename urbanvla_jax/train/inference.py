@@ -125,22 +125,12 @@ class CheckpointPolicy:
 
 def load_policy(workdir: str | Path) -> CheckpointPolicy:
     """The policy of the latest readable checkpoint in ``workdir`` and the config it was trained with."""
-    from urbanvla_jax.checkpoint import Checkpointer
     from urbanvla_jax.parallel import mesh as mesh_lib
     from urbanvla_jax.train import loop, sft
 
-    workdir = Path(workdir).expanduser()
-    checkpointer = Checkpointer(workdir, async_save=False)
-    if not checkpointer.steps():
-        raise ValueError(f"workdir: no checkpoint in {checkpointer.directory}")
-    config = checkpointer.latest_config()
-    task_module = loop.task_module(config)
-    task = task_module.make_task(config)
     mesh = mesh_lib.make_mesh({"data": 1}, jax.devices()[:1])
-    _, _, abstract = loop.create_state(task, mesh, jax.random.key(config.seed))
-    state, _ = checkpointer.restore(abstract, None)
-    checkpointer.close()
-    params = getattr(task_module, "policy_params", lambda p: p)(state.params)
+    config, params = loop.restore_params(workdir, mesh)
+    params = getattr(loop.task_module(config), "policy_params", lambda p: p)(params)
     return CheckpointPolicy(
         sft.model_config(config), params,
         max_tokens=config.data.max_tokens, frame_stride=config.data.frame_stride,

@@ -267,24 +267,18 @@ def warm_start_from(init_from: str, model_config):
     """``(params, mesh) -> params``: the SFT run's latest params (+ target Q copy), sharded alike."""
 
     def warm_start(params, mesh):
-        from urbanvla_jax.checkpoint import Checkpointer
         from urbanvla_jax.train import loop, sft
 
-        checkpointer = Checkpointer(init_from, async_save=False)
-        if not checkpointer.steps():
-            raise ValueError(f"init_from: no checkpoint in {checkpointer.directory}")
-        sft_config = checkpointer.latest_config()
-        sft_model = sft.model_config(sft_config)
-        if sft_model != model_config:
-            raise ValueError(
-                f"init_from: {init_from} trained model preset {sft_config.model.preset!r} of another "
-                f"shape than this run's {model_config!r}"
-            )
-        sft_task = sft.make_task(sft_config, make_data=lambda: None)
-        _, _, abstract = loop.create_state(sft_task, mesh, jax.random.key(sft_config.seed))
-        state, _ = checkpointer.restore(abstract, None)
-        checkpointer.close()
-        return with_target_q(state.params)
+        def check_same_model(sft_config):
+            if sft.model_config(sft_config) != model_config:
+                raise ValueError(
+                    f"init_from: {init_from} trained model preset {sft_config.model.preset!r} of "
+                    f"another shape than this run's {model_config!r}"
+                )
+
+        _, sft_params = loop.restore_params(init_from, mesh, field="init_from",
+                                            check_config=check_same_model)
+        return with_target_q(sft_params)
 
     return warm_start
 

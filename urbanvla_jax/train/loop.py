@@ -243,6 +243,30 @@ def create_state(task: Task, mesh, rng: jax.Array):
     return init, shardings, abstract
 
 
+def restore_params(workdir: str | Path, mesh, *, field: str = "workdir",
+                   check_config: Callable[[Any], None] | None = None):
+    """``(config, params)`` of the newest readable checkpoint of a finished or running job.
+
+    The job's own config (stored with the checkpoint) rebuilds its task, so its params come
+    back with their own structure, sharded on ``mesh``. ``check_config(config)`` may raise
+    before anything is read (e.g. on a model of another shape); ``field`` names the option
+    that pointed at ``workdir`` in error messages.
+    """
+    checkpointer = Checkpointer(Path(workdir).expanduser(), async_save=False)
+    try:
+        if not checkpointer.steps():
+            raise ValueError(f"{field}: no checkpoint in {checkpointer.directory}")
+        config = checkpointer.latest_config()
+        if check_config is not None:
+            check_config(config)
+        task = task_module(config).make_task(config, make_data=lambda: None)
+        _, _, abstract = create_state(task, mesh, jax.random.key(config.seed))
+        state, _ = checkpointer.restore(abstract, None)
+    finally:
+        checkpointer.close()
+    return config, state.params
+
+
 def train(
     config,
     workdir: str | Path,
