@@ -11,6 +11,15 @@ def test_bare_name_resolves_in_configs_dir_and_arg_picks_size():
     assert config_lib.load_config("configs/sft.py").model.preset == "small"
 
 
+def test_configs_resolve_from_any_directory_through_the_package(tmp_path, monkeypatch):
+    """Outside the repository (as after a wheel install) the package's configs serve."""
+    monkeypatch.chdir(tmp_path)
+    package_configs = config_lib.CONFIG_DIRS[-1]
+    assert config_lib.resolve_config_path("configs/rft.py") == package_configs / "rft.py"
+    assert config_lib.resolve_config_path("sft.py").samefile(package_configs / "sft.py")
+    assert config_lib.load_config("configs/rft.py:tiny").task == "rft"
+
+
 def test_unknown_size_lists_valid_ones():
     with pytest.raises(ValueError, match=r"valid sizes are \['tiny', 'small', 'navfom7b'\]"):
         config_lib.load_config("sft.py:huge")

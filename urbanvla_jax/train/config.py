@@ -2,8 +2,9 @@
 
 A config file is a Python module with ``get_config(arg) -> ml_collections.ConfigDict``. A
 path that does not exist as given is looked up in ``configs/`` under the current directory,
-then in the configs shipped with the package (``urbanvla_jax/configs/``, for wheel installs)
-and in the repository's ``configs/`` next to the package (for editable installs and clones).
+then in the configs shipped with the package (``urbanvla_jax/configs/``, a link to the
+repository's ``configs/`` that wheels carry as package data), so ``configs/sft.py`` and a bare
+``sft.py`` work from any directory after any install.
 """
 from __future__ import annotations
 
@@ -16,18 +17,16 @@ from pathlib import Path
 import ml_collections
 
 _PACKAGE_DIR = Path(__file__).resolve().parents[1]
-CONFIG_DIRS: tuple[Path, ...] = (
-    Path("configs"),
-    _PACKAGE_DIR / "configs",
-    _PACKAGE_DIR.parent / "configs",
-)
+CONFIG_DIRS: tuple[Path, ...] = (Path("configs"), _PACKAGE_DIR / "configs")
 
 
 def resolve_config_path(path: str) -> Path:
     """The config file that ``path`` names; ``ValueError`` listing the places searched."""
-    candidates = [Path(path)]
-    if not Path(path).is_absolute():
-        candidates += [d / path for d in CONFIG_DIRS]
+    given = Path(path)
+    candidates = [given]
+    if not given.is_absolute():
+        inside = Path(*given.parts[1:]) if given.parts[0] == "configs" and len(given.parts) > 1 else given
+        candidates += [d / inside for d in CONFIG_DIRS]
     for candidate in candidates:
         if candidate.is_file():
             return candidate
