@@ -63,6 +63,9 @@ def _data(size: str) -> ml_collections.ConfigDict:
             "max_tokens": 160,                  # roadbook instruction tokens (~110-130 used)
             "videoqa_max_tokens": 48,
             "htl_probability": 0.5,             # HTL-lifted route vs the nav-app route
+            # Random world-frame translation (metres, uniform in a disc) of each sample's
+            # roadbook route: an augmentation against reading the sidewalk off the route.
+            "roadbook_shift_m": 0.0,
             "shuffle": True,
             "read_threads": 2,
             "prefetch_buffer": 8,

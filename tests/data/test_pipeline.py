@@ -81,6 +81,41 @@ def test_roadbook_and_trajectory_match_the_poses(hand_dataset, hand):
     assert not s["token_mask"][len(Tokenizer.default().encode(text)):].any()
 
 
+def test_roadbook_shift_translates_the_route_only(hand_dataset, hand):
+    radius = 3.0
+    plain = _sampler(hand_dataset, htl_probability=0.0).sample(5, np.random.default_rng(0))
+    shifted = _sampler(hand_dataset, htl_probability=0.0, roadbook_shift_m=radius).sample(5, np.random.default_rng(0))
+    np.testing.assert_array_equal(shifted["trajectory"], plain["trajectory"])     # labels untouched
+    # Back to world metres at the GNSS pose: the waypoints lie on the nav route (y = 1 leg, then
+    # x = 20 north) moved by one vector v with 0 < |v| <= radius.
+    gx, gy, gyaw = hand.true_pose(5) + hand.GNSS_OFFSET
+    c, si = np.cos(gyaw), np.sin(gyaw)
+    ego = shifted["roadbook"].astype(np.float64)
+    world = np.stack([gx + c * ego[:, 0] - si * ego[:, 1], gy + si * ego[:, 0] + c * ego[:, 1]], -1)
+    v = np.array([np.median(world[-3:, 0]) - 20.0, np.median(world[:3, 1]) - 1.0])
+    assert 0.0 < np.linalg.norm(v) <= radius
+    corner = np.array([20.0, 1.0]) + v
+    on_first_leg = np.abs(world[:, 1] - corner[1]) < 1e-3
+    on_second_leg = (np.abs(world[:, 0] - corner[0]) < 1e-3) & (world[:, 1] >= corner[1] - 1e-3)
+    assert np.all(on_first_leg | on_second_leg) and on_first_leg[0] and on_second_leg[-1]
+    assert not np.allclose(shifted["roadbook"], plain["roadbook"])
+
+
+def test_roadbook_shift_is_uniform_over_the_disc(hand_dataset):
+    sampler = _sampler(hand_dataset, roadbook_shift_m=2.0)
+    route = np.array([[0.0, 0.0], [10.0, 0.0]], np.float32)
+    rng = np.random.default_rng(4)
+    shifts = np.stack([sampler.shift_route(route, rng)[0] for _ in range(4000)])
+    radii = np.linalg.norm(shifts, axis=1)
+    assert radii.max() <= 2.0 + 1e-6
+    # Uniform over a disc of radius R: E|v| = 2R/3, P(|v| < R/2) = 1/4.
+    assert abs(radii.mean() - 4.0 / 3.0) < 0.03 and abs(np.mean(radii < 1.0) - 0.25) < 0.03
+    assert np.all(np.abs(shifts.mean(axis=0)) < 0.05)
+    assert _sampler(hand_dataset).shift_route(route, rng) is route           # 0: no shift
+    with pytest.raises(ValueError, match="roadbook_shift_m: expected >= 0"):
+        _config([hand_dataset], roadbook_shift_m=-1.0)
+
+
 def test_htl_route_stays_near_the_driven_path(hand_dataset, hand):
     sampler = _sampler(hand_dataset, htl_probability=1.0)
     route, kind = sampler.choose_route(0, 2, np.random.default_rng(1))

@@ -60,6 +60,9 @@ class PipelineConfig:
     trajectory_scale: (3,) scales (x m, y m, yaw rad) of normalised trajectories; () = the first
       navigation dataset's stored statistics.
     htl_probability: chance of an HTL-lifted route instead of the nav-app route.
+    roadbook_shift_m: radius (metres) of a random world-frame translation of each sample's
+      roadbook route, uniform over the disc (a map-misregistration augmentation: the route's
+      lateral offset from the agent stops telling where the sidewalk is); 0 = none.
     reward_weights: (completion, collision, deviation) λ; () = each dataset's manifest.
     tokenizer: tokenizer.json path; "" = the bundled default.
     num_epochs: passes over the data; 0 = repeat forever.
@@ -80,6 +83,7 @@ class PipelineConfig:
     num_waypoints: int = 8
     trajectory_scale: tuple = ()
     htl_probability: float = 0.5
+    roadbook_shift_m: float = 0.0
     roadbook_horizon_m: float = 40.0
     roadbook_step_m: float = 2.0
     reward_weights: tuple = ()
@@ -120,6 +124,8 @@ class PipelineConfig:
                              f"got {self.reward_weights}")
         if not 0.0 <= self.htl_probability <= 1.0:
             raise ValueError(f"htl_probability: expected in [0, 1], got {self.htl_probability}")
+        if not self.roadbook_shift_m >= 0.0:
+            raise ValueError(f"roadbook_shift_m: expected >= 0 metres, got {self.roadbook_shift_m}")
         if self.videoqa_batch_size and not self.videoqa_datasets:
             raise ValueError("videoqa_batch_size: > 0 needs videoqa_datasets")
 
@@ -219,6 +225,14 @@ class NavigationSampler:
                 return np.asarray(lifted, np.float32), "htl"
         return self.ds.route(E.route_id(e, "nav")), "nav"
 
+    def shift_route(self, route_xy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """route_xy (M, 2) world metres translated uniformly within `roadbook_shift_m` (a copy)."""
+        radius = self.config.roadbook_shift_m
+        if radius == 0.0:
+            return route_xy
+        r, angle = radius * np.sqrt(rng.random()), rng.uniform(0.0, 2.0 * np.pi)
+        return (route_xy + r * np.array([np.cos(angle), np.sin(angle)])).astype(route_xy.dtype)
+
     def _turns(self, episode: int, route_xy: np.ndarray, kind: str) -> list:
         """Corner-detected turns of the route; cached for the nav-app route shared by all its steps."""
         if kind != "nav":
@@ -258,7 +272,8 @@ class NavigationSampler:
             if self.config.mode == "iql" and step == last and self.ds.episodes[episode]["meta"].get("truncated"):
                 return None              # a truncated episode's last step has no next state
             route_xy, kind = self.choose_route(episode, step, rng)
-            turns = self._turns(episode, route_xy, kind)
+            turns = self._turns(episode, route_xy, kind)     # corners do not move with a shift
+            route_xy = self.shift_route(route_xy, rng)
             state, current = self._state(episode, step, route_xy, turns)
             out = {**state, "trajectory": (current.expert_trajectory / self.scale).astype(np.float32)}
             if self.config.mode == "iql":

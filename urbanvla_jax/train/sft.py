@@ -175,6 +175,7 @@ def pipeline_config(config, model: UrbanVLAConfig, datasets, videoqa_datasets=()
         num_waypoints=model.num_waypoints,
         trajectory_scale=tuple(model.trajectory_scale),
         htl_probability=d.htl_probability,
+        roadbook_shift_m=d.get("roadbook_shift_m", 0.0),   # absent in older runs' configs
         seed=config.seed,
         shuffle=d.shuffle,
         read_threads=d.read_threads,
