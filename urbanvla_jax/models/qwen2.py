@@ -365,7 +365,7 @@ class DecoderLayer(nn.Module):
             RMSNorm(cfg.rms_norm_eps, cfg.compute_dtype, name="post_attention_layernorm")(x)
         )
         x = nn.with_logical_constraint(x, ("batch", "length", "embed"))
-        emitted = {"none": None, "all": x, "last_token": x[:, -1]}[collect]
+        emitted = x if collect == "all" else x[:, -1] if collect == "last_token" else None
         return (x, kv_cache), emitted
 
 
@@ -440,6 +440,8 @@ class Qwen2Model(nn.Module):
         cache: if given, the L tokens are written at slots ``cache.index ...`` and attend to
           every valid cached slot before them. Overflowing the cache raises when
           ``cache.index`` is concrete; under jit the caller sizes the cache.
+        return_hidden_states / return_last_token_states: fill ``Qwen2Output.hidden_states``
+          (every layer's (B, L, D)) / ``last_token_states`` (every layer's (B, D) at L - 1).
         """
         cfg = self.config
         _check_shape("inputs_embeds", inputs_embeds, (None, None, cfg.hidden_size))
