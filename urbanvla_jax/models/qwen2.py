@@ -481,18 +481,16 @@ class Qwen2Model(nn.Module):
         )
         last = self.norm(x)
 
-        states = None
+        hidden_states = last_token_states = None
         if collect != "none":
             after_layers = tuple(per_layer[i] for i in range(cfg.num_layers - 1))
             embedded = inputs_embeds.astype(cfg.compute_dtype)
             if collect == "all":
-                states = (embedded,) + after_layers + (last,)
+                hidden_states = (embedded,) + after_layers + (last,)
+                if return_last_token_states:
+                    last_token_states = tuple(h[:, -1] for h in hidden_states)
             else:
-                states = (embedded[:, -1],) + after_layers + (last[:, -1],)
-        hidden_states = states if collect == "all" else None
-        last_token_states = None
-        if return_last_token_states:
-            last_token_states = states if collect == "last_token" else tuple(h[:, -1] for h in states)
+                last_token_states = (embedded[:, -1],) + after_layers + (last[:, -1],)
         new_cache = None
         if cache is not None:
             new_cache = KVCache(key=kv_cache[0], value=kv_cache[1], mask=key_mask, index=cache_index + length)

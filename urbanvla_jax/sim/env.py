@@ -17,8 +17,9 @@ objects), pedestrians (footprint vs disc), buildings and the road (footprint sam
 raster; crosswalks are walkable). Contacts never end an episode; arriving (within goal_radius_m
 of the goal, or past arrival_completion of the reference route: MetaUrban's success threshold,
 so that an agent that has succeeded cannot fail by driving on), leaving the 5 m route corridor
-(distance to the reference route near the current progress), or the horizon do. A malformed trajectory (wrong shape, NaN/inf) makes the
-agent stop for that decision and sets `info["invalid_action"]`; the state stays finite.
+(distance to the reference route near the current progress), or the horizon do. A malformed
+trajectory (wrong shape, NaN/inf) makes the agent stop for that decision and sets
+`info["invalid_action"]`; the state stays finite.
 
 Pedestrians (SocialNav) walk stretches of the agent's route both ways and, unlike MetaUrban's,
 give way to the agent by default (`PedestrianConfig.react_to_agent`).
