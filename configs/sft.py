@@ -51,6 +51,10 @@ def _data(size: str) -> ml_collections.ConfigDict:
             # Laskey et al. 2017): the recoveries from off-route states that the policy's own
             # errors lead to, which expert-only demonstrations never show.
             "noisy_episodes": {"pointnav": noisy, "socialnav": noisy},
+            # Episodes where the blind route follower drives for random stretches, drifting along
+            # the nav-app route's offset, labelled with the expert's way back (DAgger-style
+            # aggregation): the roadbook says "on route", only the cameras say otherwise.
+            "drift_episodes": {"pointnav": noisy, "socialnav": noisy},
             "videoqa_episodes": max(1, episodes // 4),   # sim episodes turned into VideoQA
             "collect_seed": 0,
             # Nav-app route of the collected episodes: "app" (coarse, offset, noisy) or "sim"
@@ -120,7 +124,12 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
                 "splits": ("test",) if size == "tiny" else ("test", "unseen"),
                 "route_noise": ("app",) if size == "tiny" else ("sim", "app"),
                 "baselines": () if size == "tiny" else ("route_follower", "expert"),
-                "seed": 0,
+                # The trained policy again with one input taken away (evaluate.ABLATIONS):
+                # how much its cameras carry.
+                "ablations": () if size == "tiny" else ("cameras",),
+                # Episode seeds seed .. seed + episodes - 1 of the test splits; 10,000 and up are
+                # used by no collection, tuning or model selection.
+                "seed": 10_000,
                 "batch": 16,
             },
         }

@@ -7,8 +7,10 @@ import numpy as np
 import pytest
 
 from urbanvla_jax import evaluate
+from urbanvla_jax.sim import env as env_lib
+from urbanvla_jax.sim import route_follower
 
-follow = jax.jit(evaluate.route_follower_trajectory)
+follow = jax.jit(route_follower.route_follower_trajectory)
 
 
 def _padded_route(points, length=16):
@@ -48,10 +50,81 @@ def test_format_row_uses_spl_for_pointnav_and_sns_for_socialnav():
     result = {"policy": "expert", "task": "pointnav", "split": "test", "route_noise": "sim",
               "episodes": 50, "sr": 0.96, "spl": 0.9, "sns": 0.7, "cost": 0.25, "rc": 0.98}
     header, row = evaluate.format_row(result).splitlines()
-    assert header.split()[5:] == ["SR", "SPL", "Cost", "RC"]
-    assert row.split()[5:] == ["0.960", "0.900", "0.25", "0.980"]
-    header, row = evaluate.format_row({**result, "task": "socialnav"}).splitlines()
-    assert header.split()[6] == "SNS" and row.split()[6] == "0.700"
+    assert header.split()[4:] == ["ablate", "N", "SR", "SPL", "Cost", "RC"]
+    assert row.split()[4:] == ["none", "50", "0.960", "0.900", "0.25", "0.980"]
+    header, row = evaluate.format_row({**result, "task": "socialnav", "ablation": "cameras"}).splitlines()
+    assert header.split()[7] == "SNS" and row.split()[7] == "0.700" and row.split()[4] == "cameras"
+
+
+def test_shift_route_sideways_by_hand():
+    # East then north: a straight leg moves 3 m along its left normal, the corner along the mean
+    # of both legs' normals (0, 1) and (-1, 0), normalised; the padding repeats the new end.
+    route = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [10.0, 10.0], [10.0, 10.0]], np.float32)
+    out = evaluate.shift_route_sideways(route, 3, 3.0)
+    r = 3.0 / np.sqrt(2.0)
+    np.testing.assert_allclose(out, [[0, 3], [10 - r, r], [7, 10], [7, 10], [7, 10]], atol=1e-5)
+    np.testing.assert_allclose(evaluate.shift_route_sideways(route, 3, -2.0)[0], [0, -2], atol=1e-6)
+
+
+class _Recorder:
+    """A policy that keeps what it was given and how often it was reset."""
+
+    def __init__(self):
+        self.seen, self.resets = [], 0
+
+    def reset(self, batch_size):
+        self.resets += 1
+
+    def __call__(self, observation):
+        self.seen.append(observation)
+        return jnp.zeros((observation.images.shape[0], 8, 3))
+
+
+def _observation(batch=2):
+    route = np.zeros((batch, 16, 2), np.float32)
+    route[:, :, 0] = np.minimum(np.arange(16), 5) * 4.0          # 0 .. 20 m east, then padding
+    images = np.random.default_rng(0).integers(0, 255, (batch, 4, 8, 8, 3), dtype=np.uint8)
+    privileged = env_lib.Privileged(pose=jnp.zeros((batch, 3)), progress_m=jnp.zeros(batch),
+                                    ped_xy=jnp.zeros((batch, 1, 2)), ped_velocity=jnp.zeros((batch, 1, 2)),
+                                    ped_valid=jnp.zeros((batch, 1), bool))
+    return env_lib.Observation(images=jnp.asarray(images), pose=jnp.zeros((batch, 3)),
+                               gnss_pose=jnp.zeros((batch, 3)), nav_route=jnp.asarray(route),
+                               nav_route_len=jnp.full((batch,), 6, jnp.int32), privileged=privileged)
+
+
+def test_ablations_take_one_input_away():
+    obs = _observation()
+    for ablation in ("cameras", "history", "route"):
+        inner = _Recorder()
+        policy = evaluate.AblatedPolicy(inner, ablation)
+        policy.reset(2)
+        policy(obs)
+        policy(obs)
+        seen = inner.seen[-1]
+        if ablation == "cameras":
+            assert np.all(np.asarray(seen.images) == evaluate.GREY)
+        else:
+            np.testing.assert_array_equal(seen.images, obs.images)
+        # history: a reset before every decision, so the policy only ever has the newest frame.
+        assert inner.resets == (3 if ablation == "history" else 1)
+        route = np.asarray(seen.nav_route)
+        if ablation == "route":
+            np.testing.assert_allclose(route[:, :, 1], evaluate.ROUTE_SHIFT_M, atol=1e-6)
+            np.testing.assert_allclose(route[:, :, 0], np.asarray(obs.nav_route)[:, :, 0], atol=1e-6)
+        else:
+            np.testing.assert_array_equal(route, obs.nav_route)
+        np.testing.assert_array_equal(seen.gnss_pose, obs.gnss_pose)
+    with pytest.raises(ValueError, match="ablate: expected one of"):
+        evaluate.AblatedPolicy(_Recorder(), "lidar")
+
+
+def test_route_ablation_moves_the_blind_follower():
+    # The route follower on a route shifted 3 m left steers left; on the true route, straight.
+    obs = _observation(batch=1)
+    plain = np.asarray(route_follower.RouteFollower()(obs))
+    shifted = np.asarray(evaluate.AblatedPolicy(route_follower.RouteFollower(), "route")(obs))
+    np.testing.assert_allclose(plain[0, :, 1], 0.0, atol=1e-3)
+    assert shifted[0, -1, 1] > 0.2 and shifted[0, -1, 2] > 0.2
 
 
 def test_cli_rejects_unknown_task():

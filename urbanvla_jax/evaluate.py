@@ -2,10 +2,14 @@
 
     python -m urbanvla_jax.evaluate --policy expert|route_follower|checkpoint:DIR \\
         --task pointnav|socialnav --split test|unseen|c_turn --episodes N \\
-        [--route-noise sim|app] [--seed S] [--json OUT] [--video DIR] [--batch B]
+        [--route-noise sim|app] [--ablate cameras|history|route] [--seed S] [--json OUT] \\
+        [--video DIR] [--batch B]
 
 Episodes are generated with numpy (outside jit), then stepped in batches with the jitted,
-vmapped env. STL's reference time T_ref is the privileged expert's time on the same episode
+vmapped env. `--ablate` takes one input away from the policy, to show how much it carries:
+`cameras` (every camera a constant grey frame), `history` (only the newest frame: the history
+is cleared before every decision) or `route` (the nav route, hence the roadbook, shifted
+sideways by ROUTE_SHIFT_M to the left of the direction of travel). STL's reference time T_ref is the privileged expert's time on the same episode
 (for `--policy expert` its own time; otherwise an extra expert rollout without rendering).
 """
 from __future__ import annotations
@@ -25,8 +29,12 @@ import tqdm
 from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import expert as expert_lib
 from urbanvla_jax.sim import metrics as metrics_lib
+from urbanvla_jax.sim.route_follower import RouteFollower
 
 POLICIES = ("expert", "route_follower", "checkpoint:DIR")
+ABLATIONS = ("none", "cameras", "history", "route")
+GREY = 128                 # uint8 value of an ablated camera frame
+ROUTE_SHIFT_M = 3.0        # sideways shift of the route under `--ablate route`, metres (left)
 
 
 @runtime_checkable
@@ -48,48 +56,6 @@ class PrivilegedPolicy(Policy, Protocol):
         """Called with the batched EnvParams before each batch."""
 
 
-def route_follower_trajectory(gnss_pose, nav_route, nav_route_len, *, lookahead_m: float = 3.0,
-                              step_m: float = 1.5, num_waypoints: int = 8):
-    """Blind pure pursuit along the nav-app route: (N, 3) egocentric trajectory for one episode.
-
-    gnss_pose (3,) world pose as the policy sees it; nav_route (R, 2) world metres, nav_route_len
-    () valid points. The carrot is lookahead_m past the closest route point; the trajectory is
-    the pure-pursuit arc (curvature 2 y / d^2 to the carrot) over min(step_m, distance to end).
-    """
-    r = nav_route.shape[0]
-    valid_seg = jnp.arange(r - 1) < nav_route_len - 1
-    seg = jnp.sqrt(jnp.sum(jnp.diff(nav_route, axis=0) ** 2, -1)) * valid_seg
-    arc = jnp.concatenate([jnp.zeros(1), jnp.cumsum(seg)])
-    along, dist = env_lib.project_on_route(nav_route, arc, gnss_pose[:2])
-    s = along[jnp.argmin(jnp.where(valid_seg, dist, jnp.inf))]
-    total = arc[-1]
-    target_s = jnp.minimum(s + lookahead_m, total)
-    # arc is flat over padding, so interpolate on the strictly increasing valid prefix.
-    target = jnp.stack([jnp.interp(target_s, arc, nav_route[:, 0]),
-                        jnp.interp(target_s, arc, nav_route[:, 1])])
-    local = env_lib.world_to_ego(gnss_pose, target)
-    d_sq = jnp.maximum(jnp.sum(local**2), 1e-6)
-    curvature = 2.0 * local[1] / d_sq
-    length = jnp.minimum(step_m, jnp.maximum(total - s, 0.0))
-    u = length * jnp.arange(1, num_waypoints + 1) / num_waypoints
-    k = jnp.where(jnp.abs(curvature) < 1e-4, 1e-4, curvature)
-    return jnp.stack([jnp.sin(k * u) / k, (1.0 - jnp.cos(k * u)) / k, k * u], -1)
-
-
-class RouteFollower:
-    """The blind baseline: pure pursuit along the nav-app route from the GNSS pose."""
-
-    def __init__(self, num_waypoints: int = 8):
-        self._plan = jax.jit(jax.vmap(lambda p, r, n: route_follower_trajectory(
-            p, r, n, num_waypoints=num_waypoints)))
-
-    def reset(self, batch_size: int) -> None:
-        del batch_size
-
-    def __call__(self, observation: env_lib.Observation) -> jax.Array:
-        return self._plan(observation.gnss_pose, observation.nav_route, observation.nav_route_len)
-
-
 def make_policy(spec: str) -> Policy:
     """Policy from a CLI spec: expert | route_follower | checkpoint:DIR."""
     if spec == "expert":
@@ -100,6 +66,65 @@ def make_policy(spec: str) -> Policy:
         from urbanvla_jax.train.inference import load_policy   # train task; heavy imports
         return load_policy(spec[len("checkpoint:"):])
     raise ValueError(f"policy: expected one of {POLICIES}, got {spec!r}")
+
+
+def shift_route_sideways(route: np.ndarray, length: int, offset_m: float) -> np.ndarray:
+    """A padded route (R, 2) world metres with its first `length` points moved `offset_m` to the
+    left of the direction of travel (negative: right); the padding repeats the new end point.
+
+    Each vertex moves along the mean of the unit left normals of its (non-degenerate) segments,
+    so a straight route is translated exactly and a corner is offset on both legs.
+    """
+    route = np.asarray(route, np.float64)
+    n = int(length)
+    points = route[:n]
+    d = np.diff(points, axis=0)
+    norm = np.linalg.norm(d, axis=1, keepdims=True)
+    keep = norm[:, 0] > 1e-9
+    if not keep.any():
+        return route.astype(np.float32)
+    unit = np.where(keep[:, None], d / np.maximum(norm, 1e-9), 0.0)
+    left = np.stack([-unit[:, 1], unit[:, 0]], -1)
+    normal = np.zeros_like(points)
+    np.add.at(normal, np.arange(n - 1), left)
+    np.add.at(normal, np.arange(1, n), left)
+    scale = np.linalg.norm(normal, axis=1, keepdims=True)
+    normal = np.where(scale > 1e-9, normal / np.maximum(scale, 1e-9), 0.0)
+    out = route.copy()
+    out[:n] = points + offset_m * normal
+    out[n:] = out[n - 1]
+    return out.astype(np.float32)
+
+
+class AblatedPolicy:
+    """`policy` seen through one input ablation of ABLATIONS (the `Policy` protocol; binds the
+    expert's privileged params through when the wrapped policy takes them)."""
+
+    def __init__(self, policy: Policy, ablation: str, route_shift_m: float = ROUTE_SHIFT_M):
+        if ablation not in ABLATIONS:
+            raise ValueError(f"ablate: expected one of {ABLATIONS}, got {ablation!r}")
+        self.policy, self.ablation, self.route_shift_m = policy, ablation, float(route_shift_m)
+        self._batch = 0
+
+    def bind(self, params: env_lib.EnvParams) -> None:
+        if isinstance(self.policy, PrivilegedPolicy):
+            self.policy.bind(params)
+
+    def reset(self, batch_size: int) -> None:
+        self._batch = batch_size
+        self.policy.reset(batch_size)
+
+    def __call__(self, observation: env_lib.Observation) -> jax.Array:
+        if self.ablation == "cameras":
+            observation = observation.replace(images=jnp.full_like(observation.images, GREY))
+        elif self.ablation == "history":
+            self.policy.reset(observation.images.shape[0])
+        elif self.ablation == "route":
+            routes = np.asarray(observation.nav_route)
+            lengths = np.asarray(observation.nav_route_len)
+            shifted = np.stack([shift_route_sideways(r, n, self.route_shift_m) for r, n in zip(routes, lengths)])
+            observation = observation.replace(nav_route=jnp.asarray(shifted))
+        return self.policy(observation)
 
 
 def rollout(config: env_lib.EnvConfig, seeds: Sequence[int], policy: Policy, *,
@@ -170,19 +195,26 @@ def _record_frames(video, state, obs, finished):
 
 
 def evaluate(config: env_lib.EnvConfig, policy_spec: str, episodes: int, *, seed: int = 0,
-             batch: int = 16, video_dir: str | None = None, show_progress: bool = True) -> dict:
-    """Evaluates a policy over `episodes` episodes (seeds seed .. seed+episodes-1)."""
+             batch: int = 16, video_dir: str | None = None, show_progress: bool = True,
+             ablation: str = "none") -> dict:
+    """Evaluates a policy over `episodes` episodes (seeds seed .. seed+episodes-1), with one of
+    ABLATIONS applied to its inputs."""
     if episodes < 1:
         raise ValueError(f"episodes: expected >= 1, got {episodes}")
     if batch < 1:
         raise ValueError(f"batch: expected >= 1, got {batch}")
+    if ablation not in ABLATIONS:
+        raise ValueError(f"ablate: expected one of {ABLATIONS}, got {ablation!r}")
     policy = make_policy(policy_spec)
+    if ablation != "none":
+        policy = AblatedPolicy(policy, ablation)
     if video_dir:
         os.makedirs(video_dir, exist_ok=True)
     seeds = list(range(seed, seed + episodes))
     chunks = [seeds[i:i + batch] for i in range(0, episodes, batch)]
     records = []
-    with tqdm.tqdm(total=episodes, desc=f"{policy_spec} {config.task}/{config.split}",
+    label = policy_spec if ablation == "none" else f"{policy_spec} -{ablation}"
+    with tqdm.tqdm(total=episodes, desc=f"{label} {config.task}/{config.split}",
                    disable=not show_progress) as bar:
         for chunk in chunks:
             records += rollout(config, chunk, policy, video_dir=video_dir, progress=bar)
@@ -210,17 +242,19 @@ def evaluate(config: env_lib.EnvConfig, policy_spec: str, episodes: int, *, seed
                             "road_steps": r["road_steps"], "invalid_actions": r["invalid_actions"]})
     agg = metrics_lib.aggregate(per_episode)
     return {"policy": policy_spec, "task": config.task, "split": config.split,
-            "route_noise": config.route_noise, "episodes": episodes, **agg,
+            "route_noise": config.route_noise, "ablation": ablation, "seed": seed,
+            "episodes": episodes, **agg,
             "per_episode": per_episode}
 
 
 def format_row(result: dict) -> str:
-    """A Table I style row: SR, SPL (PointNav) or SNS (SocialNav), Cost, RC."""
+    """A Table I style row: SR, SPL (PointNav) or SNS (SocialNav), Cost, RC; the ablation's name
+    ("none" without) in its own column."""
     second = ("SNS", result["sns"]) if result["task"] == "socialnav" else ("SPL", result["spl"])
-    header = f"{'policy':<16} {'task':<10} {'split':<7} {'route':<5} {'N':>4} {'SR':>6} " \
+    header = f"{'policy':<16} {'task':<10} {'split':<7} {'route':<5} {'ablate':<8} {'N':>4} {'SR':>6} " \
              f"{second[0]:>6} {'Cost':>6} {'RC':>6}"
     row = f"{result['policy']:<16} {result['task']:<10} {result['split']:<7} " \
-          f"{result['route_noise']:<5} {result['episodes']:>4} {result['sr']:>6.3f} " \
+          f"{result['route_noise']:<5} {result.get('ablation', 'none'):<8} {result['episodes']:>4} {result['sr']:>6.3f} " \
           f"{second[1]:>6.3f} {result['cost']:>6.2f} {result['rc']:>6.3f}"
     return header + "\n" + row
 
@@ -233,6 +267,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
     parser.add_argument("--split", default="test", choices=env_lib.SPLITS)
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--route-noise", default="sim", choices=env_lib.ROUTE_NOISES)
+    parser.add_argument("--ablate", default="none", choices=ABLATIONS,
+                        help="take one input away: cameras (grey frames), history (newest frame "
+                             f"only), route (shifted {ROUTE_SHIFT_M:g} m sideways)")
     parser.add_argument("--gnss-noise", type=float, default=0.0, help="GNSS position noise std, m")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--batch", type=int, default=16)
@@ -246,7 +283,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         gnss_noise_m=args.gnss_noise, gnss_yaw_noise_rad=0.0,
         camera=render_lib.CameraConfig(height=args.image_size, width=args.image_size))
     result = evaluate(config, args.policy, args.episodes, seed=args.seed, batch=args.batch,
-                      video_dir=args.video)
+                      video_dir=args.video, ablation=args.ablate)
     print(format_row(result))
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)

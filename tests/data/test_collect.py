@@ -6,6 +6,7 @@ import pytest
 
 from urbanvla_jax.data import collect as C
 from urbanvla_jax.data import episodes as E
+from urbanvla_jax.sim import route_follower
 
 
 def _config(out, **kw):
@@ -65,11 +66,43 @@ def test_noisy_expert_perturbs_actions(tmp_path):
             np.testing.assert_allclose(_ego(b.pose, a.pose), a.action[-1, :2], atol=0.05)
 
 
+def test_next_drifting_by_hand():
+    config = C.CollectConfig(out="x", policy="drifting_expert", drift_prob=0.5, drift_steps=4.0, drift_max_m=3.0)
+    # u = rng.random(4) with seed 0: 0.637, 0.270, 0.041, 0.017. A drift stops when u < 1/4 or at
+    # 3 m from the route; an expert stretch starts a drift when u < 0.5.
+    u = np.random.default_rng(0).random(4)
+    drifting = np.array([True, True, True, False])
+    lateral = np.array([1.0, 3.2, 1.0, 1.0])
+    got = C.next_drifting(drifting, lateral, np.random.default_rng(0), config)
+    assert u[0] >= 0.25 and u[2] < 0.25 and u[3] < 0.5
+    np.testing.assert_array_equal(got, [True, False, False, True])
+
+
+def test_drifting_expert_hands_the_wheel_to_the_route_follower(tmp_path):
+    cfg = _config(tmp_path / "d", episodes=2, policy="drifting_expert", max_steps=12, drift_prob=1.0,
+                  drift_steps=1e9, drift_max_m=50.0, route_noise="app")
+    C.collect(cfg, progress=False)
+    ds = E.open_dataset(str(tmp_path / "d"))
+    for e in range(2):
+        steps = list(ds.iter_episode(e))
+        nav = ds.route(steps[0].nav_route_id)
+        # From the second decision on the blind follower drives (drift_prob 1, drifts never end):
+        # its executed trajectory is pure pursuit of the nav-app route, the target the expert's plan.
+        for step in steps[1:]:
+            want = np.asarray(route_follower.route_follower_trajectory(
+                step.gnss_pose, np.asarray(nav, np.float32), len(nav)))
+            np.testing.assert_allclose(step.action, want, atol=1e-4)
+        assert any(not np.allclose(s.action, s.expert_trajectory, atol=1e-3) for s in steps[1:])
+        np.testing.assert_allclose(steps[0].action, steps[0].expert_trajectory)
+
+
 def test_bad_arguments():
     with pytest.raises(ValueError, match="policy: expected one of"):
         C.CollectConfig(out="x", policy="random")
     with pytest.raises(ValueError, match="out: expected an output directory"):
         C.CollectConfig()
+    with pytest.raises(ValueError, match="drift_prob: expected in"):
+        C.CollectConfig(out="x", drift_prob=1.5)
 
 
 def test_sim_videoqa_from_rollouts(tmp_path):

@@ -116,17 +116,51 @@ def test_roadbook_shift_is_uniform_over_the_disc(hand_dataset):
         _config([hand_dataset], roadbook_shift_m=-1.0)
 
 
-def test_htl_route_stays_near_the_driven_path(hand_dataset, hand):
-    sampler = _sampler(hand_dataset, htl_probability=1.0)
-    route, kind = sampler.choose_route(0, 2, np.random.default_rng(1))
-    assert kind == "htl"
-    driven = np.stack([hand.true_pose(t)[:2] for t in range(2, 20)])
-    gap = np.min(np.linalg.norm(route[:, None] - driven[None], axis=-1), axis=1)
-    assert gap.max() < 4.5                                # HTL corridor (4 m) plus resampling slack
-    assert not np.allclose(route[:3], hand.NAV[0])
-    # Near the episode end the driven path is too short to lift: the nav-app route is used.
-    _, kind = sampler.choose_route(0, 17, np.random.default_rng(1))
-    assert kind == "nav"
+def test_htl_routes_are_lifted_once_per_episode_from_the_ground_truth(hand_dataset, hand):
+    sampler = _sampler(hand_dataset, htl_probability=1.0, htl_routes=3)
+    routes = {}
+    for step in (0, 2, 17, 19):                   # the same routes up to the episode's last step
+        for seed in range(12):
+            route, key = sampler.choose_route(0, np.random.default_rng(seed))
+            assert key[:2] == ("htl", 0) and 0 <= key[2] < 3
+            routes.setdefault(key, route)
+            np.testing.assert_array_equal(route, routes[key])
+    assert len(routes) == 3
+    # Each lies near the whole reference L (HTL corridor 4 m plus resampling slack), spans it from
+    # start to end and keeps its corner: its points reach both legs' far ends.
+    legs = np.linspace(0, 1, 200)[:, None]
+    truth = np.concatenate([hand.REFERENCE[0] + legs * (hand.REFERENCE[1] - hand.REFERENCE[0]),
+                            hand.REFERENCE[1] + legs * (hand.REFERENCE[2] - hand.REFERENCE[1])])
+    for route in routes.values():
+        gap = np.min(np.linalg.norm(route[:, None] - truth[None], axis=-1), axis=1)
+        assert gap.max() < 4.5
+        assert np.linalg.norm(route[0] - hand.REFERENCE[0]) < 4.5
+        assert np.linalg.norm(route[-1] - hand.REFERENCE[2]) < 4.5
+    first, second = list(routes.values())[:2]
+    assert first.shape != second.shape or not np.allclose(first, second)
+    # Lifted with the pipeline's seed: another seed, other routes.
+    other = _sampler(hand_dataset, htl_probability=1.0, htl_routes=3, seed=4).lifted_route(0, 0)
+    mine = sampler.lifted_route(0, 0)
+    assert other.shape != mine.shape or not np.allclose(other, mine)
+
+
+def test_htl_probability_and_route_source_change_the_batches(hand_dataset, hand):
+    nav = _sampler(hand_dataset, htl_probability=0.0)
+    lifted = _sampler(hand_dataset, htl_probability=1.0)
+    for step in (3, 9):
+        a, b = nav.sample(step, np.random.default_rng(0)), lifted.sample(step, np.random.default_rng(0))
+        np.testing.assert_array_equal(a["images"], b["images"])
+        np.testing.assert_array_equal(a["trajectory"], b["trajectory"])
+        # The nav-app roadbook lies on NAV (its first leg at y = 1) in the world frame; HTL's does not.
+        gx, gy, gyaw = hand.true_pose(step) + hand.GNSS_OFFSET
+        c, si = np.cos(gyaw), np.sin(gyaw)
+        for s, on_nav in ((a, True), (b, False)):
+            ego = s["roadbook"].astype(np.float64)
+            world = np.stack([gx + c * ego[:, 0] - si * ego[:, 1], gy + si * ego[:, 0] + c * ego[:, 1]], -1)
+            first_leg = world[world[:, 0] < 19.0]
+            assert len(first_leg) > 0
+            assert np.allclose(first_leg[:, 1], 1.0, atol=1e-3) == on_nav
+        assert not np.array_equal(a["tokens"], b["tokens"])
 
 
 def test_iql_transition(hand_dataset, hand):
@@ -205,11 +239,14 @@ def test_process_shards_partition_the_stream(hand_dataset):
 
 
 def test_each_epoch_draws_new_routes(hand_dataset):
-    ds = P.navigation_dataset(_config([hand_dataset], shuffle=False, htl_probability=1.0))
-    # Index i and i + 40 are the same step (40 steps per epoch, unshuffled) in epochs 0 and 1.
-    first, second = ds[3], ds[43]
-    np.testing.assert_array_equal(first["images"], second["images"])
-    assert not np.array_equal(first["tokens"], second["tokens"])       # a fresh HTL route
+    ds = P.navigation_dataset(_config([hand_dataset], shuffle=False, htl_probability=1.0, htl_routes=4))
+    # Index i + 40 k is the same step (40 steps per epoch, unshuffled) in epoch k: the same frames,
+    # one of the episode's 4 lifted routes drawn afresh each epoch.
+    samples = [ds[3 + 40 * k] for k in range(12)]
+    for s in samples[1:]:
+        np.testing.assert_array_equal(s["images"], samples[0]["images"])
+    distinct = {s["roadbook"].tobytes() for s in samples}
+    assert 2 <= len(distinct) <= 4
 
 
 def test_mixture_weights(tmp_path, hand):

@@ -11,7 +11,12 @@ by skipping the committed episodes. Each episode is committed on its own (atomic
 the manifest is rebuilt from the committed shards at the end; until then the dataset reads as
 incomplete. `noisy_expert` executes a perturbed expert trajectory (a random lateral swerve and
 heading error on a fraction of the decisions) while storing the clean expert plan as the SFT
-target, so RFT data holds collisions and deviations. `checkpoint:RUN` executes a trained
+target, so RFT data holds collisions and deviations. `drifting_expert` hands the wheel, for
+random stretches of decisions, to the blind route follower (`sim.route_follower`), which drifts
+along the nav-app route's offset exactly as a policy that trusts the roadbook does, and stores the
+expert's plan back to the reference route as the target: states where the roadbook says "you
+are on the route" and only the cameras show that the sidewalk is elsewhere (DAgger's
+aggregation, with the blind follower standing in for the learner's failure mode). `checkpoint:RUN` executes a trained
 policy (the latest checkpoint of training run RUN), again storing the expert plan as the target:
 the simulator analogue of the paper's annotated real deployments for RFT.
 """
@@ -35,8 +40,9 @@ from urbanvla_jax.data import episodes as E
 from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import expert as expert_lib
 from urbanvla_jax.sim import render as render_lib
+from urbanvla_jax.sim import route_follower
 
-POLICIES = ("expert", "noisy_expert", "checkpoint:RUN")
+POLICIES = ("expert", "noisy_expert", "drifting_expert", "checkpoint:RUN")
 CHECKPOINT = "checkpoint:"
 SEED_STRIDE = 100_000
 
@@ -48,6 +54,10 @@ class CollectConfig:
     perturb_prob: fraction of noisy_expert decisions that are perturbed; perturb_lateral_m /
     perturb_yaw_rad: std of the swerve (lateral offset reached at the trajectory's end, metres)
     and of the heading error (radians) of a perturbed decision.
+    drift_prob: chance per expert decision of a drifting_expert episode to start a drift (the
+    route follower drives); drift_steps: mean length of a drift, decisions (geometric); a drift
+    also ends once the agent is drift_max_m from the reference route (inside the 5 m corridor,
+    so the episode goes on and the expert's recovery is recorded).
     max_steps: cap on decisions per episode (0: the env's horizon).
     render: False stores blank images (fast collection for tests and image-free RFT statistics).
     """
@@ -68,10 +78,13 @@ class CollectConfig:
     perturb_prob: float = 0.3
     perturb_lateral_m: float = 0.6
     perturb_yaw_rad: float = 0.3
+    drift_prob: float = 0.15
+    drift_steps: float = 8.0
+    drift_max_m: float = 3.5
     render: bool = True
 
     def __post_init__(self):
-        if self.policy not in POLICIES[:2] and not (
+        if self.policy not in POLICIES[:3] and not (
                 self.policy.startswith(CHECKPOINT) and len(self.policy) > len(CHECKPOINT)):
             raise ValueError(f"policy: expected one of {POLICIES}, got {self.policy!r}")
         for name in ("episodes", "workers", "batch_size", "image_size", "num_waypoints"):
@@ -79,6 +92,11 @@ class CollectConfig:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
         if not self.out:
             raise ValueError("out: expected an output directory, got ''")
+        if not 0.0 <= self.drift_prob <= 1.0:
+            raise ValueError(f"drift_prob: expected in [0, 1], got {self.drift_prob}")
+        if not self.drift_steps >= 1.0 or not self.drift_max_m > 0.0:
+            raise ValueError(f"drift_steps, drift_max_m: expected >= 1 decision and > 0 m, got "
+                             f"{self.drift_steps}, {self.drift_max_m}")
 
     def episode_seed(self, index: int) -> int:
         return self.seed * SEED_STRIDE + index
@@ -113,10 +131,26 @@ def perturb(plan: np.ndarray, rng: np.random.Generator, config: CollectConfig) -
     return out
 
 
+def next_drifting(drifting: np.ndarray, lateral_m: np.ndarray, rng: np.random.Generator,
+                  config: CollectConfig) -> np.ndarray:
+    """Which episodes the route follower drives next decision (B,) bool, from this decision's
+    `drifting` (B,) bool and the agent's distance from the reference route `lateral_m` (B,) metres:
+    a drift ends after a geometric number of decisions (mean drift_steps) or at drift_max_m; an
+    expert stretch turns into a drift with probability drift_prob per decision."""
+    u = rng.random(drifting.shape)
+    stop = (u < 1.0 / config.drift_steps) | (lateral_m >= config.drift_max_m)
+    return np.where(drifting, ~stop, u < config.drift_prob)
+
+
 @functools.lru_cache(maxsize=4)
 def _expert(num_waypoints: int) -> expert_lib.ExpertPolicy:
     """One expert per waypoint count, so its jit-compiled planner is reused across groups."""
     return expert_lib.ExpertPolicy(num_waypoints=num_waypoints)
+
+
+@functools.lru_cache(maxsize=4)
+def _route_follower(num_waypoints: int) -> route_follower.RouteFollower:
+    return route_follower.RouteFollower(num_waypoints=num_waypoints)
 
 
 @functools.lru_cache(maxsize=2)
@@ -151,6 +185,9 @@ def rollout_group(config: CollectConfig, indices: list[int], on_step=None, *,
     expert.bind(params)
     rngs = [np.random.default_rng([config.seed, s, 7]) for s in seeds]
     learned = _checkpoint_policy(config.policy) if config.policy.startswith(CHECKPOINT) else None
+    follower = _route_follower(config.num_waypoints) if config.policy == "drifting_expert" else None
+    drift_rng = np.random.default_rng([config.seed, seeds[0], 11])
+    drifting = np.zeros(len(group), bool)
     if learned is not None:
         learned.reset(len(group))
     steps = [[] for _ in group]
@@ -164,9 +201,13 @@ def rollout_group(config: CollectConfig, indices: list[int], on_step=None, *,
             action = np.asarray(learned(obs), np.float32)
         elif config.policy == "expert":
             action = plan
+        elif follower is not None:
+            action = np.where(drifting[:, None, None], np.asarray(follower(obs), np.float32), plan)
         else:
             action = np.stack([perturb(p, r, config) for p, r in zip(plan, rngs)]).astype(np.float32)
         state, next_obs, rewards, done, info = env_lib.batch_step(params, state, action)
+        if follower is not None:
+            drifting = next_drifting(drifting, np.asarray(info["lateral_m"]), drift_rng, config)
         o = jax.tree.map(np.asarray, obs)
         rewards, done = jax.tree.map(np.asarray, rewards), np.asarray(done)
         for b in np.flatnonzero(live):

@@ -16,9 +16,12 @@ A navigation sample at step t of an episode (keys as CONTRACTS.md "Batches", no 
   roadbook (R, 2) float32: the roadbook's egocentric waypoints, metres (R = horizon / step)
   trajectory (N, 3) float32: the expert's future trajectory (egocentric) / trajectory_scale
 The route of the roadbook is, with probability `htl_probability`, an HTL-lifted route of the
-episode's driven path from step t on (falling back to the nav-app route when HTL rejects it,
-e.g. in the last metres of an episode), else the episode's nav-app route; the roadbook is made
-at the GNSS pose when the dataset has one (what the deployed policy sees), else the true pose.
+episode's whole ground-truth route (the expert's reference route in simulator data, the recorded
+trajectory in web video): one of `htl_routes` routes lifted once per episode, so that, as a
+nav-app route, it is fixed for the episode and keeps its turns up to the corner (falling back to
+the nav-app route when HTL rejects the ground truth); else the episode's nav-app route. The
+roadbook is made at the GNSS pose when the dataset has one (what the deployed policy sees), else
+the true pose.
 IQL samples add `action` (N, 3) normalised, `reward` () float32 =
 λc·Δcompletion − λcol·collision − λdev·deviation (λ from the manifest unless configured),
 `done` () bool, and `next_<key>` for each visual/text key at step t + 1 with the same route (at a
@@ -35,6 +38,7 @@ import grain
 import jax
 import numpy as np
 
+from urbanvla_jax import geometry
 from urbanvla_jax.data import episodes as E
 from urbanvla_jax.data import videoqa as vqa
 from urbanvla_jax.route import htl
@@ -60,6 +64,8 @@ class PipelineConfig:
     trajectory_scale: (3,) scales (x m, y m, yaw rad) of normalised trajectories; () = the first
       navigation dataset's stored statistics.
     htl_probability: chance of an HTL-lifted route instead of the nav-app route.
+    htl_routes: HTL routes lifted per episode (each once, seeded by `seed`, the episode and
+      its number); a sample picks one of them at random.
     roadbook_shift_m: radius (metres) of a random world-frame translation of each sample's
       roadbook route, uniform over the disc (a map-misregistration augmentation: the route's
       lateral offset from the agent stops telling where the sidewalk is); 0 = none.
@@ -83,6 +89,7 @@ class PipelineConfig:
     num_waypoints: int = 8
     trajectory_scale: tuple = ()
     htl_probability: float = 0.5
+    htl_routes: int = 4
     roadbook_shift_m: float = 0.0
     roadbook_horizon_m: float = 40.0
     roadbook_step_m: float = 2.0
@@ -112,7 +119,8 @@ class PipelineConfig:
             for entry in getattr(self, name):
                 if not entry[1] > 0:
                     raise ValueError(f"{name}: expected (directory, weight > 0) pairs, got {entry!r}")
-        for name in ("batch_size", "num_frames", "frame_stride", "num_cameras", "max_tokens", "num_waypoints"):
+        for name in ("batch_size", "num_frames", "frame_stride", "num_cameras", "max_tokens", "num_waypoints",
+                     "htl_routes"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
         if len(self.image_size) != 2 or min(self.image_size) < 1:
@@ -202,7 +210,8 @@ class NavigationSampler:
         lengths = np.array([dataset.episode_length(e) for e in range(dataset.num_episodes)])
         self.offsets = np.concatenate([[0], np.cumsum(lengths)])
         self.skipped = 0
-        self._nav_turns: dict[int, list] = {}
+        self._lifted: dict[tuple, np.ndarray | None] = {}
+        self._route_turns: dict[tuple, list] = {}
 
     def __len__(self) -> int:
         return int(self.offsets[-1])
@@ -212,18 +221,36 @@ class NavigationSampler:
         episode = int(np.searchsorted(self.offsets, index, side="right") - 1)
         return episode, int(index - self.offsets[episode])
 
-    def choose_route(self, episode: int, step: int, rng: np.random.Generator) -> tuple[np.ndarray, str]:
-        """The world route of the roadbook for this sample and where it came from ("htl" | "nav")."""
+    def lifted_route(self, episode: int, variant: int) -> np.ndarray | None:
+        """HTL route number `variant` of an episode's ground-truth route, (K, 2) float32 world metres,
+        or None when HTL rejects it; lifted once (seeded by the config's seed, episode, variant)."""
+        key = (episode, variant)
+        if key not in self._lifted:
+            e = self.ds.episodes[episode]["index"]
+            truth = self.ds.route(E.route_id(e, "reference"))
+            sim = self.ds.info.source == "sim"
+            rng = np.random.default_rng([self.config.seed, e, variant, 13])
+            try:
+                # A simulator route is an exact polyline, not GNSS samples: densify it so that
+                # HTL's jump filter judges samples, as on a recorded trajectory.
+                if sim:
+                    truth = geometry.resample(truth, htl.HTLConfig().step_m)
+                lifted = htl.lift_route(truth, rng, source="sim" if sim else "web")
+            except ValueError:  # a degenerate ground truth (fewer than two distinct points)
+                lifted = None
+            self._lifted[key] = None if lifted is None else np.asarray(lifted, np.float32)
+        return self._lifted[key]
+
+    def choose_route(self, episode: int, rng: np.random.Generator) -> tuple[np.ndarray, tuple]:
+        """The world route of this sample's roadbook and its key: ("htl", episode, variant) or
+        ("nav", episode)."""
         e = self.ds.episodes[episode]["index"]
         if rng.random() < self.config.htl_probability:
-            future = self.ds.route(E.route_id(e, E.DRIVEN))[step:]
-            try:
-                lifted = htl.lift_route(future, rng, source="sim" if self.ds.info.source == "sim" else "web")
-            except ValueError:  # fewer than two distinct points left: the agent is at its end
-                lifted = None
+            variant = int(rng.integers(self.config.htl_routes))
+            lifted = self.lifted_route(episode, variant)
             if lifted is not None:
-                return np.asarray(lifted, np.float32), "htl"
-        return self.ds.route(E.route_id(e, "nav")), "nav"
+                return lifted, ("htl", episode, variant)
+        return self.ds.route(E.route_id(e, "nav")), ("nav", episode)
 
     def shift_route(self, route_xy: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """route_xy (M, 2) world metres translated uniformly within `roadbook_shift_m` (a copy)."""
@@ -233,13 +260,12 @@ class NavigationSampler:
         r, angle = radius * np.sqrt(rng.random()), rng.uniform(0.0, 2.0 * np.pi)
         return (route_xy + r * np.array([np.cos(angle), np.sin(angle)])).astype(route_xy.dtype)
 
-    def _turns(self, episode: int, route_xy: np.ndarray, kind: str) -> list:
-        """Corner-detected turns of the route; cached for the nav-app route shared by all its steps."""
-        if kind != "nav":
-            return turns_from_corners(route_xy)
-        if episode not in self._nav_turns:
-            self._nav_turns[episode] = turns_from_corners(route_xy)
-        return self._nav_turns[episode]
+    def _turns(self, key: tuple, route_xy: np.ndarray) -> list:
+        """Corner-detected turns of a route (by `choose_route`'s key), cached: every step of an
+        episode shares its routes."""
+        if key not in self._route_turns:
+            self._route_turns[key] = turns_from_corners(route_xy)
+        return self._route_turns[key]
 
     def _state(self, episode: int, step: int, route_xy: np.ndarray, turns: list) -> tuple[dict, E.StepRecord]:
         cfg = self.config
@@ -271,8 +297,8 @@ class NavigationSampler:
         try:
             if self.config.mode == "iql" and step == last and self.ds.episodes[episode]["meta"].get("truncated"):
                 return None              # a truncated episode's last step has no next state
-            route_xy, kind = self.choose_route(episode, step, rng)
-            turns = self._turns(episode, route_xy, kind)     # corners do not move with a shift
+            route_xy, key = self.choose_route(episode, rng)
+            turns = self._turns(key, route_xy)               # corners do not move with a shift
             route_xy = self.shift_route(route_xy, rng)
             state, current = self._state(episode, step, route_xy, turns)
             out = {**state, "trajectory": (current.expert_trajectory / self.scale).astype(np.float32)}

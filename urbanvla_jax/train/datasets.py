@@ -33,15 +33,21 @@ def collect_config(config, model: UrbanVLAConfig, task: str, episodes: int, seed
     )
 
 
+# Collection seed offsets: each behaviour policy drives other scenes (1 is the VideoQA's).
+SEED_OFFSETS = {"expert": 0, "noisy_expert": 2, "drifting_expert": 3}
+# The config key of each behaviour policy's episode counts.
+EPISODE_KEYS = {"expert": "episodes", "noisy_expert": "noisy_episodes", "drifting_expert": "drift_episodes"}
+
+
 def navigation_dataset(config, model: UrbanVLAConfig, task: str, episodes: int,
                        policy: str = "expert") -> Path:
-    """Directory of the ``task`` dataset of the train split driven by ``policy`` (``expert`` or
-    ``noisy_expert``; the target is the expert's plan either way), collected if missing."""
+    """Directory of the ``task`` dataset of the train split driven by ``policy`` (a key of
+    ``SEED_OFFSETS``; the target is the expert's plan always), collected if missing."""
     from urbanvla_jax.data import collect
     from urbanvla_jax.data import episodes as E
 
     d = config.data
-    seed = d.collect_seed + (0 if policy == "expert" else 2)    # other scenes than the expert's
+    seed = d.collect_seed + SEED_OFFSETS[policy]
     root = collect.cached(collect_config(config, model, task, episodes, seed, policy=policy), d.cache_dir)
     E.validate(root)
     return Path(root)
@@ -60,8 +66,8 @@ def ensure_sft_datasets(config, model: UrbanVLAConfig) -> tuple[list[Path], list
     """(navigation dataset dirs, VideoQA dataset dirs) of an SFT config, collected if missing."""
     navigation = [
         navigation_dataset(config, model, task, int(n), policy)
-        for policy, per_task in (("expert", config.data.episodes), ("noisy_expert", config.data.noisy_episodes))
-        for task, n in per_task.items() if int(n) > 0
+        for policy, key in EPISODE_KEYS.items()
+        for task, n in config.data[key].items() if int(n) > 0
     ]
     if not navigation:
         raise ValueError(f"data.episodes: expected at least one task with episodes > 0, got {dict(config.data.episodes)}")

@@ -219,9 +219,10 @@ def make_task(config, make_data: Callable[[], Any] | None = None) -> loop.Task:
 def make_evaluation(config) -> Callable[[Any], dict]:
     """Closed-loop evaluation of a finished run: ``workdir -> results``.
 
-    Runs ``urbanvla_jax.evaluate`` for the run's checkpoint policy and ``eval.baselines`` on
-    every (task, split, route noise) of ``config.eval``, prints Table I style rows, and returns
-    ``{"<policy>/<task>/<split>/<noise>": result}`` (results without the per-episode lists).
+    Runs ``urbanvla_jax.evaluate`` for the run's checkpoint policy, the same policy under each of
+    ``eval.ablations`` (``evaluate.ABLATIONS``) and ``eval.baselines`` on every (task, split,
+    route noise) of ``config.eval``, prints Table I style rows, and returns
+    ``{"<policy>[-<ablation>]/<task>/<split>/<noise>": result}`` (without per-episode lists).
     """
     e = config.eval
     size = model_config(config).image_size[0]
@@ -233,14 +234,19 @@ def make_evaluation(config) -> Callable[[Any], dict]:
 
         camera = render_lib.CameraConfig(height=size, width=size)
         results = {}
-        for policy in (f"checkpoint:{workdir}", *e.baselines):
+        trained = f"checkpoint:{workdir}"
+        runs = [(trained, "none"), *((trained, a) for a in e.ablations), *((b, "none") for b in e.baselines)]
+        for policy, ablation in runs:
             for task in e.tasks:
                 for split in e.splits:
                     for noise in e.route_noise:
                         env = env_lib.EnvConfig(task=task, split=split, route_noise=noise, camera=camera)
-                        result = evaluate.evaluate(env, policy, e.episodes, seed=e.seed, batch=min(e.batch, e.episodes))
+                        result = evaluate.evaluate(env, policy, e.episodes, seed=e.seed,
+                                                   batch=min(e.batch, e.episodes), ablation=ablation)
                         print(evaluate.format_row(result), flush=True)
-                        name = config.task if policy.startswith("checkpoint:") else policy
+                        name = config.task if policy == trained else policy
+                        if ablation != "none":
+                            name = f"{name}-{ablation}"
                         results[f"{name}/{task}/{split}/{noise}"] = {
                             k: v for k, v in result.items() if k != "per_episode"
                         }
