@@ -54,7 +54,11 @@ def _data(size: str) -> ml_collections.ConfigDict:
             # Episodes where the blind route follower drives for random stretches, drifting along
             # the nav-app route's offset, labelled with the expert's way back (DAgger-style
             # aggregation): the roadbook says "on route", only the cameras say otherwise.
-            "drift_episodes": {"pointnav": noisy, "socialnav": noisy},
+            "drift_episodes": {"pointnav": 0, "socialnav": 0},
+            # data.collect.CollectConfig drift_prob / drift_steps / drift_max_m: chance per expert
+            # decision that a drift starts, its mean length (decisions), the distance from the
+            # reference route (metres, inside the 5 m corridor) that ends it.
+            "drift": {"prob": 0.05, "steps": 6.0, "max_m": 3.0},
             "videoqa_episodes": max(1, episodes // 4),   # sim episodes turned into VideoQA
             "collect_seed": 0,
             # Nav-app route of the collected episodes: "app" (coarse, offset, noisy) or "sim"

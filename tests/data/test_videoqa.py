@@ -95,8 +95,15 @@ def test_scene_questions_by_hand():
     assert videoqa.obstacle_ahead(_scene(pose=np.array([10.0, 6.0, np.pi / 2]))) == "no"   # (8.5, 9) at ego (3, 1.5)
     assert videoqa.sidewalk_turn(scene) == "left"           # corner 8 m ahead, turning north
     assert videoqa.sidewalk_turn(_scene(pose=np.array([18.0, 10.0, np.pi / 2]))) == "straight"
+    # The path (y = 6 east, then x = 18 north): on it, 2.5 m to its south facing east (path left),
+    # facing west (path right), 1.5 m west of the north leg facing north (path right, 1.5 m).
+    assert videoqa.path_side(scene) == "here"
+    assert videoqa.path_side(_scene(pose=np.array([10.0, 3.5, 0.0]))) == "left"
+    assert videoqa.path_side(_scene(pose=np.array([10.0, 3.5, np.pi]))) == "right"
+    assert videoqa.path_side(_scene(pose=np.array([16.5, 12.0, np.pi / 2]))) == "right"
+    assert videoqa.path_side(_scene(pose=np.array([16.5, 12.0, np.pi / 2])), free_m=2.0) == "here"
     categories = [c for c, _, _ in videoqa.scene_questions(_scene(semantic=np.ones((40, 40), np.uint8)))]
-    assert categories == ["pedestrians", "crosswalk", "obstacle", "sidewalk_turn"]   # no road: not asked
+    assert categories == ["pedestrians", "crosswalk", "obstacle", "sidewalk_turn", "path_side"]   # no road
 
 
 def test_balance_equalises_answers():

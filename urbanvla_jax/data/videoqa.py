@@ -183,12 +183,24 @@ def sidewalk_turn(scene: SceneState, *, range_m: float = 25.0) -> str:
     return "left" if found.angle_rad[np.flatnonzero(ahead)[0]] > 0 else "right"
 
 
+def path_side(scene: SceneState, *, free_m: float = 1.0) -> str:
+    """Side of the walking path (the reference route, centred on the sidewalk): "left" / "right"
+    when its closest point is more than `free_m` to that side of the agent, else "here"."""
+    route = geometry.check_polyline(scene.reference_route, "reference_route")
+    closest = geometry.project(route, scene.pose[:2]).closest
+    lateral = float(geometry.world_to_ego_points(closest[None], scene.pose)[0, 1])
+    if abs(lateral) <= free_m:
+        return "here"
+    return "left" if lateral > 0 else "right"
+
+
 QUESTIONS = {
     "pedestrians": ("How many pedestrians are ahead within 10 meters?", pedestrians_ahead),
     "crosswalk": ("Is the agent on a crosswalk?", on_crosswalk),
     "road_side": ("Which side is the road on?", road_side),
     "obstacle": ("Is there an obstacle in the path ahead?", obstacle_ahead),
     "sidewalk_turn": ("Which way does the sidewalk turn ahead?", sidewalk_turn),
+    "path_side": ("Where is the walking path: left, right or here?", path_side),
 }
 
 

@@ -26,10 +26,15 @@ def collect_config(config, model: UrbanVLAConfig, task: str, episodes: int, seed
     from urbanvla_jax.data import collect
 
     d = config.data
+    # Drift settings shape drifting_expert episodes only; the others keep the defaults (and so
+    # their cache keys).
+    drift = ({"drift_prob": d.drift.prob, "drift_steps": d.drift.steps, "drift_max_m": d.drift.max_m}
+             if policy == "drifting_expert" else {})
     return collect.CollectConfig(
         task=task, split="train", episodes=episodes, out="-",  # cached() picks the directory
         policy=policy, seed=seed, batch_size=min(8, episodes), image_size=_image_size(model),
         route_noise=d.route_noise, max_steps=d.max_steps, num_waypoints=model.num_waypoints, render=render,
+        **drift,
     )
 
 
@@ -54,11 +59,14 @@ def navigation_dataset(config, model: UrbanVLAConfig, task: str, episodes: int,
 
 
 def videoqa_dataset(config, model: UrbanVLAConfig, episodes: int) -> Path:
-    """Directory of the simulator VideoQA dataset (SocialNav expert rollouts), generated if missing."""
+    """Directory of the simulator VideoQA dataset, generated if missing: SocialNav rollouts of the
+    drifting expert, so that the agent is often off the walking path and "where is the path"
+    questions have every answer."""
     from urbanvla_jax.data import videoqa
 
     d = config.data
-    collection = collect_config(config, model, "socialnav", episodes, d.collect_seed + 1)
+    collection = collect_config(config, model, "socialnav", episodes, d.collect_seed + 1,
+                                policy="drifting_expert")
     return Path(videoqa.cached_sim_videoqa(collection, d.cache_dir, num_frames=model.max_frames))
 
 
