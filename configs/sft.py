@@ -127,7 +127,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
                 "tasks": ("pointnav",) if size == "tiny" else ("pointnav", "socialnav"),
                 "splits": ("test",) if size == "tiny" else ("test", "unseen"),
                 "route_noise": ("app",) if size == "tiny" else ("sim", "app"),
-                "baselines": () if size == "tiny" else ("route_follower", "expert"),
+                # The privileged expert is left out (SR 1.0 everywhere; `evaluate --policy expert`).
+                "baselines": () if size == "tiny" else ("route_follower",),
                 # The trained policy again with one input taken away (evaluate.ABLATIONS):
                 # how much its cameras carry.
                 "ablations": () if size == "tiny" else ("cameras",),

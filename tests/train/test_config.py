@@ -2,6 +2,7 @@
 import pytest
 
 from urbanvla_jax.train import config as config_lib
+from urbanvla_jax.train import sft
 
 
 def test_bare_name_resolves_in_configs_dir_and_arg_picks_size():
@@ -76,3 +77,12 @@ def test_config_is_locked_and_json_round_trips():
     back = config_lib.from_json(config_lib.to_json(config))
     assert back.eval.splits == ("test",) and back.optimizer.freeze == config.optimizer.freeze
     assert back.to_dict() == config.to_dict()
+
+
+def test_unknown_evaluation_ablation_fails_before_training():
+    config = config_lib.load_config("sft.py:tiny")
+    config.eval.ablations = ("cameras", "lidar")
+    with pytest.raises(ValueError, match=r"eval.ablations: expected names from .*got \['lidar'\]"):
+        sft.make_evaluation(config)
+    config.eval.ablations = ("cameras", "history", "route")
+    assert callable(sft.make_evaluation(config))

@@ -1,5 +1,10 @@
-"""Which simulator datasets an SFT config asks for: expert and perturbed-expert (DART) episodes."""
+"""Which simulator datasets an SFT config asks for: expert, perturbed-expert (DART) and drifting
+episodes, with the configured nav-app route noise."""
+import numpy as np
+
+from urbanvla_jax import geometry
 from urbanvla_jax.data import collect, episodes
+from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.train import config as config_lib
 from urbanvla_jax.train import datasets, sft
 
@@ -21,3 +26,45 @@ def test_sft_data_is_expert_plus_noisy_expert_per_task(monkeypatch, tmp_path):
     assert got == [("expert", "pointnav", 32, 0, "app"), ("expert", "socialnav", 32, 0, "app"),
                    ("noisy_expert", "pointnav", 16, 2, "app"), ("noisy_expert", "socialnav", 16, 2, "app")]
     assert len(navigation) == 4 and videoqa == []
+
+
+def test_drift_episodes_and_their_settings(monkeypatch, tmp_path):
+    config = config_lib.load_config("sft.py:small")
+    requested = []
+
+    def record(collection, cache_dir, **_):
+        requested.append(collection)
+        return str(tmp_path / collect.cache_key(collection))
+
+    monkeypatch.setattr(collect, "cached", record)
+    monkeypatch.setattr(episodes, "validate", lambda root: None)
+    with config.unlocked():
+        config.loss.videoqa_ratio = 0.0
+    config.data.drift_episodes.pointnav = 4
+    config.data.drift.prob = 0.2
+    datasets.ensure_sft_datasets(config, sft.model_config(config))
+    drifting = [c for c in requested if c.policy == "drifting_expert"]
+    assert [(c.task, c.episodes, c.seed, c.drift_prob, c.drift_steps, c.drift_max_m) for c in drifting] == [
+        ("pointnav", 4, 3, 0.2, 6.0, 3.0)]
+    # The other behaviour policies keep the collection defaults, hence their cache keys.
+    default = collect.CollectConfig(out="-")
+    assert all(c.drift_prob == default.drift_prob for c in requested if c.policy != "drifting_expert")
+
+
+def test_route_noise_changes_the_collected_routes(tmp_path):
+    # data.route_noise reaches the collected episodes: "sim" shows the reference route itself
+    # (within the 5 cm Douglas-Peucker fit), "app" a route metres off it.
+    config = config_lib.load_config("sft.py:tiny")
+    model = sft.model_config(config)
+    gaps = {}
+    for noise in ("sim", "app"):
+        config.data.route_noise = noise
+        collection = datasets.collect_config(config, model, "pointnav", 1, 0, render=False)
+        task = env_lib.make_episode(collect.env_config(collection), collection.episode_seed(0))
+        reference = np.asarray(task.reference_route, np.float64)
+        moved = np.flatnonzero(np.any(np.diff(reference, axis=0) != 0, axis=1))
+        reference = reference[: moved[-1] + 2]                 # drop the padding (end repeats)
+        nav = np.asarray(task.nav_route)[: int(task.nav_route_len)]
+        dense = geometry.resample(nav, 0.25)
+        gaps[noise] = np.max(np.abs(geometry.project(reference, dense).lateral_m))
+    assert gaps["sim"] < 0.06 and gaps["app"] > 1.0

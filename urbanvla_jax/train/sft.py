@@ -224,18 +224,23 @@ def make_evaluation(config) -> Callable[[Any], dict]:
     route noise) of ``config.eval``, prints Table I style rows, and returns
     ``{"<policy>[-<ablation>]/<task>/<split>/<noise>": result}`` (without per-episode lists).
     """
+    from urbanvla_jax import evaluate
+
     e = config.eval
     size = model_config(config).image_size[0]
+    ablations = tuple(e.get("ablations", ()))          # absent in older runs' configs
+    unknown = [a for a in ablations if a not in evaluate.ABLATIONS[1:]]
+    if unknown:
+        raise ValueError(f"eval.ablations: expected names from {evaluate.ABLATIONS[1:]}, got {unknown}")
 
     def run(workdir) -> dict:
-        from urbanvla_jax import evaluate
         from urbanvla_jax.sim import env as env_lib
         from urbanvla_jax.sim import render as render_lib
 
         camera = render_lib.CameraConfig(height=size, width=size)
         results = {}
         trained = f"checkpoint:{workdir}"
-        runs = [(trained, "none"), *((trained, a) for a in e.ablations), *((b, "none") for b in e.baselines)]
+        runs = [(trained, "none"), *((trained, a) for a in ablations), *((b, "none") for b in e.baselines)]
         for policy, ablation in runs:
             for task in e.tasks:
                 for split in e.splits:
