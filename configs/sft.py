@@ -129,8 +129,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
                 "route_noise": ("app",) if size == "tiny" else ("sim", "app"),
                 # The privileged expert is left out (SR 1.0 everywhere; `evaluate --policy expert`).
                 "baselines": () if size == "tiny" else ("route_follower",),
-                # The trained policy again with one input taken away (evaluate.ABLATIONS):
-                # how much its cameras carry.
+                # The trained policy again with one input taken away (evaluate.ABLATIONS), on
+                # the nav-app route cells: how much its cameras carry.
                 "ablations": () if size == "tiny" else ("cameras",),
                 # Episode seeds seed .. seed + episodes - 1 of the test splits; 10,000 and up are
                 # used by no collection, tuning or model selection.

@@ -220,8 +220,8 @@ def make_evaluation(config) -> Callable[[Any], dict]:
     """Closed-loop evaluation of a finished run: ``workdir -> results``.
 
     Runs ``urbanvla_jax.evaluate`` for the run's checkpoint policy, the same policy under each of
-    ``eval.ablations`` (``evaluate.ABLATIONS``) and ``eval.baselines`` on every (task, split,
-    route noise) of ``config.eval``, prints Table I style rows, and returns
+    ``eval.ablations`` (``evaluate.ABLATIONS``; nav-app route cells only) and ``eval.baselines`` on
+    every (task, split, route noise) of ``config.eval``, prints Table I style rows, and returns
     ``{"<policy>[-<ablation>]/<task>/<split>/<noise>": result}`` (without per-episode lists).
     """
     from urbanvla_jax import evaluate
@@ -245,6 +245,8 @@ def make_evaluation(config) -> Callable[[Any], dict]:
             for task in e.tasks:
                 for split in e.splits:
                     for noise in e.route_noise:
+                        if ablation != "none" and noise != "app":
+                            continue            # ablations answer how nav-app routes are corrected
                         env = env_lib.EnvConfig(task=task, split=split, route_noise=noise, camera=camera)
                         result = evaluate.evaluate(env, policy, e.episodes, seed=e.seed,
                                                    batch=min(e.batch, e.episodes), ablation=ablation)
