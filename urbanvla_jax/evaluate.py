@@ -9,7 +9,8 @@ Episodes are generated with numpy (outside jit), then stepped in batches with th
 vmapped env. `--ablate` takes one input away from the policy, to show how much it carries:
 `cameras` (every camera a constant grey frame), `history` (only the newest frame: the history
 is cleared before every decision) or `route` (the nav route, hence the roadbook, shifted
-sideways by ROUTE_SHIFT_M to the left of the direction of travel). STL's reference time T_ref is the privileged expert's time on the same episode
+sideways by ROUTE_SHIFT_M to the left of the direction of travel). STL's reference time T_ref
+is the privileged expert's time on the same episode
 (for `--policy expert` its own time; otherwise an extra expert rollout without rendering).
 """
 from __future__ import annotations
@@ -104,14 +105,12 @@ class AblatedPolicy:
         if ablation not in ABLATIONS:
             raise ValueError(f"ablate: expected one of {ABLATIONS}, got {ablation!r}")
         self.policy, self.ablation, self.route_shift_m = policy, ablation, float(route_shift_m)
-        self._batch = 0
 
     def bind(self, params: env_lib.EnvParams) -> None:
         if isinstance(self.policy, PrivilegedPolicy):
             self.policy.bind(params)
 
     def reset(self, batch_size: int) -> None:
-        self._batch = batch_size
         self.policy.reset(batch_size)
 
     def __call__(self, observation: env_lib.Observation) -> jax.Array:

@@ -16,9 +16,10 @@ random stretches of decisions, to the blind route follower (`sim.route_follower`
 along the nav-app route's offset exactly as a policy that trusts the roadbook does, and stores the
 expert's plan back to the reference route as the target: states where the roadbook says "you
 are on the route" and only the cameras show that the sidewalk is elsewhere (DAgger's
-aggregation, with the blind follower standing in for the learner's failure mode). `checkpoint:RUN` executes a trained
-policy (the latest checkpoint of training run RUN), again storing the expert plan as the target:
-the simulator analogue of the paper's annotated real deployments for RFT.
+aggregation, with the blind follower standing in for the learner's failure mode).
+`checkpoint:RUN` executes a trained policy (the latest checkpoint of training run RUN), again
+storing the expert plan as the target: the simulator analogue of the paper's annotated real
+deployments for RFT.
 """
 from __future__ import annotations
 
@@ -150,6 +151,7 @@ def _expert(num_waypoints: int) -> expert_lib.ExpertPolicy:
 
 @functools.lru_cache(maxsize=4)
 def _route_follower(num_waypoints: int) -> route_follower.RouteFollower:
+    """One route follower per waypoint count (its jit reused across groups), for drifting_expert."""
     return route_follower.RouteFollower(num_waypoints=num_waypoints)
 
 
