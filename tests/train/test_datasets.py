@@ -9,27 +9,8 @@ from urbanvla_jax.train import config as config_lib
 from urbanvla_jax.train import datasets, sft
 
 
-def test_sft_data_is_expert_plus_noisy_expert_per_task(monkeypatch, tmp_path):
-    config = config_lib.load_config("sft.py:small")
-    requested = []
-
-    def record(collection, cache_dir, **_):
-        requested.append(collection)
-        return str(tmp_path / collect.cache_key(collection))
-
-    monkeypatch.setattr(collect, "cached", record)
-    monkeypatch.setattr(episodes, "validate", lambda root: None)          # nothing was collected
-    with config.unlocked():
-        config.loss.videoqa_ratio = 0.0
-    navigation, videoqa = datasets.ensure_sft_datasets(config, sft.model_config(config))
-    got = sorted((c.policy, c.task, c.episodes, c.seed, c.route_noise) for c in requested)
-    assert got == [("expert", "pointnav", 32, 0, "app"), ("expert", "socialnav", 32, 0, "app"),
-                   ("noisy_expert", "pointnav", 16, 2, "app"), ("noisy_expert", "socialnav", 16, 2, "app")]
-    assert len(navigation) == 4 and videoqa == []
-
-
-def test_drift_episodes_and_their_settings(monkeypatch, tmp_path):
-    config = config_lib.load_config("sft.py:small")
+def _requested_collections(monkeypatch, tmp_path, config) -> list:
+    """The CollectConfigs `ensure_sft_datasets` asks the cache for (nothing is collected)."""
     requested = []
 
     def record(collection, cache_dir, **_):
@@ -40,9 +21,23 @@ def test_drift_episodes_and_their_settings(monkeypatch, tmp_path):
     monkeypatch.setattr(episodes, "validate", lambda root: None)
     with config.unlocked():
         config.loss.videoqa_ratio = 0.0
+    navigation, videoqa = datasets.ensure_sft_datasets(config, sft.model_config(config))
+    assert len(navigation) == len(requested) and videoqa == []
+    return requested
+
+
+def test_sft_data_is_expert_plus_noisy_expert_per_task(monkeypatch, tmp_path):
+    requested = _requested_collections(monkeypatch, tmp_path, config_lib.load_config("sft.py:small"))
+    got = sorted((c.policy, c.task, c.episodes, c.seed, c.route_noise) for c in requested)
+    assert got == [("expert", "pointnav", 32, 0, "app"), ("expert", "socialnav", 32, 0, "app"),
+                   ("noisy_expert", "pointnav", 16, 2, "app"), ("noisy_expert", "socialnav", 16, 2, "app")]
+
+
+def test_drift_episodes_and_their_settings(monkeypatch, tmp_path):
+    config = config_lib.load_config("sft.py:small")
     config.data.drift_episodes.pointnav = 4
     config.data.drift.prob = 0.2
-    datasets.ensure_sft_datasets(config, sft.model_config(config))
+    requested = _requested_collections(monkeypatch, tmp_path, config)
     drifting = [c for c in requested if c.policy == "drifting_expert"]
     assert [(c.task, c.episodes, c.seed, c.drift_prob, c.drift_steps, c.drift_max_m) for c in drifting] == [
         ("pointnav", 4, 3, 0.2, 6.0, 3.0)]
