@@ -38,21 +38,21 @@ def collect_config(config, model: UrbanVLAConfig, task: str, episodes: int, seed
     )
 
 
-# Collection seed offsets: each behaviour policy drives other scenes (1 is the VideoQA's).
-SEED_OFFSETS = {"expert": 0, "noisy_expert": 2, "drifting_expert": 3}
-# The config key of each behaviour policy's episode counts.
-EPISODE_KEYS = {"expert": "episodes", "noisy_expert": "noisy_episodes", "drifting_expert": "drift_episodes"}
+# Behaviour policy -> (the data config key of its per-task episode counts, its collection seed
+# offset: each policy drives other scenes; offset 1 is the VideoQA's).
+BEHAVIOURS = {"expert": ("episodes", 0), "noisy_expert": ("noisy_episodes", 2),
+              "drifting_expert": ("drift_episodes", 3)}
 
 
 def navigation_dataset(config, model: UrbanVLAConfig, task: str, episodes: int,
                        policy: str = "expert") -> Path:
     """Directory of the ``task`` dataset of the train split driven by ``policy`` (a key of
-    ``SEED_OFFSETS``; the target is the expert's plan always), collected if missing."""
+    ``BEHAVIOURS``; the target is the expert's plan always), collected if missing."""
     from urbanvla_jax.data import collect
     from urbanvla_jax.data import episodes as E
 
     d = config.data
-    seed = d.collect_seed + SEED_OFFSETS[policy]
+    seed = d.collect_seed + BEHAVIOURS[policy][1]
     root = collect.cached(collect_config(config, model, task, episodes, seed, policy=policy), d.cache_dir)
     E.validate(root)
     return Path(root)
@@ -74,7 +74,7 @@ def ensure_sft_datasets(config, model: UrbanVLAConfig) -> tuple[list[Path], list
     """(navigation dataset dirs, VideoQA dataset dirs) of an SFT config, collected if missing."""
     navigation = [
         navigation_dataset(config, model, task, int(n), policy)
-        for policy, key in EPISODE_KEYS.items()
+        for policy, (key, _) in BEHAVIOURS.items()
         for task, n in config.data[key].items() if int(n) > 0
     ]
     if not navigation:
