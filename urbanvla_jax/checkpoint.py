@@ -1,10 +1,12 @@
 """Checkpoints of a training run: orbax CheckpointManager in ``<workdir>/checkpoints``.
 
-Each step directory holds three items: ``state`` (the TrainState pytree, sharded arrays),
+Each step directory holds these items: ``state`` (the TrainState pytree, sharded arrays),
 ``data`` (the grain iterator state, so a resumed run sees exactly the batches an
-uninterrupted run would) and ``config`` (the resolved config as JSON). Saves are
-asynchronous; the manager keeps the last ``keep`` steps. ``<workdir>/config.json`` always
-holds the config of the latest run on the workdir.
+uninterrupted run would), ``config`` (the resolved config as JSON), and, for a policy,
+``params`` (the policy's params alone, so that driving never reads optimizer moments) and
+``policy`` (JSON: the model config, the input spec and the tokenizer; ``urbanvla_jax.policy``).
+Saves are asynchronous; the manager keeps the last ``keep`` steps. ``<workdir>/config.json``
+always holds the config of the latest run on the workdir.
 """
 from __future__ import annotations
 
@@ -19,7 +21,7 @@ import grain
 import jax
 import orbax.checkpoint as ocp
 
-from urbanvla_jax.train.optim import path_to_str
+from urbanvla_jax.pytree import path_to_str
 
 log = logging.getLogger(__name__)
 
@@ -61,23 +63,32 @@ class Checkpointer:
       workdir: the run's directory.
       keep: number of most recent checkpoints kept.
       async_save: write in a background thread after the arrays are copied to host.
+      read_only: open an existing run to read (nothing is created; a missing
+        ``<workdir>/checkpoints`` is a ``ValueError`` naming ``field``).
+      field: the option that named ``workdir``, for error messages.
     """
 
-    def __init__(self, workdir: str | Path, *, keep: int = 3, async_save: bool = True):
+    def __init__(self, workdir: str | Path, *, keep: int = 3, async_save: bool = True,
+                 read_only: bool = False, field: str = "workdir"):
         if keep < 1:
             raise ValueError(f"keep: expected >= 1, got {keep}")
         self.workdir = Path(workdir).expanduser().resolve()
         self.directory = self.workdir / "checkpoints"
+        if read_only and not self.directory.is_dir():
+            raise ValueError(f"{field}: no checkpoint in {self.directory} (not a training run's directory)")
         self.manager = ocp.CheckpointManager(
             self.directory,
             options=ocp.CheckpointManagerOptions(
-                max_to_keep=keep, enable_async_checkpointing=async_save, create=True
+                max_to_keep=keep, enable_async_checkpointing=async_save, create=not read_only,
+                read_only=read_only,
             ),
             # Named handlers, so that a fresh process can read metadata before any save.
             item_handlers={
                 "state": ocp.StandardCheckpointHandler(),
                 "data": grain.checkpoint.CheckpointHandler(),
                 "config": ocp.JsonCheckpointHandler(),
+                "params": ocp.StandardCheckpointHandler(),
+                "policy": ocp.JsonCheckpointHandler(),
             },
         )
 
@@ -90,14 +101,20 @@ class Checkpointer:
         self.workdir.mkdir(parents=True, exist_ok=True)
         (self.workdir / "config.json").write_text(config_json)
 
-    def save(self, step: int, state, data_iterator, config_json: str, *, force: bool = False) -> bool:
-        """Starts saving ``state`` (and the iterator position, and the config) as ``step``."""
+    def save(self, step: int, state, data_iterator, config_json: str, *, params=None,
+             policy: dict | None = None, force: bool = False) -> bool:
+        """Starts saving ``state`` (and the iterator position, and the config) as ``step``;
+        ``params`` and ``policy`` (JSON-able), when given, as the policy's own items."""
         items: dict[str, Any] = {
             "state": ocp.args.StandardSave(state),
             "config": ocp.args.JsonSave(json.loads(config_json)),
         }
         if data_iterator is not None:
             items["data"] = grain.checkpoint.CheckpointSave(data_iterator)
+        if params is not None:
+            items["params"] = ocp.args.StandardSave(params)
+        if policy is not None:
+            items["policy"] = ocp.args.JsonSave(policy)
         return self.manager.save(step, args=ocp.args.Composite(**items), force=force)
 
     def check_compatible(self, step: int, abstract_state) -> None:
@@ -147,18 +164,28 @@ class Checkpointer:
             self.directory / str(step), type(error).__name__, error,
         )
 
-    def latest_config(self):
-        """The resolved config (locked ConfigDict) stored with the newest readable checkpoint."""
-        from urbanvla_jax.train import config as config_lib
-
+    def latest_json(self, item: str = "config") -> tuple[dict, int]:
+        """(JSON item, its step) of the newest readable checkpoint holding ``item``
+        (``config`` or ``policy``)."""
         for step in reversed(self.steps()):
             try:
-                restored = self.manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
+                restored = self.manager.restore(step, args=ocp.args.Composite(**{item: ocp.args.JsonRestore()}))
             except Exception as e:  # noqa: BLE001 -- any read failure means "unusable checkpoint"
                 self._warn_unreadable(step, e)
                 continue
-            return config_lib.from_json(json.dumps(restored["config"]))
-        raise ValueError(f"workdir {self.workdir}: no readable checkpoint in {self.directory}")
+            return restored[item], step
+        raise ValueError(f"workdir {self.workdir}: no readable checkpoint with a {item!r} item in {self.directory}")
+
+    def restore_item(self, step: int, item: str, abstract_tree):
+        """The array item ``item`` (``state`` or ``params``) of checkpoint ``step``, read onto the
+        shardings of ``abstract_tree`` (``jax.ShapeDtypeStruct`` leaves) and nothing else;
+        ``ModelShapeError`` when the saved arrays are of other shapes."""
+        metadata = self.manager.item_metadata(step)[item]
+        if metadata is None:
+            raise FileNotFoundError(f"no {item!r} item in {self.directory / str(step)}")
+        _check_shapes(self.workdir, step, _leaf_shapes(metadata.tree), _leaf_shapes(abstract_tree))
+        restored = self.manager.restore(step, args=ocp.args.Composite(**{item: ocp.args.StandardRestore(abstract_tree)}))
+        return restored[item]
 
     def wait(self) -> None:
         """Blocks until pending asynchronous saves are on disk."""

@@ -1,6 +1,6 @@
 """Closed-loop evaluation in the simulator: MetaUrban's SR, SPL / SNS, Cost and RC (Table I).
 
-    python -m urbanvla_jax.evaluate --policy expert|route_follower|checkpoint:DIR \\
+    python -m urbanvla_jax.evaluate --policy expert|noisy_expert|route_follower|checkpoint:DIR|bundle:DIR \\
         --task pointnav|socialnav --split test|unseen|c_turn --episodes N \\
         [--route-noise sim|app] [--ablate cameras|history|route] [--seed S] [--json OUT] \\
         [--video DIR] [--batch B]
@@ -20,53 +20,23 @@ import dataclasses
 import json
 import os
 from collections.abc import Sequence
-from typing import Protocol, runtime_checkable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import tqdm
 
+from urbanvla_jax import viz
+from urbanvla_jax.policy import registry
+from urbanvla_jax.policy.protocol import Policy, PrivilegedPolicy
 from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import expert as expert_lib
 from urbanvla_jax.sim import metrics as metrics_lib
-from urbanvla_jax.sim.route_follower import RouteFollower
+from urbanvla_jax.sim import render as render_lib
 
-POLICIES = ("expert", "route_follower", "checkpoint:DIR")
 ABLATIONS = ("none", "cameras", "history", "route")
 GREY = 128                 # uint8 value of an ablated camera frame
 ROUTE_SHIFT_M = 3.0        # sideways shift of the route under `--ablate route`, metres (left)
-
-
-@runtime_checkable
-class Policy(Protocol):
-    """Maps an observation batch to trajectories (B, N, 3) egocentric metres / radians."""
-
-    def reset(self, batch_size: int) -> None:
-        """Start of a batch of episodes (clear any history)."""
-
-    def __call__(self, observation: env_lib.Observation) -> jax.Array:
-        """observation: env Observation with a leading batch axis B."""
-
-
-@runtime_checkable
-class PrivilegedPolicy(Policy, Protocol):
-    """A policy that also reads the batch's EnvParams (the expert)."""
-
-    def bind(self, params: env_lib.EnvParams) -> None:
-        """Called with the batched EnvParams before each batch."""
-
-
-def make_policy(spec: str) -> Policy:
-    """Policy from a CLI spec: expert | route_follower | checkpoint:DIR."""
-    if spec == "expert":
-        return expert_lib.ExpertPolicy()
-    if spec == "route_follower":
-        return RouteFollower()
-    if spec.startswith("checkpoint:") and len(spec) > len("checkpoint:"):
-        from urbanvla_jax.train.inference import load_policy   # train task; heavy imports
-        return load_policy(spec[len("checkpoint:"):])
-    raise ValueError(f"policy: expected one of {POLICIES}, got {spec!r}")
 
 
 def shift_route_sideways(route: np.ndarray, length: int, offset_m: float) -> np.ndarray:
@@ -170,7 +140,6 @@ def rollout(config: env_lib.EnvConfig, seeds: Sequence[int], policy: Policy, *,
             min_pedestrian_distance_m=clearance[b, :steps],
             invalid_actions=int(invalid[b, :steps].sum())))
         if video_dir:
-            from urbanvla_jax import viz
             viz.write_episode_video(os.path.join(video_dir, f"episode_{seed:06d}.mp4"),
                                     video["frames"][b], video["birdseye"][b], fps=2)
     return records
@@ -178,7 +147,6 @@ def rollout(config: env_lib.EnvConfig, seeds: Sequence[int], policy: Policy, *,
 
 def _record_frames(video, state, obs, finished):
     """Appends the cameras and a bird's-eye map of every running episode to `video`."""
-    from urbanvla_jax import viz
     images = np.asarray(obs.images)
     poses = np.asarray(state.pose)
     ped_xy, ped_valid = np.asarray(state.pedestrians.xy), np.asarray(state.pedestrians.valid)
@@ -204,7 +172,7 @@ def evaluate(config: env_lib.EnvConfig, policy_spec: str, episodes: int, *, seed
         raise ValueError(f"batch: expected >= 1, got {batch}")
     if ablation not in ABLATIONS:
         raise ValueError(f"ablate: expected one of {ABLATIONS}, got {ablation!r}")
-    policy = make_policy(policy_spec)
+    policy = registry.make_policy(policy_spec)
     if ablation != "none":
         policy = AblatedPolicy(policy, ablation)
     if video_dir:
@@ -261,7 +229,7 @@ def format_row(result: dict) -> str:
 def main(argv: Sequence[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(prog="python -m urbanvla_jax.evaluate", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--policy", required=True, help="expert | route_follower | checkpoint:DIR")
+    parser.add_argument("--policy", required=True, help=" | ".join(registry.POLICIES))
     parser.add_argument("--task", default="pointnav", choices=env_lib.TASKS)
     parser.add_argument("--split", default="test", choices=env_lib.SPLITS)
     parser.add_argument("--episodes", type=int, default=50)
@@ -276,7 +244,6 @@ def main(argv: Sequence[str] | None = None) -> dict:
     parser.add_argument("--json", default=None, help="write the result JSON here")
     parser.add_argument("--video", default=None, help="write one mp4 per episode into this folder")
     args = parser.parse_args(argv)
-    from urbanvla_jax.sim import render as render_lib
     config = env_lib.EnvConfig(
         task=args.task, split=args.split, route_noise=args.route_noise,
         gnss_noise_m=args.gnss_noise, gnss_yaw_noise_rad=0.0,

@@ -1,7 +1,8 @@
 """Collect simulator episodes with the privileged expert into an episode dataset.
 
     python -m urbanvla_jax.data.collect --task pointnav|socialnav --split train --episodes N \
-        --out DIR [--policy expert|noisy_expert|checkpoint:RUN] [--workers W] [--seed S] [--batch B] \
+        --out DIR [--policy expert|noisy_expert|drifting_expert|route_follower|checkpoint:RUN|bundle:DIR]
+        [--workers W] [--seed S] [--batch B] \
         [--image-size PX] [--route-noise sim|app] [--max-steps K] [--gnss-noise M]
 
 Episodes are simulated B at a time (vmapped env and expert). Episode i always has seed
@@ -17,7 +18,8 @@ along the nav-app route's offset exactly as a policy that trusts the roadbook do
 expert's plan back to the reference route as the target: states where the roadbook says "you
 are on the route" and only the cameras show that the sidewalk is elsewhere (DAgger's
 aggregation, with the blind follower standing in for the learner's failure mode).
-`checkpoint:RUN` executes a trained policy (the latest checkpoint of training run RUN), again
+`checkpoint:RUN` / `bundle:DIR` execute a trained policy (the newest checkpoint of training run
+RUN, or an exported bundle; `urbanvla_jax.policy.registry`), again
 storing the expert plan as the target: the simulator analogue of the paper's annotated real
 deployments for RFT.
 """
@@ -38,13 +40,16 @@ import numpy as np
 from tqdm import tqdm
 
 from urbanvla_jax.data import episodes as E
+from urbanvla_jax.policy import registry
 from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import expert as expert_lib
 from urbanvla_jax.sim import render as render_lib
 from urbanvla_jax.sim import route_follower
 
-POLICIES = ("expert", "noisy_expert", "drifting_expert", "checkpoint:RUN")
-CHECKPOINT = "checkpoint:"
+# Behaviours simulated here (they need the expert's plan or the env's feedback); every other
+# policy of the registry (route_follower, checkpoint:RUN, bundle:DIR) drives as it is.
+SIM_BEHAVIOURS = ("expert", "noisy_expert", "drifting_expert")
+POLICIES = registry.POLICIES + ("drifting_expert",)
 SEED_STRIDE = 100_000
 
 
@@ -85,9 +90,7 @@ class CollectConfig:
     render: bool = True
 
     def __post_init__(self):
-        if self.policy not in POLICIES[:3] and not (
-                self.policy.startswith(CHECKPOINT) and len(self.policy) > len(CHECKPOINT)):
-            raise ValueError(f"policy: expected one of {POLICIES}, got {self.policy!r}")
+        registry.check_spec(self.policy, extra=("drifting_expert",))
         for name in ("episodes", "workers", "batch_size", "image_size", "num_waypoints"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
@@ -120,16 +123,10 @@ def dataset_info(config: CollectConfig) -> E.DatasetInfo:
 
 
 def perturb(plan: np.ndarray, rng: np.random.Generator, config: CollectConfig) -> np.ndarray:
-    """A swerved copy of an expert trajectory (N, 3): a lateral offset growing linearly along the
-    waypoints and a heading error, applied with probability perturb_prob."""
-    if rng.random() >= config.perturb_prob:
-        return plan
-    n = len(plan)
-    ramp = np.arange(1, n + 1) / n
-    out = plan.copy()
-    out[:, 1] += rng.normal(0.0, config.perturb_lateral_m) * ramp
-    out[:, 2] += rng.normal(0.0, config.perturb_yaw_rad) * ramp
-    return out
+    """The noisy expert's swerved copy of an expert trajectory (N, 3) (`sim.expert.perturb_plan`
+    with the config's perturb_prob, perturb_lateral_m, perturb_yaw_rad)."""
+    return expert_lib.perturb_plan(plan, rng, prob=config.perturb_prob, lateral_m=config.perturb_lateral_m,
+                                   yaw_rad=config.perturb_yaw_rad)
 
 
 def next_drifting(drifting: np.ndarray, lateral_m: np.ndarray, rng: np.random.Generator,
@@ -156,11 +153,9 @@ def _route_follower(num_waypoints: int) -> route_follower.RouteFollower:
 
 
 @functools.lru_cache(maxsize=2)
-def _checkpoint_policy(spec: str):
-    """The trained policy of ``checkpoint:RUN``, loaded once per process (its jit is reused)."""
-    from urbanvla_jax.train.inference import load_policy   # heavy imports: only when asked for
-
-    return load_policy(spec[len(CHECKPOINT):])
+def _driving_policy(spec: str, num_waypoints: int):
+    """The registry's policy ``spec``, made once per process (its jit is reused across groups)."""
+    return registry.make_policy(spec, num_waypoints=num_waypoints)
 
 
 def _trimmed(route: np.ndarray, length: int | None = None) -> np.ndarray:
@@ -186,7 +181,7 @@ def rollout_group(config: CollectConfig, indices: list[int], on_step=None, *,
     expert = _expert(config.num_waypoints)
     expert.bind(params)
     rngs = [np.random.default_rng([config.seed, s, 7]) for s in seeds]
-    learned = _checkpoint_policy(config.policy) if config.policy.startswith(CHECKPOINT) else None
+    learned = None if config.policy in SIM_BEHAVIOURS else _driving_policy(config.policy, config.num_waypoints)
     follower = _route_follower(config.num_waypoints) if config.policy == "drifting_expert" else None
     drift_rng = np.random.default_rng([config.seed, seeds[0], 11])
     drifting = np.zeros(len(group), bool)

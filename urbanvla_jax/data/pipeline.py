@@ -6,7 +6,8 @@ datasets mixed with weights (grain mix) -> this JAX process's shard -> threaded 
 batch. The iterator is a grain `DatasetIterator`: `get_state()` / `set_state()` (or orbax via
 `grain.checkpoint`) restore it exactly.
 
-A navigation sample at step t of an episode (keys as CONTRACTS.md "Batches", no batch dim):
+A navigation sample at step t of an episode (keys as CONTRACTS.md "Batches", no batch dim; built
+with `policy.transforms`, the functions a deployed policy builds its inputs with):
   images (T, C, H, W, 3) uint8   frames t-(T-1)s .. t (s = frame_stride); frames before the
                                  episode start are zeros and masked; cameras beyond the dataset's
                                  are zeros and masked
@@ -33,7 +34,6 @@ import dataclasses
 import logging
 from typing import Sequence
 
-import cv2
 import grain
 import jax
 import numpy as np
@@ -42,12 +42,13 @@ from urbanvla_jax import geometry
 from urbanvla_jax.data import episodes as E
 from urbanvla_jax.data import videoqa as vqa
 from urbanvla_jax.route import htl
-from urbanvla_jax.route.roadbook import make_roadbook, turns_from_corners
+from urbanvla_jax.policy import transforms
+from urbanvla_jax.policy.transforms import resize_images, roadbook_inputs, window_steps
+from urbanvla_jax.route.roadbook import turns_from_corners
 from urbanvla_jax.text.tokenizer import Tokenizer
 
 MODES = ("sft", "iql")
-STATE_KEYS = ("images", "frame_mask", "frame_time", "azimuth", "camera_mask", "tokens", "token_mask",
-              "roadbook")  # model inputs
+STATE_KEYS = transforms.MODEL_KEYS + (transforms.ROADBOOK_KEY,)  # model inputs
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,8 +92,8 @@ class PipelineConfig:
     htl_probability: float = 0.5
     htl_routes: int = 4
     roadbook_shift_m: float = 0.0
-    roadbook_horizon_m: float = 40.0
-    roadbook_step_m: float = 2.0
+    roadbook_horizon_m: float = transforms.ROADBOOK_HORIZON_M
+    roadbook_step_m: float = transforms.ROADBOOK_STEP_M
     reward_weights: tuple = ()
     tokenizer: str = ""
     seed: int = 0
@@ -138,48 +139,7 @@ class PipelineConfig:
             raise ValueError("videoqa_batch_size: > 0 needs videoqa_datasets")
 
 
-# ----------------------------------------------------------------------------- pure helpers
-
-def window_steps(t: int, num_frames: int, stride: int) -> tuple[np.ndarray, np.ndarray]:
-    """Steps of the frame window ending at t (oldest first) and which of them exist (>= 0)."""
-    steps = t - stride * np.arange(num_frames - 1, -1, -1)
-    return np.maximum(steps, 0), steps >= 0
-
-
-def resize_images(images: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """(..., h, w, 3) uint8 -> (..., H, W, 3) with area interpolation (identity when equal)."""
-    if images.shape[-3:-1] == tuple(size):
-        return images
-    flat = images.reshape(-1, *images.shape[-3:])
-    out = np.stack([cv2.resize(im, (size[1], size[0]), interpolation=cv2.INTER_AREA) for im in flat])
-    return out.reshape(*images.shape[:-3], *size, 3)
-
-
-def pad_tokens(ids: Sequence[int], length: int, pad_id: int) -> tuple[np.ndarray, np.ndarray]:
-    """Right-pad (or truncate) ids to `length`: (tokens (L,) int32, mask (L,) bool)."""
-    ids = list(ids)[:length]
-    tokens = np.full((length,), pad_id, np.int32)
-    tokens[:len(ids)] = ids
-    return tokens, np.arange(length) < len(ids)
-
-
-def roadbook_inputs(route_xy: np.ndarray, pose: np.ndarray, tokenizer: Tokenizer, *, max_tokens: int,
-                    horizon_m: float, step_m: float, turns=None) -> dict[str, np.ndarray]:
-    """The roadbook's model inputs at `pose` (3,) on the world route `route_xy` (M, 2) metres.
-
-    Returns tokens (L,) int32 / token_mask (L,) bool (the instruction text, right-padded) and
-    roadbook (R, 2) float32 egocentric waypoints, metres. Training samples and the deployed
-    policy (`train.inference`) both build them here, so the two agree. `turns`: as
-    `make_roadbook` (None: corner detection on the route).
-    """
-    roadbook = make_roadbook(route_xy, pose, horizon_m=horizon_m, step_m=step_m, turns=turns)
-    ids = tokenizer.encode(roadbook.text)
-    if len(ids) > max_tokens:
-        logging.warning("roadbook of %d tokens truncated to max_tokens=%d: %r", len(ids), max_tokens,
-                        roadbook.text)
-    tokens, token_mask = pad_tokens(ids, max_tokens, tokenizer.pad_id)
-    return {"tokens": tokens, "token_mask": token_mask, "roadbook": roadbook.waypoints.astype(np.float32)}
-
+# ----------------------------------------------------------------------------- rewards
 
 def reward(terms: E.RewardTerms, weights: Sequence[float]) -> float:
     """r = λc·Δcompletion − λcol·collision − λdev·deviation."""
@@ -204,9 +164,8 @@ class NavigationSampler:
                              f"config allows {config.num_cameras}")
         self.weights = tuple(config.reward_weights) or tuple(
             info.reward_weights[k] for k in ("completion", "collision", "deviation"))
-        self.azimuth = np.zeros((config.num_cameras,), np.float32)
-        self.azimuth[:len(info.cameras)] = [c.azimuth for c in info.cameras]
-        self.camera_mask = np.arange(config.num_cameras) < len(info.cameras)
+        self.azimuth, self.camera_mask = transforms.camera_inputs([c.azimuth for c in info.cameras],
+                                                                  config.num_cameras)
         lengths = np.array([dataset.episode_length(e) for e in range(dataset.num_episodes)])
         self.offsets = np.concatenate([[0], np.cumsum(lengths)])
         self.skipped = 0
@@ -274,15 +233,12 @@ class NavigationSampler:
         records = dict(zip(wanted, self.ds.read_steps(episode, wanted)))
         current = records[step]
         images = np.zeros((cfg.num_frames, cfg.num_cameras, *cfg.image_size, 3), np.uint8)
-        frame_time = np.zeros((cfg.num_frames,), np.float32)
-        dt = self.ds.info.decision_dt_s
+        frame_time = transforms.nominal_frame_times(cfg.num_frames, cfg.frame_stride, self.ds.info.decision_dt_s)
         for j, (s, ok) in enumerate(zip(steps, valid)):
             if ok:
                 rec = records[int(s)]
                 images[j, :len(rec.images)] = resize_images(rec.images, cfg.image_size)
                 frame_time[j] = rec.time_s - current.time_s
-            else:
-                frame_time[j] = -(cfg.num_frames - 1 - j) * cfg.frame_stride * dt
         pose = current.gnss_pose if current.gnss_pose is not None else current.pose
         state = {"images": images, "frame_mask": valid, "frame_time": frame_time, "azimuth": self.azimuth,
                  "camera_mask": self.camera_mask,

@@ -15,7 +15,6 @@ import os
 import re
 from typing import Iterable, Sequence
 
-import cv2
 import numpy as np
 from array_record.python.array_record_module import ArrayRecordReader
 
@@ -23,6 +22,7 @@ from urbanvla_jax import geometry
 from urbanvla_jax.data import collect
 from urbanvla_jax.data import episodes as E
 from urbanvla_jax.data import video
+from urbanvla_jax.policy.transforms import pad_tokens, resize_images
 from urbanvla_jax.route import corners as corners_lib
 
 KIND = "videoqa"
@@ -369,9 +369,7 @@ def make_videoqa_sample(example: VideoQAExample, tokenizer, *, num_frames: int, 
     if len(frames) > num_frames:
         keep = np.round(np.linspace(0, len(frames) - 1, num_frames)).astype(int)
         frames, times = frames[keep], times[keep]
-    if frames.shape[1:3] != tuple(image_size):
-        frames = np.stack([cv2.resize(f, (image_size[1], image_size[0]), interpolation=cv2.INTER_AREA)
-                           for f in frames])
+    frames = resize_images(frames, tuple(image_size))
     pad = num_frames - len(frames)
     images = np.zeros((num_frames, 1, *image_size, 3), np.uint8)
     images[pad:, 0] = frames
@@ -385,9 +383,7 @@ def make_videoqa_sample(example: VideoQAExample, tokenizer, *, num_frames: int, 
     if len(prompt) >= max_tokens:
         raise ValueError(f"max_tokens: prompt of example {example.id!r} needs {len(prompt) + 1} tokens, "
                          f"got {max_tokens}")
-    tokens = np.full((max_tokens,), tokenizer.pad_id, np.int32)
-    tokens[:len(ids)] = ids
-    token_mask = np.arange(max_tokens) < len(ids)
+    tokens, token_mask = pad_tokens(ids, max_tokens, tokenizer.pad_id)
     loss_mask = token_mask & (np.arange(max_tokens) >= len(prompt))
     return {"images": images, "frame_mask": frame_mask, "frame_time": frame_time,
             "azimuth": np.zeros((1,), np.float32), "camera_mask": np.ones((1,), bool),

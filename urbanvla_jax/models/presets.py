@@ -14,8 +14,10 @@ sets its own with ``dataclasses.replace``.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from typing import Any
 
 from urbanvla_jax.models.qwen2 import Qwen2Config
 from urbanvla_jax.models.urbanvla import UrbanVLAConfig
@@ -128,3 +130,28 @@ def get(name: str) -> UrbanVLAConfig:
     if name not in PRESETS:
         raise ValueError(f"preset: unknown name {name!r}; valid names are {sorted(PRESETS)}")
     return PRESETS[name]()
+
+
+def with_dtype(model: UrbanVLAConfig, dtype: str) -> UrbanVLAConfig:
+    """``model`` with every compute dtype (vision encoders, decoder) set to ``dtype``."""
+    vision = dataclasses.replace(
+        model.vision,
+        dinov2=dataclasses.replace(model.vision.dinov2, dtype=dtype),
+        siglip=dataclasses.replace(model.vision.siglip, dtype=dtype),
+    )
+    return dataclasses.replace(model, vision=vision, llm=dataclasses.replace(model.llm, dtype=dtype))
+
+
+def from_config(model: Mapping[str, Any]) -> UrbanVLAConfig:
+    """The model of a run config's ``model`` section: the named ``preset``, with ``dtype`` (when
+    not empty) overriding compute dtypes, ``trajectory_scale`` (when not empty) the target scales
+    and ``roadbook_waypoints`` (when >= 0) the roadbook token's size."""
+    config = get(model["preset"])
+    roadbook_waypoints = model.get("roadbook_waypoints", -1)   # absent in older runs' configs
+    if roadbook_waypoints >= 0:
+        config = dataclasses.replace(config, roadbook_waypoints=int(roadbook_waypoints))
+    if model.get("trajectory_scale"):
+        config = dataclasses.replace(config, trajectory_scale=tuple(float(s) for s in model["trajectory_scale"]))
+    if model.get("dtype"):
+        config = with_dtype(config, model["dtype"])
+    return config

@@ -142,7 +142,7 @@ def plan(params: env_lib.EnvParams, privileged: env_lib.Privileged,
 
 
 class ExpertPolicy:
-    """Batched privileged expert behind the evaluate.Policy protocol (needs `bind(params)`)."""
+    """Batched privileged expert behind the `policy.Policy` protocol (needs `bind(params)`)."""
 
     def __init__(self, config: ExpertConfig = ExpertConfig(), num_waypoints: int = 8):
         self.config = config
@@ -161,3 +161,46 @@ class ExpertPolicy:
         if self._params is None:
             raise ValueError("ExpertPolicy: call bind(params) with the batch's EnvParams first")
         return self._plan(self._params, observation.privileged)
+
+
+def perturb_plan(plan: np.ndarray, rng: np.random.Generator, *, prob: float, lateral_m: float,
+                 yaw_rad: float) -> np.ndarray:
+    """A swerved copy of an expert trajectory (N, 3), with probability `prob`: a lateral offset
+    (std `lateral_m` metres at the last waypoint) and a heading error (std `yaw_rad` radians), both
+    growing linearly along the waypoints; else `plan` itself."""
+    if rng.random() >= prob:
+        return plan
+    n = len(plan)
+    ramp = np.arange(1, n + 1) / n
+    out = plan.copy()
+    out[:, 1] += rng.normal(0.0, lateral_m) * ramp
+    out[:, 2] += rng.normal(0.0, yaw_rad) * ramp
+    return out
+
+
+class NoisyExpertPolicy:
+    """The expert's plans, swerved by `perturb_plan` (the `policy.PrivilegedPolicy` protocol).
+
+    Each episode slot of a batch has its own generator, seeded by `seed` and the number of
+    episodes started before it, so a run of batches is reproducible."""
+
+    def __init__(self, config: ExpertConfig = ExpertConfig(), num_waypoints: int = 8, *, prob: float = 0.3,
+                 lateral_m: float = 0.6, yaw_rad: float = 0.3, seed: int = 0):
+        self.expert = ExpertPolicy(config, num_waypoints)
+        self.prob, self.lateral_m, self.yaw_rad, self.seed = prob, lateral_m, yaw_rad, seed
+        self._started = 0
+        self._rngs: list[np.random.Generator] = []
+
+    def bind(self, params: env_lib.EnvParams) -> None:
+        self.expert.bind(params)
+
+    def reset(self, batch_size: int) -> None:
+        self._rngs = [np.random.default_rng([self.seed, self._started + b, 7]) for b in range(batch_size)]
+        self._started += batch_size
+
+    def __call__(self, observation: env_lib.Observation) -> np.ndarray:
+        plans = np.asarray(self.expert(observation), np.float32)
+        if len(self._rngs) != len(plans):
+            raise ValueError(f"NoisyExpertPolicy: call reset({len(plans)}) before a batch of {len(plans)}")
+        return np.stack([perturb_plan(p, r, prob=self.prob, lateral_m=self.lateral_m, yaw_rad=self.yaw_rad)
+                         for p, r in zip(plans, self._rngs)]).astype(np.float32)

@@ -16,7 +16,14 @@ import os
 import sys
 from pathlib import Path
 
+import jax
+
+from urbanvla_jax.parallel.distributed import maybe_initialize
+from urbanvla_jax.train import config as config_lib
+from urbanvla_jax.train import loop
+
 COMPILATION_CACHE = "~/.cache/urbanvla_jax/jax_compilation"
+
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -33,9 +40,6 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from urbanvla_jax.parallel.distributed import maybe_initialize
-    from urbanvla_jax.train import config as config_lib
-
     argv = sys.argv[1:] if argv is None else argv
     parser = _parser()
     try:
@@ -51,13 +55,9 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
 
     maybe_initialize()
-    import jax
-
     if not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         # Compiling the step dominates short runs; later runs of the same shapes reuse it.
         jax.config.update("jax_compilation_cache_dir", str(Path(COMPILATION_CACHE).expanduser()))
-
-    from urbanvla_jax.train import loop
 
     try:
         module = loop.task_module(config)

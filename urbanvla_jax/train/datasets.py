@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from urbanvla_jax.data import collect, videoqa
+from urbanvla_jax.data import episodes as E
 from urbanvla_jax.models.urbanvla import UrbanVLAConfig
 
 
@@ -23,8 +25,6 @@ def _image_size(model: UrbanVLAConfig) -> int:
 def collect_config(config, model: UrbanVLAConfig, task: str, episodes: int, seed: int, *,
                    policy: str = "expert", render: bool = True):
     """The simulator collection (train split, ``data.route_noise`` routes) behind a dataset of this run."""
-    from urbanvla_jax.data import collect
-
     d = config.data
     # Drift settings shape drifting_expert episodes only; the others keep the defaults (and so
     # their cache keys).
@@ -48,9 +48,6 @@ def navigation_dataset(config, model: UrbanVLAConfig, task: str, episodes: int,
                        policy: str = "expert") -> Path:
     """Directory of the ``task`` dataset of the train split driven by ``policy`` (a key of
     ``BEHAVIOURS``; the target is the expert's plan always), collected if missing."""
-    from urbanvla_jax.data import collect
-    from urbanvla_jax.data import episodes as E
-
     d = config.data
     seed = d.collect_seed + BEHAVIOURS[policy][1]
     root = collect.cached(collect_config(config, model, task, episodes, seed, policy=policy), d.cache_dir)
@@ -62,8 +59,6 @@ def videoqa_dataset(config, model: UrbanVLAConfig, episodes: int) -> Path:
     """Directory of the simulator VideoQA dataset, generated if missing: SocialNav rollouts of the
     drifting expert, so that the agent is often off the walking path and "where is the path"
     questions have every answer."""
-    from urbanvla_jax.data import videoqa
-
     d = config.data
     collection = collect_config(config, model, "socialnav", episodes, d.collect_seed + 1,
                                 policy="drifting_expert")

@@ -17,10 +17,17 @@ function is pure and shape-polymorphic over the batch.
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+
+from urbanvla_jax.data import collect, pipeline
+from urbanvla_jax.models.urbanvla import UrbanVLA, init_params, navigation_keys
+from urbanvla_jax.policy import checkpoint as policy_checkpoint
+from urbanvla_jax.train import loop, optim, sft
+from urbanvla_jax.train.datasets import collect_config
 
 
 @dataclasses.dataclass(frozen=True)
@@ -169,8 +176,6 @@ def iql_loss(params: dict, model, batch: dict, config: IQLConfig):
       batch: an IQL batch (CONTRACTS "Batches"): navigation inputs for s, ``next_``-prefixed
         inputs for s', ``action`` (B, N, 3) normalised, ``reward`` (B,), ``done`` (B,).
     """
-    from urbanvla_jax.models.urbanvla import UrbanVLA, navigation_keys
-
     model_params = {k: v for k, v in params.items() if k != TARGET_Q}
     variables = {"params": model_params}
     keys = navigation_keys(model.config)
@@ -204,8 +209,6 @@ def make_iql_step(model, tx, config: IQLConfig, schedule=None):
     freeze ``target_q_head`` (it is written only by the Polyak update). A non-finite
     loss skips the whole update, target included.
     """
-    from urbanvla_jax.train import optim
-
     def step(state, batch):
         state, _ = state.next_rng()
         (loss, losses), grads = jax.value_and_grad(iql_loss, has_aux=True)(
@@ -240,11 +243,6 @@ def rft_datasets(config, model_config) -> list:
     (``checkpoint:<init_from>``), train split, nav-app routes, each with reward terms per step.
     A policy-rollout dataset is keyed by the SFT run's path: retrain into a new run directory.
     """
-    from pathlib import Path
-
-    from urbanvla_jax.data import collect
-    from urbanvla_jax.train.datasets import collect_config
-
     r = config.data.rft
     sources = {"expert": r.expert, "noisy_expert": r.noisy_expert}
     if r.policy_rollouts > 0:
@@ -264,20 +262,14 @@ def rft_datasets(config, model_config) -> list:
 
 
 def warm_start_from(init_from: str, model_config):
-    """``(params, mesh) -> params``: the SFT run's latest params (+ target Q copy), sharded alike."""
+    """``(params, mesh) -> params``: the SFT run's newest policy params (+ target Q copy), read
+    alone (no optimizer state) onto the same shardings."""
 
     def warm_start(params, mesh):
-        from urbanvla_jax.train import loop, sft
-
-        def check_same_model(sft_config):
-            if sft.model_config(sft_config) != model_config:
-                raise ValueError(
-                    f"init_from: {init_from} trained model preset {sft_config.model.preset!r} of "
-                    f"another shape than this run's {model_config!r}"
-                )
-
-        _, sft_params = loop.restore_params(init_from, mesh, field="init_from",
-                                            check_config=check_same_model)
+        record, sft_params, _ = policy_checkpoint.restore(init_from, mesh, field="init_from")
+        if record.model != model_config:
+            raise ValueError(f"init_from: {init_from} trained a model of another shape than this run's "
+                             f"({record.model!r} vs {model_config!r})")
         return with_target_q(sft_params)
 
     return warm_start
@@ -289,13 +281,9 @@ def make_task(config, make_data=None):
     ``make_data`` replaces the default offline data (``rft_datasets``) with any iterator
     factory of IQL batches.
     """
-    import dataclasses
-
-    from urbanvla_jax.models.urbanvla import UrbanVLA, init_params
-    from urbanvla_jax.train import loop, optim, sft
-
     model_cfg = sft.model_config(config)
     model = UrbanVLA(model_cfg)
+    record = sft.policy_record(config, model_cfg)
     iql_cfg = IQLConfig(**config.iql.to_dict())
     schedule = optim.learning_rate(config.optimizer, config.steps)
     tx = optim.make_optimizer(config.optimizer, config.steps)
@@ -303,10 +291,8 @@ def make_task(config, make_data=None):
         raise ValueError(f"optimizer.freeze: must freeze {TARGET_Q!r} (Polyak-updated only), got {config.optimizer.freeze}")
     if make_data is None:
         def make_data():
-            from urbanvla_jax.data import pipeline
-
             datasets = rft_datasets(config, model_cfg)
-            pipe = dataclasses.replace(sft.pipeline_config(config, model_cfg, datasets), mode="iql")
+            pipe = dataclasses.replace(sft.pipeline_config(config, record.inputs, datasets), mode="iql")
             return iter(pipeline.make_pipeline(pipe))
 
     return loop.Task(
@@ -317,11 +303,11 @@ def make_task(config, make_data=None):
         freeze=tuple(config.optimizer.freeze),
         tokens_per_sample=sft.tokens_per_sample(model_cfg, config.data.max_tokens),
         warm_start=warm_start_from(config.init_from, model_cfg) if config.init_from else None,
+        policy=record.to_json(),
+        policy_params=policy_params,
     )
 
 
 def make_evaluation(config):
     """Closed-loop evaluation of the finished RFT run (as for SFT, on ``config.eval``)."""
-    from urbanvla_jax.train import sft
-
     return sft.make_evaluation(config)

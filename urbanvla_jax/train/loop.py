@@ -34,6 +34,7 @@ from jax.sharding import AbstractMesh, AxisType, NamedSharding, PartitionSpec
 
 from urbanvla_jax.checkpoint import Checkpointer, StopRequest
 from urbanvla_jax.parallel import mesh as mesh_lib
+from urbanvla_jax.pytree import path_to_str
 from urbanvla_jax.train import config as config_lib
 from urbanvla_jax.train import optim
 from urbanvla_jax.train.state import TrainState
@@ -45,7 +46,7 @@ Metrics = dict[str, Any]
 
 
 # config.task -> module providing ``make_task(config) -> Task`` and
-# ``make_evaluation(config) -> (workdir -> dict) | None`` (optionally ``policy_params``).
+# ``make_evaluation(config) -> (workdir -> dict) | None``.
 TASK_MODULES = {"sft": "urbanvla_jax.train.sft", "rft": "urbanvla_jax.train.iql"}
 
 
@@ -72,6 +73,10 @@ class Task:
       warm_start: ``(params, mesh) -> params`` replacing the fresh params of a new run (not
         a resumed one) with pretrained ones of the same structure and shardings (RFT starts
         from its SFT run this way).
+      policy: the JSON record of the policy this job trains (``policy.checkpoint.PolicyRecord``);
+        with it, every checkpoint also holds ``policy_params(params)`` as its own ``params`` item,
+        so that driving reads the policy's params alone.
+      policy_params: the policy's params of the job's params (default: all of them).
     """
 
     init_params: Callable[[jax.Array], Any]
@@ -81,6 +86,8 @@ class Task:
     freeze: tuple[str, ...] = ()
     tokens_per_sample: int | None = None
     warm_start: Callable[[Any, Any], Any] | None = None
+    policy: dict | None = None
+    policy_params: Callable[[Any], Any] = lambda params: params
 
 
 # ----------------------------------------------------------------------------- sharding
@@ -104,7 +111,7 @@ def state_shardings(mesh, abstract_state, abstract_boxed_params):
     """
     param_shardings = mesh_lib.tree_shardings(mesh, abstract_boxed_params)
     params = {
-        optim.path_to_str(path): (tuple(leaf.shape), sharding)
+        path_to_str(path): (tuple(leaf.shape), sharding)
         for (path, sharding), leaf in zip(
             jax.tree_util.tree_flatten_with_path(param_shardings)[0],
             jax.tree.leaves(_values(abstract_boxed_params)),
@@ -113,7 +120,7 @@ def state_shardings(mesh, abstract_state, abstract_boxed_params):
     replicated = NamedSharding(mesh, PartitionSpec())
 
     def sharding(path, leaf) -> NamedSharding:
-        parts = optim.path_to_str(path).split("/")
+        parts = path_to_str(path).split("/")
         for i in range(len(parts)):
             match = params.get("/".join(parts[i:]))
             if match is not None and match[0] == tuple(leaf.shape):
@@ -150,7 +157,7 @@ def global_batch(batch: Batch, mesh) -> Batch:
         rows = np.shape(x)[0] * jax.process_count()
         if rows % shards:
             raise ValueError(
-                f"batch {optim.path_to_str(path)}: global batch of {rows} rows is not divisible by "
+                f"batch {path_to_str(path)}: global batch of {rows} rows is not divisible by "
                 f"the data x fsdp mesh size {shards}"
             )
     return jax.tree.map(
@@ -243,28 +250,12 @@ def create_state(task: Task, mesh, rng: jax.Array):
     return init, shardings, abstract
 
 
-def restore_params(workdir: str | Path, mesh, *, field: str = "workdir",
-                   check_config: Callable[[Any], None] | None = None):
-    """``(config, params)`` of the newest readable checkpoint of a finished or running job.
-
-    The job's own config (stored with the checkpoint) rebuilds its task, so its params come
-    back with their own structure, sharded on ``mesh``. ``check_config(config)`` may raise
-    before anything is read (e.g. on a model of another shape); ``field`` names the option
-    that pointed at ``workdir`` in error messages.
-    """
-    checkpointer = Checkpointer(Path(workdir).expanduser(), async_save=False)
-    try:
-        if not checkpointer.steps():
-            raise ValueError(f"{field}: no checkpoint in {checkpointer.directory}")
-        config = checkpointer.latest_config()
-        if check_config is not None:
-            check_config(config)
-        task = task_module(config).make_task(config, make_data=lambda: None)
-        _, _, abstract = create_state(task, mesh, jax.random.key(config.seed))
-        state, _ = checkpointer.restore(abstract, None)
-    finally:
-        checkpointer.close()
-    return config, state.params
+def save_checkpoint(checkpointer: Checkpointer, task: Task, step: int, state, data, config_json: str) -> None:
+    """Saves checkpoint ``step``: the state, the data position and the config, and with
+    ``task.policy`` the policy's own params and record (what loading a policy reads)."""
+    policy = task.policy is not None
+    checkpointer.save(step, state, data, config_json, force=True, policy=task.policy,
+                      params=task.policy_params(state.params) if policy else None)
 
 
 def train(
@@ -328,7 +319,7 @@ def train(
                         bar.set_postfix(loss=f"{last['loss']:.4g}", refresh=False)
                     bar.update(1)
                     if step % config.checkpoint_every == 0 or done:
-                        checkpointer.save(step, state, data, config_json, force=True)
+                        save_checkpoint(checkpointer, task, step, state, data, config_json)
                     if stop.requested is not None:
                         stopped_by = stop.requested
                         log.warning("%s: saved checkpoint %d, stopping", stopped_by, step)

@@ -14,26 +14,12 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from urbanvla_jax.pytree import path_to_str
 from urbanvla_jax.train.state import TrainState
 
 FROZEN = "frozen"
 # Weight decay applies to matrices (leaf names), not to biases, norms' scales or learned vectors.
 DECAYED_LEAVES = ("kernel", "embedding")
-
-
-def path_to_str(path) -> str:
-    """'/'-joined names of a ``jax.tree_util`` key path."""
-    parts = []
-    for key in path:
-        if isinstance(key, jax.tree_util.DictKey):
-            parts.append(str(key.key))
-        elif isinstance(key, jax.tree_util.GetAttrKey):
-            parts.append(key.name)
-        elif isinstance(key, jax.tree_util.SequenceKey):
-            parts.append(str(key.idx))
-        else:
-            parts.append(str(key))
-    return "/".join(parts)
 
 
 def param_paths(params):

@@ -16,9 +16,16 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from urbanvla_jax import evaluate
+from urbanvla_jax.data import pipeline
 from urbanvla_jax.models import heads, presets
 from urbanvla_jax.models.urbanvla import INPUT_KEYS, UrbanVLA, UrbanVLAConfig, init_params, navigation_keys
-from urbanvla_jax.train import loop, optim
+from urbanvla_jax.policy.checkpoint import PolicyRecord
+from urbanvla_jax.policy.transforms import ROADBOOK_HORIZON_M, ROADBOOK_STEP_M, InputSpec
+from urbanvla_jax.sim import env as env_lib
+from urbanvla_jax.sim import render as render_lib
+from urbanvla_jax.text.tokenizer import Tokenizer
+from urbanvla_jax.train import datasets, loop, optim
 from urbanvla_jax.train.state import TrainState
 
 
@@ -112,24 +119,8 @@ def make_sft_step(
 
 
 def model_config(config) -> UrbanVLAConfig:
-    """The model of ``config.model``: the named preset, with ``dtype`` overriding compute
-    dtypes, ``trajectory_scale`` (when not empty) the target scales and ``roadbook_waypoints``
-    (when >= 0) the roadbook token's size."""
-    model = presets.get(config.model.preset)
-    roadbook_waypoints = config.model.get("roadbook_waypoints", -1)   # absent in older runs' configs
-    if roadbook_waypoints >= 0:
-        model = dataclasses.replace(model, roadbook_waypoints=int(roadbook_waypoints))
-    if config.model.trajectory_scale:
-        model = dataclasses.replace(model, trajectory_scale=tuple(float(s) for s in config.model.trajectory_scale))
-    if config.model.dtype:
-        dtype = config.model.dtype
-        vision = dataclasses.replace(
-            model.vision,
-            dinov2=dataclasses.replace(model.vision.dinov2, dtype=dtype),
-            siglip=dataclasses.replace(model.vision.siglip, dtype=dtype),
-        )
-        model = dataclasses.replace(model, vision=vision, llm=dataclasses.replace(model.llm, dtype=dtype))
-    return model
+    """The model of a run ``config`` (``presets.from_config`` of its ``model`` section)."""
+    return presets.from_config(config.model)
 
 
 def tokens_per_sample(model: UrbanVLAConfig, max_tokens: int) -> int:
@@ -152,30 +143,50 @@ def split_batch(config) -> tuple[int, int]:
     return config.batch_size - videoqa, videoqa
 
 
-def pipeline_config(config, model: UrbanVLAConfig, datasets, videoqa_datasets=()):
-    """The grain ``PipelineConfig`` of an SFT run on the given dataset directories."""
-    from urbanvla_jax.data import pipeline
+def input_spec(config, model: UrbanVLAConfig) -> InputSpec:
+    """How the run's policy builds its inputs: the model's frames, cameras, image size and
+    waypoints, ``data.frame_stride`` and ``data.max_tokens``, the paper's roadbook, and the
+    simulator's camera rig and decision rate (where its data and evaluation come from)."""
+    return InputSpec(
+        num_frames=model.max_frames, frame_stride=config.data.frame_stride,
+        decision_dt_s=1.0 / env_lib.EnvConfig().decision_hz, image_size=tuple(model.image_size),
+        azimuths=render_lib.CameraConfig().azimuths, num_cameras=model.num_cameras,
+        max_tokens=config.data.max_tokens, roadbook_horizon_m=ROADBOOK_HORIZON_M, roadbook_step_m=ROADBOOK_STEP_M,
+        roadbook_token=bool(model.roadbook_waypoints), num_waypoints=model.num_waypoints,
+        trajectory_scale=tuple(model.trajectory_scale),
+    )
 
+
+def policy_record(config, model: UrbanVLAConfig) -> PolicyRecord:
+    """The policy a run of ``config`` saves with its checkpoints (model, inputs, tokenizer)."""
+    return PolicyRecord.create(model, input_spec(config, model), Tokenizer.default())
+
+
+def pipeline_config(config, spec: InputSpec, navigation_datasets, videoqa_datasets=()) -> pipeline.PipelineConfig:
+    """The grain ``PipelineConfig`` of an SFT run on the given dataset directories, its samples
+    built as the policy's inputs (``spec``)."""
     navigation, videoqa = split_batch(config)
     if not videoqa_datasets:
         navigation, videoqa = config.batch_size, 0
     d = config.data
     return pipeline.PipelineConfig(
-        datasets=tuple((str(path), 1.0) for path in datasets),
+        datasets=tuple((str(path), 1.0) for path in navigation_datasets),
         videoqa_datasets=tuple((str(path), 1.0) for path in videoqa_datasets),
         mode="sft",
         batch_size=navigation,
         videoqa_batch_size=videoqa,
-        num_frames=model.max_frames,
-        frame_stride=d.frame_stride,
-        num_cameras=model.num_cameras,
-        image_size=tuple(model.image_size),
-        max_tokens=d.max_tokens,
+        num_frames=spec.num_frames,
+        frame_stride=spec.frame_stride,
+        num_cameras=spec.num_cameras,
+        image_size=spec.image_size,
+        max_tokens=spec.max_tokens,
         videoqa_max_tokens=d.videoqa_max_tokens,
-        num_waypoints=model.num_waypoints,
-        trajectory_scale=tuple(model.trajectory_scale),
+        num_waypoints=spec.num_waypoints,
+        trajectory_scale=spec.trajectory_scale,
         htl_probability=d.htl_probability,
         roadbook_shift_m=d.get("roadbook_shift_m", 0.0),   # absent in older runs' configs
+        roadbook_horizon_m=spec.roadbook_horizon_m,
+        roadbook_step_m=spec.roadbook_step_m,
         seed=config.seed,
         shuffle=d.shuffle,
         read_threads=d.read_threads,
@@ -196,15 +207,13 @@ def make_task(config, make_data: Callable[[], Any] | None = None) -> loop.Task:
     """
     model_cfg = model_config(config)
     model = UrbanVLA(model_cfg)
+    record = policy_record(config, model_cfg)
     schedule = optim.learning_rate(config.optimizer, config.steps)
     tx = optim.make_optimizer(config.optimizer, config.steps)
     if make_data is None:
         def make_data():
-            from urbanvla_jax.data import pipeline
-            from urbanvla_jax.train import datasets
-
             navigation, videoqa = datasets.ensure_sft_datasets(config, model_cfg)
-            return iter(as_sft_batches(pipeline.make_pipeline(pipeline_config(config, model_cfg, navigation, videoqa))))
+            return iter(as_sft_batches(pipeline.make_pipeline(pipeline_config(config, record.inputs, navigation, videoqa))))
 
     return loop.Task(
         init_params=lambda rng: init_params(model, rng),
@@ -213,6 +222,7 @@ def make_task(config, make_data: Callable[[], Any] | None = None) -> loop.Task:
         make_data=make_data,
         freeze=tuple(config.optimizer.freeze),
         tokens_per_sample=tokens_per_sample(model_cfg, config.data.max_tokens),
+        policy=record.to_json(),
     )
 
 
@@ -224,8 +234,6 @@ def make_evaluation(config) -> Callable[[Any], dict]:
     every (task, split, route noise) of ``config.eval``, prints Table I style rows, and returns
     ``{"<policy>[-<ablation>]/<task>/<split>/<noise>": result}`` (without per-episode lists).
     """
-    from urbanvla_jax import evaluate
-
     e = config.eval
     size = model_config(config).image_size[0]
     ablations = tuple(e.get("ablations", ()))          # absent in older runs' configs
@@ -234,9 +242,6 @@ def make_evaluation(config) -> Callable[[Any], dict]:
         raise ValueError(f"eval.ablations: expected names from {evaluate.ABLATIONS[1:]}, got {unknown}")
 
     def run(workdir) -> dict:
-        from urbanvla_jax.sim import env as env_lib
-        from urbanvla_jax.sim import render as render_lib
-
         camera = render_lib.CameraConfig(height=size, width=size)
         results = {}
         trained = f"checkpoint:{workdir}"

@@ -1,0 +1,40 @@
+"""Every policy by name, one list for the evaluator, the data collector and the server.
+
+    expert            the privileged planner (reads the episode's params; simulator only)
+    noisy_expert      the expert's plan, swerved on a fraction of decisions (DART-style)
+    route_follower    blind pure pursuit of the nav-app route (the no-camera baseline)
+    checkpoint:DIR    the newest checkpoint of training run DIR
+    bundle:DIR        an exported policy bundle (``python -m urbanvla_jax.export``)
+"""
+from __future__ import annotations
+
+from urbanvla_jax.policy import bundle, checkpoint
+from urbanvla_jax.policy.protocol import Policy
+from urbanvla_jax.sim import expert as expert_lib
+from urbanvla_jax.sim.route_follower import RouteFollower
+
+POLICIES = ("expert", "noisy_expert", "route_follower", "checkpoint:DIR", "bundle:DIR")
+NAMED = POLICIES[:3]
+PREFIXES = ("checkpoint:", "bundle:")
+
+
+def check_spec(spec: str, *, field: str = "policy", extra: tuple[str, ...] = ()) -> str:
+    """``spec`` when it names a policy (or one of ``extra``); else a ``ValueError`` listing them."""
+    if spec in NAMED + extra or any(spec.startswith(p) and len(spec) > len(p) for p in PREFIXES):
+        return spec
+    raise ValueError(f"{field}: expected one of {POLICIES + extra}, got {spec!r}")
+
+
+def make_policy(spec: str, *, num_waypoints: int = 8, seed: int = 0) -> Policy:
+    """The policy named by ``spec`` (``POLICIES``). ``num_waypoints``: N of the simulator
+    policies' trajectories; ``seed``: the noisy expert's swerves."""
+    check_spec(spec)
+    if spec == "expert":
+        return expert_lib.ExpertPolicy(num_waypoints=num_waypoints)
+    if spec == "noisy_expert":
+        return expert_lib.NoisyExpertPolicy(num_waypoints=num_waypoints, seed=seed)
+    if spec == "route_follower":
+        return RouteFollower(num_waypoints=num_waypoints)
+    if spec.startswith("checkpoint:"):
+        return checkpoint.load_policy(spec[len("checkpoint:"):])
+    return bundle.load_bundle(spec[len("bundle:"):])

@@ -1,0 +1,73 @@
+"""A learned policy at run time: camera history on the host, input transforms, one compiled act.
+
+``RuntimePolicy`` is the same object whether the act is the model applied to a checkpoint's
+params (``policy.checkpoint``) or a deserialized ``jax.export`` function (``policy.bundle``): the
+act is stateless, ``(inputs) -> (B, N, 3) trajectory`` in metres / radians, and the history it
+needs is kept here, outside it.
+"""
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from urbanvla_jax.policy import transforms
+from urbanvla_jax.policy.transforms import CameraHistory, InputSpec
+from urbanvla_jax.text.tokenizer import Tokenizer
+
+
+class RuntimePolicy:
+    """The ``Policy`` protocol around a stateless compiled act.
+
+    Args:
+      spec: how inputs are built (stored with the run or bundle).
+      tokenizer: the run's tokenizer.
+      act: ``inputs -> (B, N, 3)`` egocentric trajectory (x m, y m, yaw rad); ``inputs`` as
+        ``policy.transforms.policy_inputs``.
+      batch_size: the act's fixed batch (an exported function), or None for any batch. A smaller
+        batch is padded with copies of its first row, a larger one is split.
+
+    ``timings`` holds the seconds of the last call's stages: ``inputs`` (history, resize,
+    roadbook, tokens) and ``compute`` (the act, until its result is on the host).
+    """
+
+    def __init__(self, spec: InputSpec, tokenizer: Tokenizer, act: Callable[[dict], np.ndarray], *,
+                 batch_size: int | None = None):
+        self.spec, self.tokenizer, self.act = spec, tokenizer, act
+        self.batch_size = batch_size
+        self.history = CameraHistory(spec)
+        self.timings: dict[str, float] = {}
+
+    def reset(self, batch_size: int) -> None:
+        """Forgets the camera history (new episodes in all ``batch_size`` slots)."""
+        self.history.reset(batch_size)
+
+    def inputs(self, observation) -> dict[str, np.ndarray]:
+        """Model inputs for a batched observation (advances the camera history)."""
+        arrays = transforms.observation_arrays(observation, len(self.spec.azimuths))
+        self.history.push(arrays["images"])
+        return transforms.policy_inputs(self.spec, self.tokenizer, self.history, arrays)
+
+    def __call__(self, observation) -> np.ndarray:
+        """(B, N, 3) float32 egocentric trajectory for a batched observation."""
+        start = time.perf_counter()
+        inputs = self.inputs(observation)
+        built = time.perf_counter()
+        trajectory = self._run(inputs)
+        self.timings = {"inputs": built - start, "compute": time.perf_counter() - built}
+        return trajectory
+
+    def _run(self, inputs: dict[str, np.ndarray]) -> np.ndarray:
+        b = self.batch_size
+        rows = len(inputs["images"])
+        if b is None or rows == b:
+            return np.asarray(self.act(inputs), np.float32)
+        parts = []
+        for start in range(0, rows, b):
+            chunk = {k: v[start:start + b] for k, v in inputs.items()}
+            n = len(chunk["images"])
+            if n < b:
+                chunk = {k: np.concatenate([v, np.repeat(v[:1], b - n, axis=0)]) for k, v in chunk.items()}
+            parts.append(np.asarray(self.act(chunk), np.float32)[:n])
+        return np.concatenate(parts)

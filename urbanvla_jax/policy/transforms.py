@@ -1,0 +1,273 @@
+"""Observation -> model inputs, the one definition shared by the training pipeline and every policy.
+
+Training samples (``data.pipeline``) and deployed policies (checkpoint or exported bundle) build
+their model inputs with these functions from an ``InputSpec`` stored with the run, so what the
+model saw in training is what it sees on the robot (no train/serve skew):
+
+* the frame window: T frames ``frame_stride`` decisions apart, ending at the newest; frames
+  before the episode start are zeros, masked, at the times they would have had;
+* images resized to the model's (H, W) with area interpolation;
+* cameras: their azimuths (radians, CCW from the heading) padded to the model's C with a mask;
+* the roadbook at the (GNSS) pose: its text tokenized and right-padded to L tokens, and its
+  R egocentric waypoints (metres, x forward, y left).
+
+An observation batch has ``images`` (B, C, h, w, 3) uint8 (any h, w), ``gnss_pose`` (B, 3)
+world metres / radians, ``nav_route`` (B, M, 2) world metres (padded) and ``nav_route_len``
+(B,) valid points, as attributes (the simulator's ``Observation``) or mapping keys.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import cv2
+import numpy as np
+
+from urbanvla_jax.route.roadbook import make_roadbook
+from urbanvla_jax.text.tokenizer import Tokenizer
+
+OBSERVATION_KEYS = ("images", "gnss_pose", "nav_route", "nav_route_len")
+ROADBOOK_KEY = "roadbook"
+# The paper's roadbook: R = 20 egocentric waypoints every 2 m over the next 40 m of the route.
+ROADBOOK_HORIZON_M = 40.0
+ROADBOOK_STEP_M = 2.0
+MODEL_KEYS = ("images", "frame_mask", "frame_time", "azimuth", "camera_mask", "tokens", "token_mask")
+
+
+@dataclasses.dataclass(frozen=True)
+class InputSpec:
+    """How a policy's model inputs are made: stored with every checkpoint and bundle.
+
+    Attributes:
+      num_frames: T frames per decision (history + newest).
+      frame_stride: decisions between consecutive frames.
+      decision_dt_s: seconds between decisions (0.5 at 2 Hz).
+      image_size: (H, W) pixels of the model's images.
+      azimuths: (C_obs,) azimuths, radians CCW, of the observation's cameras in their order.
+      num_cameras: C of the model (>= C_obs; the rest are padded and masked).
+      max_tokens: L of the roadbook instruction.
+      roadbook_horizon_m, roadbook_step_m: the roadbook's extent and waypoint spacing, metres.
+      roadbook_token: whether the model reads the roadbook's waypoints (``roadbook``) besides its text.
+      num_waypoints: N waypoints of the trajectory.
+      trajectory_scale: (3,) scales (x m, y m, yaw rad) of the model's normalised trajectory.
+    """
+
+    num_frames: int
+    frame_stride: int
+    decision_dt_s: float
+    image_size: tuple[int, int]
+    azimuths: tuple[float, ...]
+    num_cameras: int
+    max_tokens: int
+    roadbook_horizon_m: float
+    roadbook_step_m: float
+    roadbook_token: bool
+    num_waypoints: int
+    trajectory_scale: tuple[float, float, float]
+
+    def __post_init__(self):
+        object.__setattr__(self, "image_size", tuple(int(s) for s in self.image_size))
+        object.__setattr__(self, "azimuths", tuple(float(a) for a in self.azimuths))
+        object.__setattr__(self, "trajectory_scale", tuple(float(s) for s in self.trajectory_scale))
+        for name in ("num_frames", "frame_stride", "num_cameras", "max_tokens", "num_waypoints"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"InputSpec.{name}: expected >= 1, got {getattr(self, name)}")
+        if len(self.image_size) != 2 or min(self.image_size) < 1:
+            raise ValueError(f"InputSpec.image_size: expected (H, W) >= 1, got {self.image_size}")
+        if not 1 <= len(self.azimuths) <= self.num_cameras:
+            raise ValueError(f"InputSpec.azimuths: expected 1..{self.num_cameras} cameras, got {len(self.azimuths)}")
+        if len(self.trajectory_scale) != 3 or min(self.trajectory_scale) <= 0:
+            raise ValueError(f"InputSpec.trajectory_scale: expected 3 positive scales, got {self.trajectory_scale}")
+        if not (self.decision_dt_s > 0 and self.roadbook_horizon_m > 0 and self.roadbook_step_m > 0):
+            raise ValueError("InputSpec.decision_dt_s, roadbook_horizon_m, roadbook_step_m: expected > 0, got "
+                             f"{self.decision_dt_s}, {self.roadbook_horizon_m}, {self.roadbook_step_m}")
+
+    @property
+    def num_roadbook_waypoints(self) -> int:
+        """R waypoints of the roadbook (horizon / step)."""
+        return int(round(self.roadbook_horizon_m / self.roadbook_step_m))
+
+    @property
+    def model_keys(self) -> tuple[str, ...]:
+        """Names of the model inputs, in a fixed order."""
+        return MODEL_KEYS + ((ROADBOOK_KEY,) if self.roadbook_token else ())
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> InputSpec:
+        """Inverse of ``to_dict``; unknown or missing keys are a ``ValueError`` naming them."""
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown, missing = sorted(set(data) - fields), sorted(fields - set(data))
+        if unknown or missing:
+            raise ValueError(f"input spec: unknown keys {unknown}, missing keys {missing}")
+        return cls(**data)
+
+    def input_shapes(self, batch: int) -> dict[str, tuple[tuple[int, ...], str]]:
+        """Model input name -> (shape, dtype name) for a batch of ``batch`` decisions."""
+        t, c, (h, w) = self.num_frames, self.num_cameras, self.image_size
+        shapes = {"images": ((batch, t, c, h, w, 3), "uint8"), "frame_mask": ((batch, t), "bool"),
+                  "frame_time": ((batch, t), "float32"), "azimuth": ((batch, c), "float32"),
+                  "camera_mask": ((batch, c), "bool"), "tokens": ((batch, self.max_tokens), "int32"),
+                  "token_mask": ((batch, self.max_tokens), "bool")}
+        if self.roadbook_token:
+            shapes[ROADBOOK_KEY] = ((batch, self.num_roadbook_waypoints, 2), "float32")
+        return shapes
+
+
+# ----------------------------------------------------------------------------- pure pieces
+
+def window_steps(t: int, num_frames: int, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """Steps of the frame window ending at step t (oldest first, (T,) int, clipped at 0) and
+    which of them exist ((T,) bool: step >= 0)."""
+    steps = t - stride * np.arange(num_frames - 1, -1, -1)
+    return np.maximum(steps, 0), steps >= 0
+
+
+def nominal_frame_times(num_frames: int, stride: int, decision_dt_s: float) -> np.ndarray:
+    """(T,) float32 seconds of the window's frames relative to the newest: -(T-1-j)·stride·dt."""
+    return (-(num_frames - 1 - np.arange(num_frames)) * stride * decision_dt_s).astype(np.float32)
+
+
+def resize_images(images: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(..., h, w, 3) uint8 -> (..., H, W, 3) with area interpolation (identity when equal)."""
+    if images.shape[-3:-1] == tuple(size):
+        return images
+    flat = images.reshape(-1, *images.shape[-3:])
+    out = np.stack([cv2.resize(im, (size[1], size[0]), interpolation=cv2.INTER_AREA) for im in flat])
+    return out.reshape(*images.shape[:-3], *size, 3)
+
+
+def camera_inputs(azimuths: Sequence[float], num_cameras: int) -> tuple[np.ndarray, np.ndarray]:
+    """(azimuth (C,) float32 radians, camera_mask (C,) bool) of cameras padded to the model's C."""
+    if len(azimuths) > num_cameras:
+        raise ValueError(f"cameras: the model takes at most {num_cameras}, got {len(azimuths)}")
+    azimuth = np.zeros((num_cameras,), np.float32)
+    azimuth[:len(azimuths)] = azimuths
+    return azimuth, np.arange(num_cameras) < len(azimuths)
+
+
+def pad_tokens(ids: Sequence[int], length: int, pad_id: int) -> tuple[np.ndarray, np.ndarray]:
+    """Right-pad (or truncate) ids to `length`: (tokens (L,) int32, mask (L,) bool)."""
+    ids = list(ids)[:length]
+    tokens = np.full((length,), pad_id, np.int32)
+    tokens[:len(ids)] = ids
+    return tokens, np.arange(length) < len(ids)
+
+
+def roadbook_inputs(route_xy: np.ndarray, pose: np.ndarray, tokenizer: Tokenizer, *, max_tokens: int,
+                    horizon_m: float, step_m: float, turns=None) -> dict[str, np.ndarray]:
+    """The roadbook's model inputs at `pose` (3,) on the world route `route_xy` (M, 2) metres.
+
+    Returns tokens (L,) int32 / token_mask (L,) bool (the instruction text, right-padded) and
+    roadbook (R, 2) float32 egocentric waypoints, metres. `turns`: as `make_roadbook` (None:
+    corner detection on the route).
+    """
+    roadbook = make_roadbook(route_xy, pose, horizon_m=horizon_m, step_m=step_m, turns=turns)
+    ids = tokenizer.encode(roadbook.text)
+    if len(ids) > max_tokens:
+        logging.warning("roadbook of %d tokens truncated to max_tokens=%d: %r", len(ids), max_tokens,
+                        roadbook.text)
+    tokens, token_mask = pad_tokens(ids, max_tokens, tokenizer.pad_id)
+    return {"tokens": tokens, "token_mask": token_mask, ROADBOOK_KEY: roadbook.waypoints.astype(np.float32)}
+
+
+# ----------------------------------------------------------------------------- a policy's inputs
+
+def observation_arrays(observation, num_cameras: int) -> dict[str, np.ndarray]:
+    """The numpy arrays of an observation batch (attributes or mapping keys, see the module doc),
+    checked: a missing or wrong-shaped field is a ``ValueError`` naming it and what was expected."""
+    get = observation.get if isinstance(observation, Mapping) else lambda k: getattr(observation, k, None)
+    arrays = {}
+    for key in OBSERVATION_KEYS:
+        value = get(key)
+        if value is None:
+            raise ValueError(f"observation.{key}: missing (expected fields {OBSERVATION_KEYS})")
+        arrays[key] = np.asarray(value)
+    images, pose = arrays["images"], arrays["gnss_pose"]
+    if images.ndim != 5 or images.shape[1] != num_cameras or images.shape[-1] != 3 or images.dtype != np.uint8:
+        raise ValueError(f"observation.images: expected (B, {num_cameras}, H, W, 3) uint8, "
+                         f"got {images.shape} {images.dtype}")
+    b = images.shape[0]
+    expected = {"gnss_pose": (b, 3), "nav_route_len": (b,)}
+    for key, shape in expected.items():
+        if arrays[key].shape != shape:
+            raise ValueError(f"observation.{key}: expected shape {shape}, got {arrays[key].shape}")
+    route = arrays["nav_route"]
+    if route.ndim != 3 or route.shape[0] != b or route.shape[2] != 2 or route.shape[1] < 2:
+        raise ValueError(f"observation.nav_route: expected ({b}, M >= 2, 2) metres, got {route.shape}")
+    if not np.all(np.isfinite(pose)) or not np.all(np.isfinite(route)):
+        raise ValueError("observation.gnss_pose / nav_route: expected finite values")
+    return arrays
+
+
+class CameraHistory:
+    """The last (T-1)·stride + 1 decisions' camera images of a batch of episodes (numpy, host side:
+    the compiled act stays stateless). ``push`` adds the newest frame; ``window`` gives the
+    model's T frames and their mask, as ``window_steps`` picks them in training."""
+
+    def __init__(self, spec: InputSpec):
+        self.spec = spec
+        self.span = (spec.num_frames - 1) * spec.frame_stride + 1
+        self.images: np.ndarray | None = None
+        self.seen = np.zeros((0,), np.int64)
+
+    def reset(self, batch_size: int) -> None:
+        """Forgets everything: new episodes in all ``batch_size`` slots."""
+        h, w = self.spec.image_size
+        self.images = np.zeros((batch_size, self.span, len(self.spec.azimuths), h, w, 3), np.uint8)
+        self.seen = np.zeros((batch_size,), np.int64)
+
+    def push(self, images: np.ndarray) -> None:
+        """Adds the newest frame (B, C_obs, h, w, 3) uint8 of every episode (resized to (H, W))."""
+        if self.images is None or self.images.shape[0] != images.shape[0]:
+            self.reset(images.shape[0])
+        self.images = np.roll(self.images, -1, axis=1)
+        self.images[:, -1] = resize_images(images, self.spec.image_size)
+        self.seen += 1
+
+    def window(self) -> tuple[np.ndarray, np.ndarray]:
+        """(images (B, T, C_obs, H, W, 3) uint8, frame_mask (B, T) bool) ending at the newest frame."""
+        spec = self.spec
+        frames, masks = [], []
+        for seen in self.seen:
+            newest = int(seen) - 1
+            steps, valid = window_steps(newest, spec.num_frames, spec.frame_stride)
+            frames.append(np.clip(self.span - 1 - (newest - steps), 0, self.span - 1))
+            masks.append(valid)
+        index = np.stack(frames)
+        picked = np.take_along_axis(self.images, index[:, :, None, None, None, None], axis=1)
+        mask = np.stack(masks)
+        return np.where(mask[:, :, None, None, None, None], picked, 0).astype(np.uint8), mask
+
+
+def policy_inputs(spec: InputSpec, tokenizer: Tokenizer, history: CameraHistory,
+                  arrays: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The model inputs (``spec.model_keys``, batch first) of a decision: the history's window
+    (the newest frame already pushed) and the roadbook of each episode's nav-app route at its
+    GNSS pose."""
+    images, frame_mask = history.window()
+    b, t = frame_mask.shape
+    padded = np.zeros((b, t, spec.num_cameras, *spec.image_size, 3), np.uint8)
+    padded[:, :, :images.shape[2]] = images
+    azimuth, camera_mask = camera_inputs(spec.azimuths, spec.num_cameras)
+    instructions = [
+        roadbook_inputs(route[: max(int(n), 2)].astype(np.float64), pose.astype(np.float64), tokenizer,
+                        max_tokens=spec.max_tokens, horizon_m=spec.roadbook_horizon_m,
+                        step_m=spec.roadbook_step_m)
+        for route, n, pose in zip(arrays["nav_route"], arrays["nav_route_len"], arrays["gnss_pose"])
+    ]
+    inputs = {
+        "images": padded,
+        "frame_mask": frame_mask,
+        "frame_time": np.broadcast_to(nominal_frame_times(t, spec.frame_stride, spec.decision_dt_s), (b, t)).copy(),
+        "azimuth": np.broadcast_to(azimuth, (b, spec.num_cameras)).copy(),
+        "camera_mask": np.broadcast_to(camera_mask, (b, spec.num_cameras)).copy(),
+    }
+    text_keys = ("tokens", "token_mask") + ((ROADBOOK_KEY,) if spec.roadbook_token else ())
+    inputs.update({k: np.stack([one[k] for one in instructions]) for k in text_keys})
+    return {k: inputs[k] for k in spec.model_keys}
+
