@@ -38,14 +38,6 @@ def test_route_follower_stops_at_the_route_end_and_handles_heading():
     np.testing.assert_allclose(traj[-1], [0.6, 0.0, 0.0], atol=1e-4)
 
 
-def test_make_policy_specs():
-    assert isinstance(evaluate.make_policy("route_follower"), evaluate.Policy)
-    assert isinstance(evaluate.make_policy("expert"), evaluate.PrivilegedPolicy)
-    for bad in ("random", "checkpoint:", "ckpt:/tmp/x"):
-        with pytest.raises(ValueError, match="policy"):
-            evaluate.make_policy(bad)
-
-
 def test_format_row_uses_spl_for_pointnav_and_sns_for_socialnav():
     result = {"policy": "expert", "task": "pointnav", "split": "test", "route_noise": "sim",
               "episodes": 50, "sr": 0.96, "spl": 0.9, "sns": 0.7, "cost": 0.25, "rc": 0.98}

@@ -79,8 +79,8 @@ class Checkpointer:
         self.manager = ocp.CheckpointManager(
             self.directory,
             options=ocp.CheckpointManagerOptions(
-                max_to_keep=keep, enable_async_checkpointing=async_save, create=not read_only,
-                read_only=read_only,
+                max_to_keep=None if read_only else keep, enable_async_checkpointing=async_save,
+                create=not read_only, read_only=read_only, save_interval_steps=0 if read_only else 1,
             ),
             # Named handlers, so that a fresh process can read metadata before any save.
             item_handlers={
@@ -169,6 +169,8 @@ class Checkpointer:
         (``config`` or ``policy``)."""
         for step in reversed(self.steps()):
             try:
+                if not (self.directory / str(step) / item).is_dir():
+                    continue                     # written without this item (an older run)
                 restored = self.manager.restore(step, args=ocp.args.Composite(**{item: ocp.args.JsonRestore()}))
             except Exception as e:  # noqa: BLE001 -- any read failure means "unusable checkpoint"
                 self._warn_unreadable(step, e)

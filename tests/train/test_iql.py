@@ -129,7 +129,7 @@ def test_iql_picks_good_actions_where_bc_averages():
 
 
 def _iql_batch(model_config, batch_size=2, num_tokens=6, seed=0):
-    """A random IQL batch with all inputs valid (shapes per CONTRACTS "Batches")."""
+    """A random IQL batch with all inputs valid (shapes as in the data.pipeline docstring)."""
     from urbanvla_jax.models.urbanvla import dummy_inputs
 
     rng = np.random.default_rng(seed)

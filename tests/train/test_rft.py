@@ -41,7 +41,7 @@ def test_warm_start_loads_the_sft_params_and_copies_q_into_the_target(tmp_path):
     init, _, _ = loop.create_state(sft_task, mesh, jax.random.key(0))
     saved = init(jax.random.key(123))        # other seed than any fresh RFT init
     checkpointer = Checkpointer(tmp_path, async_save=False)
-    checkpointer.save(1, saved, None, config_lib.to_json(sft_config), force=True)
+    loop.save_checkpoint(checkpointer, sft_task, 1, saved, None, config_lib.to_json(sft_config))
     checkpointer.close()
 
     rft_config = config_lib.load_config("configs/rft.py:tiny")

@@ -6,7 +6,7 @@ datasets mixed with weights (grain mix) -> this JAX process's shard -> threaded 
 batch. The iterator is a grain `DatasetIterator`: `get_state()` / `set_state()` (or orbax via
 `grain.checkpoint`) restore it exactly.
 
-A navigation sample at step t of an episode (keys as CONTRACTS.md "Batches", no batch dim; built
+A navigation sample at step t of an episode (no batch dim; built
 with `policy.transforms`, the functions a deployed policy builds its inputs with):
   images (T, C, H, W, 3) uint8   frames t-(T-1)s .. t (s = frame_stride); frames before the
                                  episode start are zeros and masked; cameras beyond the dataset's

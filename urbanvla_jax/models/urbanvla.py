@@ -17,7 +17,7 @@ Outputs: the final hidden state at the action token -> ``ActionHead`` -> traject
 ``value_layer`` -> value state (B, D) for the IQL Q / V heads; the LM head over the
 text positions for VideoQA; and greedy answer decoding with the KV cache.
 
-Input keys (the navigation batch of ``CONTRACTS.md``):
+Input keys (the navigation batch of ``data.pipeline``; built by ``policy.transforms``):
   images      (B, T, C, H, W, 3) uint8 RGB at ``config.image_size``;
   frame_mask  (B, T) bool, False for padded frames (before the episode start);
   frame_time  (B, T) float32 seconds relative to the newest frame (<= 0);

@@ -41,7 +41,7 @@ def route_follower_trajectory(gnss_pose, nav_route, nav_route_len, *, lookahead_
 
 
 class RouteFollower:
-    """Batched blind pure pursuit behind the `evaluate.Policy` protocol."""
+    """Batched blind pure pursuit behind the `policy.Policy` protocol."""
 
     def __init__(self, num_waypoints: int = 8):
         self._plan = jax.jit(jax.vmap(lambda p, r, n: route_follower_trajectory(

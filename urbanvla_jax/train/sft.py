@@ -1,8 +1,8 @@
 """Supervised fine-tuning (paper §III-C): loss = β · MSE(trajectory) + CE(VideoQA answers).
 
-A batch is ``{"navigation": navigation batch, "videoqa": VideoQA batch}`` (keys in
-CONTRACTS.md "Batches"); the VideoQA part may be absent (mixing ratio 0). The navigation loss is the
-MSE of normalised trajectories; VideoQA is next-token cross-entropy on the answer tokens
+A batch is ``{"navigation": navigation batch, "videoqa": VideoQA batch}`` (keys in the
+``data.pipeline`` module docstring); the VideoQA part may be absent (mixing ratio 0). The
+navigation loss is the MSE of normalised trajectories; VideoQA is next-token cross-entropy on the answer tokens
 only (``loss_mask``), the prompt being context.
 """
 from __future__ import annotations

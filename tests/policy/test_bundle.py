@@ -1,0 +1,173 @@
+"""Exported bundles: the checkpoint policy's trajectories from jax + numpy + tokenizers alone."""
+import json
+import shutil
+import subprocess
+import sys
+import textwrap
+
+import jax
+import numpy as np
+import pytest
+
+from urbanvla_jax import evaluate
+from urbanvla_jax import export as export_cli
+from urbanvla_jax.policy import bundle as bundle_lib
+from urbanvla_jax.policy import checkpoint as policy_checkpoint
+from urbanvla_jax.policy import export
+from urbanvla_jax.sim import env as env_lib
+from urbanvla_jax.sim import render as render_lib
+from urbanvla_jax.train import config as config_lib
+from urbanvla_jax.train import sft
+
+
+@pytest.fixture(scope="package")
+def bundle_dir(sft_run, tmp_path_factory):
+    workdir, _, _ = sft_run
+    out = tmp_path_factory.mktemp("bundles") / "tiny"
+    export_cli.main(["--workdir", str(workdir), "--out", str(out), "--batch", "2"])
+    return out
+
+
+def _drive(policy, observations):
+    policy.reset(len(observations[0].images))
+    return np.stack([policy(o) for o in observations])
+
+
+def test_bundle_in_a_fresh_process_equals_the_checkpoint_policy_without_model_code(sft_run, bundle_dir,
+                                                                                    observation, tmp_path):
+    workdir, _, _ = sft_run
+    # Three decisions, so that the camera history (T = 2 frames) matters.
+    observations = [observation(2, seed=s) for s in range(3)]
+    expected = _drive(policy_checkpoint.load_policy(workdir), observations)
+    np.savez(tmp_path / "obs.npz", **{f"{k}_{i}": getattr(o, k) for i, o in enumerate(observations)
+                                      for k in ("images", "gnss_pose", "nav_route", "nav_route_len")})
+    script = textwrap.dedent(f"""
+        import json, sys
+        import numpy as np
+        from urbanvla_jax.policy import load_bundle
+        data = np.load({str(tmp_path / "obs.npz")!r})
+        policy = load_bundle({str(bundle_dir)!r})
+        policy.reset(2)
+        out = [policy({{k: data[f"{{k}}_{{i}}"] for k in ("images", "gnss_pose", "nav_route", "nav_route_len")}})
+               for i in range(3)]
+        np.save({str(tmp_path / "out.npy")!r}, np.stack(out))
+        heavy = sorted(m for m in sys.modules if m.split(".")[0] == "flax"
+                       or m.startswith(("urbanvla_jax.models", "urbanvla_jax.train", "urbanvla_jax.data")))
+        print(json.dumps(heavy))
+    """)
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert json.loads(run.stdout.strip().splitlines()[-1]) == []
+    np.testing.assert_allclose(np.load(tmp_path / "out.npy"), expected, atol=1e-5, rtol=0)
+
+
+def test_bundle_describes_itself_and_reproduces_its_example(sft_run, bundle_dir):
+    _, config, _ = sft_run
+    policy = bundle_lib.load_bundle(bundle_dir)
+    manifest = policy.manifest
+    assert manifest["batch_size"] == 2 and manifest["platforms"] == ["cpu"] and manifest["jax_version"] == jax.__version__
+    assert manifest["source"]["step"] == 2
+    assert policy.spec == sft.input_spec(config, sft.model_config(config))
+    assert manifest["output_shape"] == [2, sft.model_config(config).num_waypoints, 3]
+    example, trajectory = policy.example()
+    policy.reset(2)
+    np.testing.assert_allclose(policy(example), trajectory, atol=manifest["example_tolerance"])
+
+
+def test_bundle_pads_a_smaller_batch_and_splits_a_larger_one(sft_run, bundle_dir, observation):
+    workdir, _, _ = sft_run
+    reference, exported = policy_checkpoint.load_policy(workdir), bundle_lib.load_bundle(bundle_dir)
+    for batch in (1, 3):
+        observations = [observation(batch, seed=s) for s in range(2)]
+        np.testing.assert_allclose(_drive(exported, observations), _drive(reference, observations), atol=1e-5)
+
+
+def _copy(bundle_dir, tmp_path):
+    target = tmp_path / "copy"
+    shutil.copytree(bundle_dir, target)
+    return target
+
+
+def test_bad_bundles_are_one_clear_error(bundle_dir, tmp_path):
+    with pytest.raises(bundle_lib.BundleError, match="not a directory"):
+        bundle_lib.load_bundle(tmp_path / "absent")
+    with pytest.raises(bundle_lib.BundleError, match="not for 'tpu'"):
+        bundle_lib.load_bundle(bundle_dir, platform="tpu")
+
+    broken = _copy(bundle_dir, tmp_path)
+    (broken / bundle_lib.TOKENIZER).unlink()
+    with pytest.raises(bundle_lib.BundleError, match="missing file tokenizer.json"):
+        bundle_lib.load_bundle(broken)
+
+    altered = _copy(bundle_dir, tmp_path / "a")
+    data = bytearray((altered / bundle_lib.PARAMS).read_bytes())
+    data[-8] ^= 0xFF
+    (altered / bundle_lib.PARAMS).write_bytes(bytes(data))
+    with pytest.raises(bundle_lib.BundleError, match="params.safetensors does not match its sha256"):
+        bundle_lib.load_bundle(altered)
+
+    other_jax = _copy(bundle_dir, tmp_path / "j")
+    manifest = json.loads((other_jax / bundle_lib.MANIFEST).read_text())
+    (other_jax / bundle_lib.MANIFEST).write_text(json.dumps({**manifest, "jax_version": "0.4.1"}))
+    with pytest.raises(bundle_lib.BundleError, match="exported with jax 0.4.1"):
+        bundle_lib.load_bundle(other_jax)
+
+    garbled = _copy(bundle_dir, tmp_path / "g")
+    (garbled / bundle_lib.MANIFEST).write_text("{not json")
+    with pytest.raises(bundle_lib.BundleError, match="bundle.json is not valid JSON"):
+        bundle_lib.load_bundle(garbled)
+
+
+def test_wrong_inputs_name_the_field(bundle_dir, observation):
+    policy = bundle_lib.load_bundle(bundle_dir)
+    good = observation(2)
+    with pytest.raises(ValueError, match=r"observation.images: expected \(B, 4, H, W, 3\) uint8"):
+        policy({**vars(good), "images": good.images[:, :3]})
+    with pytest.raises(ValueError, match="observation.nav_route_len: missing"):
+        policy({k: v for k, v in vars(good).items() if k != "nav_route_len"})
+    with pytest.raises(ValueError, match=r"observation.gnss_pose: expected shape \(2, 3\)"):
+        policy({**vars(good), "gnss_pose": np.zeros((2, 2))})
+    inputs = policy.inputs(good)
+    inputs["tokens"] = inputs["tokens"][:, :-1]
+    with pytest.raises(bundle_lib.BundleError, match="input tokens is"):
+        policy.compiled_act(inputs)
+
+
+def test_export_refuses_an_existing_folder_and_bad_options(sft_run, tmp_path):
+    workdir, _, _ = sft_run
+    occupied = tmp_path / "occupied"
+    occupied.mkdir()
+    (occupied / "config.json").write_text("{}")
+    with pytest.raises(ValueError, match="exists and is not an empty directory"):
+        export.export_bundle(occupied, *policy_checkpoint.restore(workdir)[:2])
+    assert [p.name for p in occupied.iterdir()] == ["config.json"]
+    with pytest.raises(SystemExit):
+        export_cli.main(["--workdir", str(workdir), "--out", str(tmp_path / "b"), "--platforms", "cpu,gameboy"])
+    assert not (tmp_path / "b").exists()
+
+
+def test_navfom7b_export_lowers_from_shapes_alone():
+    config = config_lib.load_config("configs/sft.py:navfom7b")
+    record = sft.policy_record(config, sft.model_config(config))
+    report = export.dry_run(record, batch=1, dtype="bfloat16", platforms=("cpu", "cuda", "tpu"))
+    assert set(report["platforms"]) == {"cpu", "cuda", "tpu"}
+    assert all(p["act_bytes"] > 10_000 for p in report["platforms"].values())
+    # Qwen2-7B (7.62 B) + DINOv2-L/14 (0.30 B) + SigLIP-so400m vision (0.41 B) + projector and heads.
+    assert 8.2e9 < report["num_params"] < 8.6e9
+    assert report["params_bytes"] == 2 * report["num_params"]
+    assert report["output_shape"] == [1, 8, 3]
+    assert report["input_shapes"]["images"] == ((1, 8, 4, 336, 336, 3), "uint8")
+
+
+def test_evaluate_drives_the_bundle_episode_for_episode_as_the_checkpoint(sft_run, bundle_dir):
+    workdir, _, _ = sft_run
+    env = env_lib.EnvConfig(task="pointnav", split="test", route_noise="app",
+                            camera=render_lib.CameraConfig(height=64, width=64))
+    results = [evaluate.evaluate(env, spec, 5, seed=10, batch=5, show_progress=False)
+               for spec in (f"checkpoint:{workdir}", f"bundle:{bundle_dir}")]
+    checkpoint_episodes, bundle_episodes = (r["per_episode"] for r in results)
+    assert [e["seed"] for e in bundle_episodes] == list(range(10, 15))
+    for a, b in zip(checkpoint_episodes, bundle_episodes):
+        assert a["steps"] == b["steps"] and a["reached_goal"] == b["reached_goal"]
+        assert a["driven_length_m"] == pytest.approx(b["driven_length_m"], abs=1e-4)
+        assert a["rc"] == pytest.approx(b["rc"], abs=1e-6)
