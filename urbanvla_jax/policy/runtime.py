@@ -54,11 +54,12 @@ class RuntimePolicy:
         start = time.perf_counter()
         inputs = self.inputs(observation)
         built = time.perf_counter()
-        trajectory = self._run(inputs)
+        trajectory = self.run(inputs)
         self.timings = {"inputs": built - start, "compute": time.perf_counter() - built}
         return trajectory
 
-    def _run(self, inputs: dict[str, np.ndarray]) -> np.ndarray:
+    def run(self, inputs: dict[str, np.ndarray]) -> np.ndarray:
+        """(B, N, 3) trajectories of stacked model inputs (any B; the act's batch is padded or split)."""
         b = self.batch_size
         rows = len(inputs["images"])
         if b is None or rows == b:
