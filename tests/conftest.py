@@ -1,4 +1,5 @@
-"""Test-wide setup: 8 host CPU devices so that mesh tests run on one machine.
+"""Test-wide setup: 8 host CPU devices so that mesh tests run on one machine; a tiny run's
+checkpoint and an observation batch shared by the policy, serving and deployment tests.
 
 The flag must be set before JAX initialises its backends, hence at import time
 of the first conftest.
@@ -9,3 +10,60 @@ _FLAG = "--xla_force_host_platform_device_count=8"
 if _FLAG not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FLAG).strip()
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+# Imported after the flags above: JAX reads them when it first initialises.
+import types
+
+import jax
+import numpy as np
+import pytest
+
+from urbanvla_jax.checkpoint import Checkpointer
+from urbanvla_jax.parallel import mesh as mesh_lib
+from urbanvla_jax.train import config as config_lib
+from urbanvla_jax.train import loop, sft
+
+
+def _save_run(workdir, config, task, rng_seed: int, params_fn=None, step: int = 2):
+    """One checkpoint of ``task`` written as the training loop writes it; returns the state."""
+    mesh = mesh_lib.make_mesh({"data": 1}, jax.devices()[:1])
+    init, _, _ = loop.create_state(task, mesh, jax.random.key(0))
+    state = init(jax.random.key(rng_seed))
+    if params_fn is not None:
+        state = state.replace(params=params_fn(state.params, mesh))
+    checkpointer = Checkpointer(workdir, async_save=False)
+    loop.save_checkpoint(checkpointer, task, step, state, None, config_lib.to_json(config))
+    checkpointer.close()
+    return state
+
+
+@pytest.fixture(scope="session")
+def sft_run(tmp_path_factory):
+    """(workdir, config, state) of a tiny SFT run with one checkpoint (random params)."""
+    workdir = tmp_path_factory.mktemp("sft_run")
+    config = config_lib.load_config("configs/sft.py:tiny")
+    state = _save_run(workdir, config, sft.make_task(config, make_data=lambda: None), rng_seed=123)
+    return workdir, config, state
+
+
+def straight_route_observation(batch: int, seed: int = 0):
+    """Four random 64x64 cameras and a straight nav-app route 30 m ahead of the agent, heading +x."""
+    rng = np.random.default_rng(seed)
+    route = np.zeros((batch, 16, 2))
+    route[:, :, 0] = np.linspace(0.0, 30.0, 16)
+    return types.SimpleNamespace(
+        images=rng.integers(0, 256, (batch, 4, 64, 64, 3), dtype=np.uint8),
+        gnss_pose=np.zeros((batch, 3)),
+        nav_route=route,
+        nav_route_len=np.full((batch,), 16),
+    )
+
+
+@pytest.fixture
+def observation():
+    return straight_route_observation
+
+
+@pytest.fixture
+def save_run():
+    return _save_run

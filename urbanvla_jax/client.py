@@ -13,6 +13,7 @@ stops. ``RemotePolicy`` puts one client per episode behind the ``Policy`` protoc
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import itertools
 import time
 
@@ -23,6 +24,7 @@ from websockets.sync.client import ClientConnection, connect
 from urbanvla_jax import wire
 
 OBSERVATION_KEYS = ("images", "gnss_pose", "nav_route", "nav_route_len")
+TURNS_KEY = "turns"          # optional: (K, 3) the app's turns, world x, y metres and +1 left / -1 right
 
 
 class ServerError(RuntimeError):
@@ -53,6 +55,7 @@ class PolicyClient:
         self.metadata: dict | None = None
         self.last_timings: dict | None = None
         self._connection: ClientConnection | None = None
+        self._open = contextlib.ExitStack()
         self._ids = itertools.count()
         self._failures = 0
         self._next_attempt = 0.0
@@ -67,14 +70,14 @@ class PolicyClient:
             raise ConnectionError(f"{self.url}: not connected (next attempt in {self._next_attempt - now:.2f} s)")
         headers = {"Authorization": f"Bearer {self.token}"} if self.token else None
         try:
-            connection = connect(self.url, additional_headers=headers, open_timeout=self.timeout_s,
-                                 max_size=self.max_message_bytes, compression=None, proxy=None)
+            connection = self._open.enter_context(connect(
+                self.url, additional_headers=headers, open_timeout=self.timeout_s, max_size=self.max_message_bytes,
+                compression=None, proxy=None))
             metadata = wire.unpack(connection.recv(timeout=self.timeout_s))
         except (OSError, TimeoutError, WebSocketException, wire.WireError) as e:
             self._failed()
             raise ConnectionError(f"{self.url}: cannot connect ({type(e).__name__}: {e})") from None
         if not isinstance(metadata, dict) or metadata.get("type") != "metadata":
-            connection.close()
             self._failed()
             raise ConnectionError(f"{self.url}: the server did not introduce itself with metadata")
         self._connection, self.metadata, self._failures = connection, metadata, 0
@@ -87,11 +90,10 @@ class PolicyClient:
         self._failures += 1
 
     def _drop(self) -> None:
-        if self._connection is not None:
-            try:
-                self._connection.close()
-            except (OSError, WebSocketException):
-                pass
+        try:
+            self._open.close()
+        except (OSError, WebSocketException):
+            pass
         self._connection = None
 
     def close(self) -> None:
@@ -126,7 +128,8 @@ class PolicyClient:
         missing = [k for k in OBSERVATION_KEYS if k not in observation]
         if missing:
             raise ValueError(f"observation: missing fields {missing} (expected {OBSERVATION_KEYS})")
-        batched = {k: _batched(k, np.asarray(observation[k])) for k in OBSERVATION_KEYS}
+        keys = OBSERVATION_KEYS + ((TURNS_KEY,) if observation.get(TURNS_KEY) is not None else ())
+        batched = {k: _batched(k, np.asarray(observation[k])) for k in keys}
         reply = self._call({"type": "infer", "observation": batched})
         self.last_timings = reply.get("timings_ms")
         return np.asarray(reply["trajectory"], np.float32)
@@ -138,7 +141,7 @@ class PolicyClient:
 
 def _batched(key: str, value: np.ndarray) -> np.ndarray:
     """The field with its leading batch axis of 1 (added when absent)."""
-    unbatched_ndim = {"images": 4, "gnss_pose": 1, "nav_route": 2, "nav_route_len": 0}[key]
+    unbatched_ndim = {"images": 4, "gnss_pose": 1, "nav_route": 2, "nav_route_len": 0, TURNS_KEY: 2}[key]
     return value[None] if value.ndim == unbatched_ndim else value
 
 

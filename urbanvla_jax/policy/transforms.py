@@ -13,7 +13,9 @@ model saw in training is what it sees on the robot (no train/serve skew):
 
 An observation batch has ``images`` (B, C, h, w, 3) uint8 (any h, w), ``gnss_pose`` (B, 3)
 world metres / radians, ``nav_route`` (B, M, 2) world metres (padded) and ``nav_route_len``
-(B,) valid points, as attributes (the simulator's ``Observation``) or mapping keys.
+(B,) valid points, as attributes (the simulator's ``Observation``) or mapping keys; optionally
+``turns`` (B, K, 3): a navigation app's turns as world x, y metres and +1 left / -1 right, rows
+of NaN padding (they replace corner detection for the next-turn cue).
 """
 from __future__ import annotations
 
@@ -25,10 +27,11 @@ from typing import Any
 import cv2
 import numpy as np
 
-from urbanvla_jax.route.roadbook import make_roadbook
+from urbanvla_jax.route.roadbook import Turn, make_roadbook
 from urbanvla_jax.text.tokenizer import Tokenizer
 
 OBSERVATION_KEYS = ("images", "gnss_pose", "nav_route", "nav_route_len")
+TURNS_KEY = "turns"
 ROADBOOK_KEY = "roadbook"
 # The paper's roadbook: R = 20 egocentric waypoints every 2 m over the next 40 m of the route.
 ROADBOOK_HORIZON_M = 40.0
@@ -201,7 +204,20 @@ def observation_arrays(observation, num_cameras: int) -> dict[str, np.ndarray]:
         raise ValueError(f"observation.nav_route: expected ({b}, M >= 2, 2) metres, got {route.shape}")
     if not np.all(np.isfinite(pose)) or not np.all(np.isfinite(route)):
         raise ValueError("observation.gnss_pose / nav_route: expected finite values")
+    turns = get(TURNS_KEY)
+    if turns is not None:
+        turns = np.asarray(turns, np.float64)
+        if turns.ndim != 3 or turns.shape[0] != b or turns.shape[2] != 3:
+            raise ValueError(f"observation.turns: expected ({b}, K, 3) x, y metres and +1 / -1, got {turns.shape}")
+        arrays[TURNS_KEY] = turns
     return arrays
+
+
+def app_turns(rows: np.ndarray) -> list[Turn] | None:
+    """The ``Turn`` list of one episode's ``turns`` rows (K, 3) (NaN rows skipped); None if empty."""
+    turns = [Turn("left" if d > 0 else "right", position_xy=(float(x), float(y)))
+             for x, y, d in rows if np.isfinite(x) and np.isfinite(y) and d != 0]
+    return turns or None
 
 
 class CameraHistory:
@@ -254,11 +270,12 @@ def policy_inputs(spec: InputSpec, tokenizer: Tokenizer, history: CameraHistory,
     padded = np.zeros((b, t, spec.num_cameras, *spec.image_size, 3), np.uint8)
     padded[:, :, :images.shape[2]] = images
     azimuth, camera_mask = camera_inputs(spec.azimuths, spec.num_cameras)
+    turns = arrays.get(TURNS_KEY)
     instructions = [
         roadbook_inputs(route[: max(int(n), 2)].astype(np.float64), pose.astype(np.float64), tokenizer,
                         max_tokens=spec.max_tokens, horizon_m=spec.roadbook_horizon_m,
-                        step_m=spec.roadbook_step_m)
-        for route, n, pose in zip(arrays["nav_route"], arrays["nav_route_len"], arrays["gnss_pose"])
+                        step_m=spec.roadbook_step_m, turns=None if turns is None else app_turns(turns[b]))
+        for b, (route, n, pose) in enumerate(zip(arrays["nav_route"], arrays["nav_route_len"], arrays["gnss_pose"]))
     ]
     inputs = {
         "images": padded,

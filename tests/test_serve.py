@@ -1,0 +1,133 @@
+"""The policy server and its client, on loopback only, every wait bounded."""
+import time
+
+import numpy as np
+import pytest
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.client import connect
+
+from urbanvla_jax import client as client_lib
+from urbanvla_jax import serve, wire
+from urbanvla_jax.policy import checkpoint as policy_checkpoint
+
+
+@pytest.fixture(scope="module")
+def checkpoint_policy(sft_run):
+    return policy_checkpoint.load_policy(sft_run[0])
+
+
+@pytest.fixture
+def server(checkpoint_policy):
+    def start(**options):
+        thread = serve.PolicyServer(checkpoint_policy, name="checkpoint:tiny", port=options.pop("port", 0),
+                                    **options).start_in_thread()
+        started.append(thread)
+        return thread
+
+    started = []
+    yield start
+    for thread in started:
+        thread.stop()
+
+
+def _one(observation, b):
+    return {k: getattr(observation, k)[b] for k in ("images", "gnss_pose", "nav_route", "nav_route_len")}
+
+
+def test_served_trajectories_equal_the_in_process_policy(server, sft_run, observation):
+    thread = server()
+    robot = client_lib.PolicyClient(thread.url, timeout_s=30.0)
+    reference = policy_checkpoint.load_policy(sft_run[0])
+    reference.reset(1)
+    robot.reset()
+    assert robot.metadata["cameras"] == 4 and robot.metadata["image_size"] == [64, 64]
+    assert robot.metadata["decision_hz"] == 2.0 and robot.metadata["policy"] == "checkpoint:tiny"
+    for seed in range(3):                              # the history carries over decisions
+        obs = observation(1, seed=seed)
+        np.testing.assert_allclose(robot.infer(_one(obs, 0)), reference(obs)[0], atol=1e-5)
+    assert set(robot.last_timings) == {"decode", "inputs", "queue", "compute", "encode"}
+    robot.reset()                                      # a new episode: the history is cleared
+    reference.reset(1)
+    obs = observation(1, seed=7)
+    np.testing.assert_allclose(robot.infer(_one(obs, 0)), reference(obs)[0], atol=1e-5)
+    robot.close()
+
+
+def test_concurrent_robots_are_batched_into_one_call(server, observation):
+    thread = server(batch_wait_s=0.05)
+    remote = client_lib.RemotePolicy(thread.url, timeout_s=30.0)
+    remote.reset(4)
+    obs = observation(4)
+    for _ in range(3):
+        assert remote(obs).shape == (4, 8, 3)
+    assert max(thread.server.batch_sizes) > 1
+    remote.close()
+
+
+def test_a_token_is_required_when_set(server, observation):
+    thread = server(token="s3cret")
+    with pytest.raises(ConnectionError, match="cannot connect"):
+        client_lib.PolicyClient(thread.url, timeout_s=5.0).reset()
+    with pytest.raises(ConnectionError, match="cannot connect"):
+        client_lib.PolicyClient(thread.url, token="wrong", timeout_s=5.0).reset()
+    good = client_lib.PolicyClient(thread.url, token="s3cret", timeout_s=30.0)
+    assert good.infer(_one(observation(1), 0)).shape == (8, 3)
+    good.close()
+
+
+def test_bad_clients_do_not_disturb_a_good_one(server, checkpoint_policy, observation):
+    thread = server(max_message_bytes=256 * 1024)
+    good = client_lib.PolicyClient(thread.url, timeout_s=30.0)
+    good.reset()
+    obs = observation(1)
+    first = good.infer(_one(obs, 0))
+
+    with connect(thread.url, open_timeout=5, compression=None) as raw:
+        wire.unpack(raw.recv(timeout=5))                                       # metadata
+        raw.send(b"\xc1\xc1 not msgpack")
+        assert wire.unpack(raw.recv(timeout=5))["type"] == "error"
+        raw.send(wire.pack({"type": "infer", "id": 1, "observation": {**_one(obs, 0), "images": obs.images[:, :3]}}))
+        reply = wire.unpack(raw.recv(timeout=30))
+        assert reply["type"] == "error" and reply["field"] == "observation.images" and reply["id"] == 1
+        raw.send(wire.pack({"type": "infer", "id": 2, "observation": _one(obs, 0)})[:-100])   # truncated
+        assert wire.unpack(raw.recv(timeout=5))["type"] == "error"
+        raw.send(wire.pack({"type": "launch", "id": 3}))
+        assert wire.unpack(raw.recv(timeout=5))["field"] == "type"
+        assert good.infer(_one(observation(1, seed=1), 0)).shape == (8, 3)     # in between: served
+    with connect(thread.url, open_timeout=5, compression=None, max_size=None) as big:
+        wire.unpack(big.recv(timeout=5))
+        big.send(b"\x00" * (512 * 1024))                                      # over the limit
+        with pytest.raises(ConnectionClosed) as closed:
+            big.recv(timeout=5)
+        assert closed.value.rcvd.code == 1009
+    again = client_lib.PolicyClient(thread.url, timeout_s=30.0)
+    again.reset()
+    np.testing.assert_allclose(again.infer(_one(obs, 0)), first, atol=1e-6)    # the server is intact
+    good.close()
+    again.close()
+
+
+def test_a_dead_server_is_an_error_within_the_timeout_and_the_client_reconnects(server, observation):
+    thread = server()
+    port = thread.server.port
+    robot = client_lib.PolicyClient(thread.url, timeout_s=0.5, backoff_s=(0.05, 0.2))
+    robot.reset()
+    obs = _one(observation(1), 0)
+    robot.timeout_s = 30.0
+    robot.infer(obs)                                   # compiled
+    robot.timeout_s = 0.5
+    thread.stop()
+    start = time.monotonic()
+    with pytest.raises(ConnectionError):
+        robot.infer(obs)
+    assert time.monotonic() - start < 0.6
+    server(port=port)                                  # back on the same port
+    deadline = time.monotonic() + 10.0
+    while True:
+        try:
+            assert robot.infer(obs).shape == (8, 3)
+            break
+        except ConnectionError:
+            assert time.monotonic() < deadline, "the client did not reconnect"
+            time.sleep(0.05)
+    robot.close()

@@ -1,0 +1,177 @@
+"""Real-world positions into the policy's frame: WGS-84 routes (GPX, GeoJSON) and GNSS (NMEA) in ENU.
+
+The world frame of a drive is a local east-north-up tangent plane at an origin (latitude,
+longitude, altitude; by default the route's first point): x east, y north, metres (pymap3d's
+``geodetic2enu``). Yaw is counter-clockwise from east, radians, so a GNSS course over ground
+(degrees clockwise from true north) c is the yaw pi/2 - radians(c).
+
+* ``load_route``: a map app's export. GPX: the first track's points (else the first route's);
+  route points whose name or description says "left" / "right" are the app's turns. GeoJSON:
+  the first LineString (or MultiLineString) feature; Point features with a ``maneuver`` (or
+  ``instruction``) property naming left / right are the turns.
+* ``parse_fix``: one NMEA sentence (GGA: position and fix quality; RMC: position, validity,
+  course and speed) as a ``Fix``; other sentences and invalid fixes give None.
+"""
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import math
+from pathlib import Path
+
+import gpxpy
+import numpy as np
+import pymap3d
+import pynmea2
+
+from urbanvla_jax.route.roadbook import Turn
+
+
+@dataclasses.dataclass(frozen=True)
+class Origin:
+    """The ENU frame's origin: degrees, degrees, metres."""
+    lat_deg: float
+    lon_deg: float
+    alt_m: float = 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class GeoRoute:
+    """A route in WGS-84: (M, 3) latitude, longitude (degrees), altitude (metres); the app's turns
+    as (latitude, longitude, direction)."""
+    points: np.ndarray
+    turns: tuple[tuple[float, float, str], ...] = ()
+
+    def origin(self) -> Origin:
+        lat, lon, alt = self.points[0]
+        return Origin(float(lat), float(lon), float(alt))
+
+    def enu(self, origin: Origin) -> tuple[np.ndarray, list[Turn] | None]:
+        """((M, 2) route metres in the ENU frame of ``origin``, the turns at their ENU positions or
+        None when the app gave none)."""
+        xy = to_enu(self.points[:, 0], self.points[:, 1], self.points[:, 2], origin)
+        turns = [Turn(direction, position_xy=tuple(to_enu(lat, lon, origin.alt_m, origin).tolist()))
+                 for lat, lon, direction in self.turns]
+        return xy, turns or None
+
+
+def to_enu(lat_deg, lon_deg, alt_m, origin: Origin) -> np.ndarray:
+    """(..., 2) east, north metres of WGS-84 positions in the ENU frame of ``origin``."""
+    e, n, _ = pymap3d.geodetic2enu(np.asarray(lat_deg, np.float64), np.asarray(lon_deg, np.float64),
+                                   np.asarray(alt_m, np.float64), origin.lat_deg, origin.lon_deg, origin.alt_m)
+    return np.stack([np.asarray(e), np.asarray(n)], -1)
+
+
+def _direction(text: str | None) -> str | None:
+    words = (text or "").lower()
+    if "left" in words and "right" not in words:
+        return "left"
+    if "right" in words and "left" not in words:
+        return "right"
+    return None
+
+
+def _checked(points: list, path: Path) -> np.ndarray:
+    array = np.asarray(points, np.float64)
+    if array.ndim != 2 or len(array) < 2 or not np.all(np.isfinite(array)):
+        raise ValueError(f"route {path}: expected at least 2 finite points, got {len(points)}")
+    if np.any(np.abs(array[:, 0]) > 90) or np.any(np.abs(array[:, 1]) > 180):
+        raise ValueError(f"route {path}: latitudes must be in [-90, 90] and longitudes in [-180, 180] degrees")
+    return array
+
+
+def _gpx(path: Path) -> GeoRoute:
+    try:
+        gpx = gpxpy.parse(path.read_text())
+    except gpxpy.gpx.GPXException as e:
+        raise ValueError(f"route {path}: not a GPX file ({e})") from None
+    points = [[p.latitude, p.longitude, p.elevation or 0.0]
+              for track in gpx.tracks[:1] for segment in track.segments for p in segment.points]
+    route_points = [p for r in gpx.routes[:1] for p in r.points]
+    if not points:
+        points = [[p.latitude, p.longitude, p.elevation or 0.0] for p in route_points]
+    turns = tuple((p.latitude, p.longitude, d) for p in route_points
+                  if (d := _direction(p.name) or _direction(p.description)) is not None)
+    return GeoRoute(_checked(points, path), turns)
+
+
+def _geojson(path: Path) -> GeoRoute:
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"route {path}: not JSON ({e})") from None
+    features = data.get("features", [data]) if isinstance(data, dict) else []
+    line, turns = None, []
+    for feature in features:
+        geometry = feature.get("geometry") or {}
+        kind, coordinates = geometry.get("type"), geometry.get("coordinates")
+        if line is None and kind == "LineString":
+            line = coordinates
+        elif line is None and kind == "MultiLineString":
+            line = [c for part in coordinates for c in part]
+        elif kind == "Point":
+            props = feature.get("properties") or {}
+            direction = _direction(str(props.get("maneuver", props.get("instruction", ""))))
+            if direction is not None:
+                turns.append((float(coordinates[1]), float(coordinates[0]), direction))
+    if line is None:
+        raise ValueError(f"route {path}: no LineString feature")
+    points = [[c[1], c[0], c[2] if len(c) > 2 else 0.0] for c in line]   # GeoJSON is lon, lat[, alt]
+    return GeoRoute(_checked(points, path), tuple(turns))
+
+
+def load_route(path: str | Path) -> GeoRoute:
+    """The route of a ``.gpx`` or ``.geojson`` / ``.json`` file (``ValueError`` naming the file otherwise)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"route {path}: no such file")
+    suffix = path.suffix.lower()
+    if suffix == ".gpx":
+        return _gpx(path)
+    if suffix in (".geojson", ".json"):
+        return _geojson(path)
+    raise ValueError(f"route {path}: expected a .gpx or .geojson file")
+
+
+@dataclasses.dataclass(frozen=True)
+class Fix:
+    """One GNSS fix: position (degrees, metres), UTC time of day (seconds) and, from RMC, course
+    over ground (degrees clockwise from true north) and speed (m/s)."""
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+    time_s: float
+    course_deg: float | None = None
+    speed_mps: float | None = None
+
+
+def _seconds(t: datetime.time | None) -> float:
+    if t is None:
+        return math.nan
+    return t.hour * 3600 + t.minute * 60 + t.second + t.microsecond / 1e6
+
+
+def parse_fix(sentence: str) -> Fix | None:
+    """The fix of a GGA or RMC sentence; None for other sentences, no fix, or a bad checksum."""
+    try:
+        message = pynmea2.parse(sentence.strip(), check=True)
+    except (pynmea2.ParseError, ValueError, AttributeError):
+        return None
+    if isinstance(message, pynmea2.types.talker.GGA):
+        if not message.gps_qual or message.latitude is None or not message.lat:
+            return None
+        return Fix(message.latitude, message.longitude, float(message.altitude or 0.0), _seconds(message.timestamp))
+    if isinstance(message, pynmea2.types.talker.RMC):
+        if message.status != "A" or not message.lat:
+            return None
+        course = float(message.true_course) if message.true_course not in (None, "") else None
+        speed = float(message.spd_over_grnd) * 0.514444 if message.spd_over_grnd not in (None, "") else None
+        return Fix(message.latitude, message.longitude, 0.0, _seconds(message.timestamp), course, speed)
+    return None
+
+
+def course_to_yaw(course_deg: float) -> float:
+    """ENU yaw (radians CCW from east, wrapped to (-pi, pi]) of a course over ground (degrees CW from north)."""
+    yaw = math.pi / 2 - math.radians(course_deg)
+    return math.atan2(math.sin(yaw), math.cos(yaw))
