@@ -5,7 +5,7 @@
     python -m urbanvla_jax.deploy --server ws://GPU_HOST:8000 --robot cameras \\
         --cameras 0,1,2,3 --gnss /dev/ttyUSB0 --route route.gpx [--origin LAT,LON[,ALT]]
     common: [--gnss NMEA_LOG] [--route route.gpx|route.geojson] [--dry-run] [--record DIR]
-            [--rate-hz 2] [--max-decisions K] [--json OUT]
+            [--rate-hz 2] [--max-step-m 1.5] [--max-decisions K] [--json OUT]
 
 Each decision: read the cameras (front, left, right, rear: OpenCV device indices, video files
 or RTSP URLs; or the simulator's renders with ``--robot sim``) and the GNSS pose (NMEA from a
@@ -92,14 +92,14 @@ class Actuator(Protocol):
 class LoggingActuator:
     """Prints one JSON line per command (the ``--dry-run`` actuator)."""
 
-    def __init__(self, stream=sys.stdout):
+    def __init__(self, stream=None):
         self.stream = stream
 
     def command(self, trajectory: np.ndarray) -> None:
-        print(json.dumps({"command": np.round(trajectory, 3).tolist()}), file=self.stream, flush=True)
+        print(json.dumps({"command": np.round(trajectory, 3).tolist()}), file=self.stream or sys.stdout, flush=True)
 
     def stop(self, reason: str) -> None:
-        print(json.dumps({"stop": reason}), file=self.stream, flush=True)
+        print(json.dumps({"stop": reason}), file=self.stream or sys.stdout, flush=True)
 
 
 class SimRobot:
@@ -351,7 +351,7 @@ def drive_sim(args, client: PolicyClient) -> list[dict]:
     recorder = _recorder(args, client, period)
     for episode, seed in enumerate(range(args.seed, args.seed + args.episodes)):
         robot = SimRobot(config, seed, num_waypoints=client.metadata["num_waypoints"] if client.metadata else 8)
-        driver = Driver(client, robot, period_s=period, max_step_m=config.max_step_m, dry_run=args.dry_run)
+        driver = Driver(client, robot, period_s=period, max_step_m=args.max_step_m, dry_run=args.dry_run)
         _reset(client)
         for tick in range(args.max_decisions or 10**9):
             if robot.done:
@@ -384,7 +384,7 @@ def drive_cameras(args, client: PolicyClient) -> list[dict]:
     route, turns = geo_route.enu(origin)
     cameras = [OpenCVCamera(s, clock) for s in args.cameras.split(",")]
     gnss = NmeaGnss(args.gnss, origin, clock, replay=Path(args.gnss).is_file() and not args.gnss.startswith("/dev/"))
-    driver = Driver(client, LoggingActuator(), period_s=period, dry_run=args.dry_run)
+    driver = Driver(client, LoggingActuator(), period_s=period, max_step_m=args.max_step_m, dry_run=args.dry_run)
     recorder = _recorder(args, client, period)
     signal.signal(signal.SIGUSR1, lambda *_: driver.mark_contact())
     size = tuple(client.metadata["image_size"]) if client.metadata else None
@@ -448,6 +448,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     parser.add_argument("--route", default="", help="GPX or GeoJSON route (WGS-84)")
     parser.add_argument("--origin", default="", help="LAT,LON[,ALT] of the ENU frame (default: the route's start)")
     parser.add_argument("--rate-hz", type=float, default=2.0)
+    parser.add_argument("--max-step-m", type=float, default=env_lib.EnvConfig().max_step_m,
+                        help="trajectories are cut to this path length, metres")
     parser.add_argument("--max-decisions", type=int, default=0, help="stop after this many decisions (0: none)")
     parser.add_argument("--dry-run", action="store_true", help="print the commands, execute none")
     parser.add_argument("--record", default="", help="write the drive as a teleop episode dataset here")
@@ -459,8 +461,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     parser.add_argument("--episodes", type=int, default=1)
     parser.add_argument("--image-size", type=int, default=64)
     args = parser.parse_args(argv)
-    if args.rate_hz <= 0 or args.episodes < 1:
-        parser.error("--rate-hz: expected > 0; --episodes: expected >= 1")
+    if args.rate_hz <= 0 or args.episodes < 1 or args.max_step_m <= 0:
+        parser.error("--rate-hz, --max-step-m: expected > 0; --episodes: expected >= 1")
     if args.dry_run and not args.max_decisions:
         parser.error("--dry-run: needs --max-decisions (nothing moves, so no episode ends by itself)")
     client = _connect(args, timeout_s=1.0 / args.rate_hz)

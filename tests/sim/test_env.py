@@ -271,3 +271,14 @@ def test_bad_config_values_raise():
         env.EnvConfig(route_noise="gps")
     with pytest.raises(ValueError, match="seeds"):
         env.make_params(CONFIG, [])
+
+
+def test_follow_poses_heads_along_the_last_moving_segment_when_waypoints_repeat():
+    # 1 m along +x then 1 m along +y; the path cut at 1.5 m repeats its cut point. The agent ends
+    # halfway up the second leg heading +y, as when the path goes on beyond 1.5 m.
+    pose = jnp.zeros(3)
+    cut = jnp.array([[1.0, 0.0, 0.0], [1.0, 0.5, 1.5708], [1.0, 0.5, 1.5708]])
+    longer = jnp.array([[1.0, 0.0, 0.0], [1.0, 1.0, 1.5708], [1.0, 2.0, 1.5708]])
+    for trajectory in (cut, longer):
+        final = np.asarray(env.follow_poses(pose, trajectory, 1.5, 5))[-1]
+        np.testing.assert_allclose(final, [1.0, 0.5, np.pi / 2], atol=1e-4)

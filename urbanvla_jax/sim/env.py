@@ -366,6 +366,10 @@ def follow_poses(pose, trajectory, max_step_m: float, substeps: int):
     x = jnp.interp(s, arc, pts[:, 0])
     y = jnp.interp(s, arc, pts[:, 1])
     idx = jnp.clip(jnp.searchsorted(arc, s, side="left") - 1, 0, seg.shape[0] - 1)
+    # A zero-length segment (repeated waypoints, e.g. a path cut at max_step_m) has no tangent:
+    # take the last segment of positive length at or before it.
+    last_moving = jax.lax.cummax(jnp.where(seg > 0.0, jnp.arange(seg.shape[0]), 0))
+    idx = last_moving[idx]
     d = pts[1:] - pts[:-1]
     tangent = jnp.arctan2(d[idx, 1], d[idx, 0])
     # Forward or reversing: the heading (tangent or tangent + pi) closer to the waypoint's yaw.
