@@ -23,25 +23,13 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from urbanvla_jax.checkpoint import Checkpointer
-from urbanvla_jax.parallel import mesh as mesh_lib
+from untrained_run import write_untrained_run
 from urbanvla_jax.policy import bundle, checkpoint, export
 from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import render as render_lib
 from urbanvla_jax.train import config as config_lib
-from urbanvla_jax.train import loop, sft
 
 WARMUP = 3
-
-
-def write_random_run(config, workdir: Path) -> None:
-    """One checkpoint of ``config``'s SFT task with freshly initialised params."""
-    task = sft.make_task(config, make_data=lambda: None)
-    mesh = mesh_lib.make_mesh({"data": 1}, jax.devices()[:1])
-    init, _, _ = loop.create_state(task, mesh, jax.random.key(0))
-    checkpointer = Checkpointer(workdir, async_save=False)
-    loop.save_checkpoint(checkpointer, task, 1, init(jax.random.key(config.seed)), None, config_lib.to_json(config))
-    checkpointer.close()
 
 
 def observations(image_size: int, batch: int):
@@ -86,7 +74,7 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         workdir = Path(tmp) / "run"
-        write_random_run(config, workdir)
+        write_untrained_run(config, workdir)
         record, params, _ = checkpoint.restore(workdir)
         reference = checkpoint.CheckpointPolicy(record, params)
         for batch in (int(b) for b in args.batches.split(",")):

@@ -54,6 +54,14 @@ def test_the_bundle_runtime_imports_no_model_or_training_code():
     assert bad == []
 
 
+def test_the_robot_side_client_needs_no_jax():
+    for name in ("client.py", "wire.py"):
+        imported = [m for m, _ in _imports(PACKAGE / name)]
+        assert not [m for m in imported if m.startswith(("jax", "flax", "urbanvla_jax.policy", "urbanvla_jax.models"))]
+        assert all(m.startswith(("numpy", "msgpack", "websockets", "urbanvla_jax.wire", "concurrent", "contextlib",
+                                 "itertools", "time", "__future__", "typing")) for m in imported), imported
+
+
 def test_the_package_imports_its_own_modules_at_module_level_only():
     local = [(str(p.relative_to(PACKAGE)), name) for p in _modules()
              for name, at_top in _imports(p) if not at_top and name.startswith("urbanvla_jax")]

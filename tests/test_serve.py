@@ -93,6 +93,9 @@ def test_bad_clients_do_not_disturb_a_good_one(server, checkpoint_policy, observ
         assert wire.unpack(raw.recv(timeout=5))["type"] == "error"
         raw.send(wire.pack({"type": "launch", "id": 3}))
         assert wire.unpack(raw.recv(timeout=5))["field"] == "type"
+        raw.send(wire.pack({"type": "infer", "id": 4, "timeout_ms": 1e-3, "observation": vars(obs)}))
+        shed = wire.unpack(raw.recv(timeout=30))                              # nobody waits: not computed
+        assert shed["type"] == "error" and shed["field"] == "timeout_ms" and shed["id"] == 4, shed
         assert good.infer(_one(observation(1, seed=1), 0)).shape == (8, 3)     # in between: served
     with connect(thread.url, open_timeout=5, compression=None, max_size=None) as big:
         wire.unpack(big.recv(timeout=5))

@@ -53,7 +53,8 @@ class PolicyClient:
         self.url, self.token, self.timeout_s = url, token, timeout_s
         self.backoff_s, self.max_message_bytes = backoff_s, max_message_bytes
         self.metadata: dict | None = None
-        self.last_timings: dict | None = None
+        self.last_timings: dict | None = None      # the server's stages of the last reply, ms
+        self.last_batch: int | None = None         # requests stacked with the last one
         self._connection: ClientConnection | None = None
         self._open = contextlib.ExitStack()
         self._ids = itertools.count()
@@ -130,8 +131,8 @@ class PolicyClient:
             raise ValueError(f"observation: missing fields {missing} (expected {OBSERVATION_KEYS})")
         keys = OBSERVATION_KEYS + ((TURNS_KEY,) if observation.get(TURNS_KEY) is not None else ())
         batched = {k: _batched(k, np.asarray(observation[k])) for k in keys}
-        reply = self._call({"type": "infer", "observation": batched})
-        self.last_timings = reply.get("timings_ms")
+        reply = self._call({"type": "infer", "observation": batched, "timeout_ms": 1e3 * self.timeout_s})
+        self.last_timings, self.last_batch = reply.get("timings_ms"), reply.get("batch")
         return np.asarray(reply["trajectory"], np.float32)
 
     def reset(self) -> None:

@@ -8,8 +8,9 @@ robot, with its own camera history. On connect the server sends
 ``{"type": "metadata", ...}``: the policy spec, camera azimuths, image size, frames, stride,
 decision rate, waypoints. Then each request gets one reply:
 
-    {"type": "infer", "id": ID, "observation": {images (1, C, H, W, 3) uint8, gnss_pose (1, 3),
-     nav_route (1, M, 2), nav_route_len (1,)}}  ->  {"type": "trajectory", "id": ID,
+    {"type": "infer", "id": ID, "timeout_ms": T (optional: drop the request if not computed by
+     then), "observation": {images (1, C, H, W, 3) uint8, gnss_pose (1, 3), nav_route (1, M, 2),
+     nav_route_len (1,), turns (1, K, 3) optional}}  ->  {"type": "trajectory", "id": ID,
      "trajectory": (N, 3) float32 (egocentric x, y metres, yaw radians), "batch": k,
      "timings_ms": {decode, inputs, queue, compute, encode}}
     {"type": "reset", "id": ID}  ->  {"type": "reset", "id": ID}     (a new episode: history cleared)
@@ -18,8 +19,9 @@ A request that is malformed or of the wrong shape gets ``{"type": "error", "id",
 and the connection goes on; other robots never notice. A message over ``--max-message-mb`` closes
 that connection only (websocket code 1009). Requests from several robots that arrive together
 are stacked into one call of the compiled act (up to ``--max-batch``, waiting at most
-``--batch-wait-ms`` for company); inputs are built and the act runs in worker threads, so the
-event loop only moves bytes. With ``--token`` (or ``URBANVLA_SERVE_TOKEN``) a client must send
+``--batch-wait-ms`` for company), padded to the next power of two so that only log2(max batch)
+programs exist, each compiled before the server accepts its first robot; inputs are built and
+the act runs in worker threads, so the event loop only moves bytes. With ``--token`` (or ``URBANVLA_SERVE_TOKEN``) a client must send
 ``Authorization: Bearer <token>``. The server binds to localhost unless ``--host`` says otherwise.
 """
 from __future__ import annotations
@@ -54,6 +56,7 @@ class _Request:
     inputs: dict
     future: asyncio.Future
     queued: float
+    deadline: float          # perf_counter time after which the robot no longer waits
 
 
 class PolicyServer:
@@ -85,6 +88,18 @@ class PolicyServer:
         self._server = None
         self._started = threading.Event()
         self.batch_sizes: list[int] = []
+
+    def buckets(self) -> list[int]:
+        """The batch sizes the act is called with: powers of two up to ``max_batch`` (and it)."""
+        sizes = [1 << i for i in range(self.max_batch.bit_length()) if 1 << i < self.max_batch]
+        return sizes + [self.max_batch]
+
+    def warm_up(self) -> None:
+        """Compiles the act for every bucket (on blank inputs), so no robot waits for a compile."""
+        shapes = self.policy.spec.input_shapes(1)
+        blank = {k: np.zeros(shape, dtype) for k, (shape, dtype) in shapes.items()}
+        for size in self.buckets():
+            self.policy.run({k: np.repeat(v, size, axis=0) for k, v in blank.items()})
 
     def metadata(self) -> dict:
         spec = self.policy.spec
@@ -130,7 +145,9 @@ class PolicyServer:
             inputs = await loop.run_in_executor(self._inputs, self._build_inputs, history, observation)
             built = time.perf_counter()
             future = loop.create_future()
-            await self._queue.put(_Request(inputs, future, built))
+            budget = request.get("timeout_ms")
+            deadline = start + float(budget) / 1e3 if isinstance(budget, (int, float)) and budget > 0 else float("inf")
+            await self._queue.put(_Request(inputs, future, built, deadline))
             trajectory, batch, queue_s, compute_s = await future
             body = {"type": "trajectory", "id": request_id, "trajectory": trajectory, "batch": batch}
             encode_start = time.perf_counter()
@@ -167,7 +184,15 @@ class PolicyServer:
                 except asyncio.TimeoutError:
                     break
             started = time.perf_counter()
-            stacked = {k: np.concatenate([r.inputs[k] for r in batch]) for k in batch[0].inputs}
+            for r in batch:                      # shed what nobody waits for any more
+                if r.deadline < started:
+                    r.future.set_exception(ValueError("timeout_ms: the request's deadline passed in the queue; dropped"))
+            batch = [r for r in batch if not r.future.done()]
+            if not batch:
+                continue
+            size = next(b for b in self.buckets() if b >= len(batch))
+            rows = [r.inputs for r in batch] + [batch[0].inputs] * (size - len(batch))
+            stacked = {k: np.concatenate([one[k] for one in rows]) for k in batch[0].inputs}
             try:
                 trajectories = await loop.run_in_executor(self._compute, self.policy.run, stacked)
             except Exception as e:  # noqa: BLE001 -- the requests get the error; the server goes on
@@ -186,6 +211,7 @@ class PolicyServer:
     async def serve_forever(self, stop: asyncio.Event | None = None) -> None:
         """Listens until ``stop`` is set (or forever)."""
         self._queue = asyncio.Queue()
+        await asyncio.get_running_loop().run_in_executor(self._compute, self.warm_up)
         batcher = asyncio.create_task(self._batcher())
         async with serve(self._handle, self.host, self.port, process_request=self._authorize,
                          max_size=self.max_message_bytes, compression=None) as server:
@@ -198,7 +224,7 @@ class PolicyServer:
             finally:
                 batcher.cancel()
 
-    def start_in_thread(self, timeout_s: float = 30.0) -> "ServerThread":
+    def start_in_thread(self, timeout_s: float = 120.0) -> "ServerThread":
         """Runs the server in a background thread (for tests, benches and notebooks)."""
         thread = ServerThread(self)
         thread.start()
