@@ -104,7 +104,10 @@ def test_sim_through_the_server_equals_in_process_evaluate(served, sft_run):
                            "--rate-hz", "0.05", "--max-step-m", "1000"])
     env = env_lib.EnvConfig(task="pointnav", split="test", route_noise="app",
                             camera=render_lib.CameraConfig(height=64, width=64))
-    expected = evaluate.rollout(env, seeds, policy_checkpoint.load_policy(sft_run[0]))
+    # The server computes each robot at batch 1; XLA's CPU matmuls round differently at other batch
+    # sizes, so the in-process reference runs each episode at batch 1 too.
+    reference = policy_checkpoint.load_policy(sft_run[0])
+    expected = [evaluate.rollout(env, [seed], reference)[0] for seed in seeds]
     for got, want in zip(records, expected):
         assert got["seed"] == want["seed"] and got["steps"] == want["steps"] and got["stops"] == 0
         assert got["route_completion"] == pytest.approx(want["route_completion"], abs=1e-6)
