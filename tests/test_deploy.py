@@ -5,6 +5,7 @@ import json
 import math
 
 import numpy as np
+import cv2
 import pynmea2
 import pymap3d
 import pytest
@@ -24,7 +25,7 @@ ORIGIN = (48.1372, 11.5756, 520.0)          # a pavement in Munich
 @pytest.fixture(scope="module")
 def served(sft_run):
     thread = serve.PolicyServer(policy_checkpoint.load_policy(sft_run[0]), name="checkpoint:tiny",
-                                port=0).start_in_thread()
+                                port=0, max_batch=1).start_in_thread()
     yield thread
     thread.stop()
 
@@ -71,7 +72,7 @@ def test_stale_or_missing_sensors_stop_the_robot_before_asking_the_server():
 
 
 def test_a_server_killed_mid_drive_stops_the_robot_within_a_decision_and_it_resumes(sft_run):
-    thread = serve.PolicyServer(policy_checkpoint.load_policy(sft_run[0]), port=0).start_in_thread()
+    thread = serve.PolicyServer(policy_checkpoint.load_policy(sft_run[0]), port=0, max_batch=1).start_in_thread()
     port = thread.server.port
     client = PolicyClient(thread.url, timeout_s=30.0, backoff_s=(0.05, 0.1))
     client.reset()
@@ -82,7 +83,7 @@ def test_a_server_killed_mid_drive_stops_the_robot_within_a_decision_and_it_resu
     thread.stop()
     decision = driver.step(_reading(0.5), 0.5)
     assert decision.stop.startswith("server:") and actuator.events[-1][0] == "stop"
-    thread = serve.PolicyServer(policy_checkpoint.load_policy(sft_run[0]), port=port).start_in_thread()
+    thread = serve.PolicyServer(policy_checkpoint.load_policy(sft_run[0]), port=port, max_batch=1).start_in_thread()
     client.timeout_s = 30.0
     resumed = None
     for tick in range(2, 40):
@@ -211,3 +212,24 @@ def test_the_logging_actuator_prints_json():
     out = io.StringIO()
     deploy.LoggingActuator(out).stop("gnss: no fix")
     assert json.loads(out.getvalue()) == {"stop": "gnss: no fix"}
+
+
+def test_video_files_nmea_and_gpx_drive_the_camera_robot_dry_run(served, tmp_path, capsys):
+    videos = []
+    for c in range(4):                                   # 3 s of 10 fps video per camera
+        path = tmp_path / f"camera{c}.avi"
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (64, 64))
+        for f in range(30):
+            writer.write(np.full((64, 64, 3), (40 * c + 3 * f) % 256, np.uint8))
+        writer.release()
+        videos.append(str(path))
+    _gpx(tmp_path / "r.gpx", ORIGIN)
+    _nmea_walk(tmp_path / "walk.nmea", ORIGIN, seconds=4.0)
+    deploy.main(["--server", served.url, "--robot", "cameras", "--cameras", ",".join(videos),
+                 "--gnss", str(tmp_path / "walk.nmea"), "--route", str(tmp_path / "r.gpx"), "--dry-run",
+                 "--max-decisions", "4"])
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
+    commands = [line["command"] for line in lines if "command" in line]
+    # The first decision may come before the cameras' first frames; then the robot drives.
+    assert len(commands) >= 3 and all(np.shape(c) == (8, 3) for c in commands)
+    assert all("camera" in line["stop"] for line in lines if "stop" in line)

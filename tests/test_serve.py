@@ -19,8 +19,8 @@ def checkpoint_policy(sft_run):
 @pytest.fixture
 def server(checkpoint_policy):
     def start(**options):
-        thread = serve.PolicyServer(checkpoint_policy, name="checkpoint:tiny", port=options.pop("port", 0),
-                                    **options).start_in_thread()
+        options = {"port": 0, "max_batch": 1, **options}
+        thread = serve.PolicyServer(checkpoint_policy, name="checkpoint:tiny", **options).start_in_thread()
         started.append(thread)
         return thread
 
@@ -54,7 +54,7 @@ def test_served_trajectories_equal_the_in_process_policy(server, sft_run, observ
 
 
 def test_concurrent_robots_are_batched_into_one_call(server, observation):
-    thread = server(batch_wait_s=0.05)
+    thread = server(batch_wait_s=0.05, max_batch=4)
     remote = client_lib.RemotePolicy(thread.url, timeout_s=30.0)
     remote.reset(4)
     obs = observation(4)

@@ -144,24 +144,35 @@ class SimRobot:
 
 class OpenCVCamera:
     """One camera: an OpenCV device index, a video file or a stream URL, read in its own thread
-    (the newest frame and the loop-clock time it arrived)."""
+    (the newest frame and the loop-clock time it arrived). A video file plays at its frame rate,
+    as a camera would deliver it; at its end the frames age and the loop stops the robot."""
 
     def __init__(self, source: str, clock):
         self.source = source
         self.capture = cv2.VideoCapture(int(source) if source.isdigit() else source)
         if not self.capture.isOpened():
             raise ValueError(f"cameras: cannot open {source!r}")
+        fps = self.capture.get(cv2.CAP_PROP_FPS) if Path(source).is_file() else 0.0
+        self.frame_period_s = 1.0 / fps if fps > 0 else 0.0
         self.clock, self.frame, self.stamp = clock, None, -math.inf
-        self._lock = threading.Lock()
-        threading.Thread(target=self._grab, daemon=True, name=f"camera-{source}").start()
+        self._lock, self._closed = threading.Lock(), threading.Event()
+        self._thread = threading.Thread(target=self._grab, daemon=True, name=f"camera-{source}")
+        self._thread.start()
 
     def _grab(self) -> None:
-        while True:
+        while not self._closed.is_set():
             ok, bgr = self.capture.read()
             if not ok:
-                return                                           # the stamp ages: the loop stops
+                break
             with self._lock:
                 self.frame, self.stamp = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), self.clock()
+            self._closed.wait(self.frame_period_s)
+        self.capture.release()
+
+    def close(self) -> None:
+        """Stops reading and releases the device or file."""
+        self._closed.set()
+        self._thread.join(5.0)
 
     def latest(self) -> tuple[np.ndarray | None, float]:
         with self._lock:
@@ -382,11 +393,21 @@ def drive_cameras(args, client: PolicyClient) -> list[dict]:
     geo_route = geo.load_route(args.route)
     origin = _origin(args, geo_route)
     route, turns = geo_route.enu(origin)
+    _reset(client)                                    # connect: the metadata gives the image size
     cameras = [OpenCVCamera(s, clock) for s in args.cameras.split(",")]
     gnss = NmeaGnss(args.gnss, origin, clock, replay=Path(args.gnss).is_file() and not args.gnss.startswith("/dev/"))
+    try:
+        return _camera_loop(args, client, cameras, gnss, route, turns, period, clock)
+    finally:
+        for camera in cameras:
+            camera.close()
+
+
+def _camera_loop(args, client, cameras, gnss, route, turns, period, clock) -> list[dict]:
     driver = Driver(client, LoggingActuator(), period_s=period, max_step_m=args.max_step_m, dry_run=args.dry_run)
     recorder = _recorder(args, client, period)
-    signal.signal(signal.SIGUSR1, lambda *_: driver.mark_contact())
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGUSR1, lambda *_: driver.mark_contact())
     size = tuple(client.metadata["image_size"]) if client.metadata else None
     next_tick = clock()
     for _ in range(args.max_decisions or 10**9):

@@ -13,7 +13,7 @@ from urbanvla_jax import evaluate
 from urbanvla_jax import export as export_cli
 from urbanvla_jax.policy import bundle as bundle_lib
 from urbanvla_jax.policy import checkpoint as policy_checkpoint
-from urbanvla_jax.policy import export
+from urbanvla_jax.policy import export, registry
 from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import render as render_lib
 from urbanvla_jax.train import config as config_lib
@@ -163,11 +163,28 @@ def test_evaluate_drives_the_bundle_episode_for_episode_as_the_checkpoint(sft_ru
     workdir, _, _ = sft_run
     env = env_lib.EnvConfig(task="pointnav", split="test", route_noise="app",
                             camera=render_lib.CameraConfig(height=64, width=64))
-    results = [evaluate.evaluate(env, spec, 5, seed=10, batch=5, show_progress=False)
-               for spec in (f"checkpoint:{workdir}", f"bundle:{bundle_dir}")]
-    checkpoint_episodes, bundle_episodes = (r["per_episode"] for r in results)
-    assert [e["seed"] for e in bundle_episodes] == list(range(10, 15))
+    seeds = list(range(10, 15))
+    checkpoint_episodes, bundle_episodes = (
+        evaluate.rollout(env, seeds, registry.make_policy(spec))
+        for spec in (f"checkpoint:{workdir}", f"bundle:{bundle_dir}"))
+    assert [e["seed"] for e in bundle_episodes] == seeds
     for a, b in zip(checkpoint_episodes, bundle_episodes):
         assert a["steps"] == b["steps"] and a["reached_goal"] == b["reached_goal"]
         assert a["driven_length_m"] == pytest.approx(b["driven_length_m"], abs=1e-4)
-        assert a["rc"] == pytest.approx(b["rc"], abs=1e-6)
+        assert a["route_completion"] == pytest.approx(b["route_completion"], abs=1e-6)
+
+
+def test_a_bfloat16_bundle_drives_close_to_float32(sft_run, tmp_path, observation):
+    workdir, _, _ = sft_run
+    export_cli.main(["--workdir", str(workdir), "--out", str(tmp_path / "bf16"), "--dtype", "bfloat16"])
+    low = bundle_lib.load_bundle(tmp_path / "bf16")
+    assert low.manifest["dtype"] == "bfloat16"
+    assert {str(np.asarray(x).dtype) for x in jax.tree.leaves(low.params)} == {"bfloat16"}
+    example, trajectory = low.example()
+    low.reset(1)
+    np.testing.assert_allclose(low(example), trajectory, atol=low.manifest["example_tolerance"])
+    reference = policy_checkpoint.load_policy(workdir)
+    obs = observation(1)
+    low.reset(1)
+    reference.reset(1)
+    np.testing.assert_allclose(low(obs), reference(obs), atol=0.1)
