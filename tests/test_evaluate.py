@@ -8,6 +8,7 @@ import pytest
 
 from urbanvla_jax import evaluate
 from urbanvla_jax.sim import env as env_lib
+from urbanvla_jax.sim import render as render_lib
 from urbanvla_jax.sim import route_follower
 
 follow = jax.jit(route_follower.route_follower_trajectory)
@@ -136,3 +137,10 @@ def test_cli_end_to_end_on_c_turn(tmp_path):
         assert key in saved
     assert saved["episodes"] == 2 and len(saved["per_episode"]) == 2
     assert saved["sr"] == result["sr"] == 1.0
+
+
+def test_the_result_records_the_image_size_the_cameras_rendered():
+    config = env_lib.EnvConfig(task="pointnav", split="test", render=False,
+                               camera=render_lib.CameraConfig(height=32, width=32))
+    result = evaluate.evaluate(config, "route_follower", 1, seed=3, batch=1, show_progress=False)
+    assert result["image_size"] == [32, 32]

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib
 import os
 import sys
 
@@ -23,16 +22,22 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from urbanvla_jax.models import hf
+from urbanvla_jax.models import hf, qwen2, vit
 
 
 def _qualified(cls: type) -> str:
     return f"{cls.__module__}.{cls.__qualname__}"
 
 
+# The only classes a converted checkpoint may name: what ``hf.load_pretrained`` builds. Nothing
+# else named in the file is imported or called.
+CLASSES = {_qualified(c): c for c in (qwen2.Qwen2ForCausalLM, qwen2.Qwen2Config, vit.ViT, vit.ViTConfig)}
+
+
 def _resolve(qualified: str) -> type:
-    module_name, _, name = qualified.rpartition(".")
-    return getattr(importlib.import_module(module_name), name)
+    if qualified not in CLASSES:
+        raise ValueError(f"module: {qualified!r} is not a class this converter writes; expected one of {sorted(CLASSES)}")
+    return CLASSES[qualified]
 
 
 def module_description(module, hf_dir: str) -> dict:

@@ -7,13 +7,21 @@ uninterrupted run would), ``config`` (the resolved config as JSON), and, for a p
 ``policy`` (JSON: the model config, the input spec and the tokenizer; ``urbanvla_jax.policy``).
 Saves are asynchronous; the manager keeps the last ``keep`` steps. ``<workdir>/config.json``
 always holds the config of the latest run on the workdir.
+
+Checkpoints are checked, not trusted: once a step is on disk, the sha256 of every one of its
+files goes to ``<workdir>/checkpoint_digests/<step>.json``; a restore verifies them first. A
+checkpoint that fails the check or does not read is moved aside, whole, to
+``<workdir>/checkpoints_damaged/`` (never deleted), and the run falls back to the previous one.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
+import shutil
 import signal
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +38,23 @@ def _leaf_shapes(tree) -> dict[str, tuple[int, ...]]:
     """'/'-joined path -> shape of every array-like leaf (dataclass fields and dict keys alike)."""
     flat, _ = jax.tree_util.tree_flatten_with_path(tree)
     return {path_to_str(p): tuple(getattr(x, "shape", ())) for p, x in flat}
+
+
+DIGESTS = "checkpoint_digests"
+DAMAGED = "checkpoints_damaged"
+
+
+def step_digest(step_dir: Path) -> dict[str, str]:
+    """sha256 of every file under a checkpoint's step directory, by relative path."""
+    digests = {}
+    for path in sorted(p for p in step_dir.rglob("*") if p.is_file()):
+        with open(path, "rb") as f:
+            digests[str(path.relative_to(step_dir))] = hashlib.file_digest(f, "sha256").hexdigest()
+    return digests
+
+
+class DamagedCheckpoint(ValueError):
+    """A checkpoint's files differ from the digest written when it was saved."""
 
 
 class ModelShapeError(ValueError):
@@ -74,6 +99,7 @@ class Checkpointer:
             raise ValueError(f"keep: expected >= 1, got {keep}")
         self.workdir = Path(workdir).expanduser().resolve()
         self.directory = self.workdir / "checkpoints"
+        self.read_only = read_only
         if read_only and not self.directory.is_dir():
             raise ValueError(f"{field}: no checkpoint in {self.directory} (not a training run's directory)")
         self.manager = ocp.CheckpointManager(
@@ -115,7 +141,55 @@ class Checkpointer:
             items["params"] = ocp.args.StandardSave(params)
         if policy is not None:
             items["policy"] = ocp.args.JsonSave(policy)
+        self.manager.wait_until_finished()          # the previous save is whole: digest it
+        self.write_digests()
         return self.manager.save(step, args=ocp.args.Composite(**items), force=force)
+
+    def _digest_path(self, step: int) -> Path:
+        return self.workdir / DIGESTS / f"{step}.json"
+
+    def write_digests(self) -> None:
+        """Digests of the finished checkpoints that have none; drops those of removed steps."""
+        steps = set(self.steps())
+        folder = self.workdir / DIGESTS
+        folder.mkdir(exist_ok=True)
+        for step in steps:
+            path = self._digest_path(step)
+            if not path.exists():
+                tmp = path.with_suffix(".tmp")
+                tmp.write_text(json.dumps(step_digest(self.directory / str(step))))
+                tmp.replace(path)
+        for path in folder.glob("*.json"):
+            if path.stem.isdigit() and int(path.stem) not in steps:
+                path.unlink()
+
+    def verify(self, step: int) -> None:
+        """``DamagedCheckpoint`` naming the first file of checkpoint ``step`` whose bytes changed
+        since it was saved (a step saved without a digest, e.g. killed before it, is not checked)."""
+        path = self._digest_path(step)
+        if not path.exists():
+            return
+        saved, now = json.loads(path.read_text()), step_digest(self.directory / str(step))
+        for name in sorted(set(saved) | set(now)):
+            if saved.get(name) != now.get(name):
+                what = "missing" if name not in now else "unexpected" if name not in saved else "altered"
+                raise DamagedCheckpoint(f"{self.directory / str(step) / name} is {what} since the checkpoint was saved")
+
+    def quarantine(self, step: int, error: Exception) -> None:
+        """Moves checkpoint ``step`` (and its digest) aside to ``checkpoints_damaged/`` and forgets it;
+        in a read-only checkpointer only warns."""
+        if self.read_only:
+            self._warn_unreadable(step, error)
+            return
+        target = self.workdir / DAMAGED / f"{step}-{time.strftime('%Y%m%dT%H%M%S')}"
+        target.parent.mkdir(exist_ok=True)
+        shutil.move(str(self.directory / str(step)), str(target))
+        digest = self._digest_path(step)
+        if digest.exists():
+            shutil.move(str(digest), str(target / "digest.json"))
+        self.manager.reload()
+        log.warning("checkpoint %s is damaged (%s: %s); moved to %s, falling back to the previous one",
+                    self.directory / str(step), type(error).__name__, error, target)
 
     def check_compatible(self, step: int, abstract_state) -> None:
         """ValueError when checkpoint ``step`` holds arrays of other shapes than ``abstract_state``."""
@@ -137,24 +211,28 @@ class Checkpointer:
         a ``ValueError``.
         """
         wanted = _leaf_shapes(abstract_state)
+        damaged = []
         for step in reversed(self.steps()):
             items: dict[str, Any] = {"state": ocp.args.StandardRestore(abstract_state)}
             if data_iterator is not None:
                 items["data"] = grain.checkpoint.CheckpointRestore(data_iterator)
             try:
+                self.verify(step)
                 saved = self._saved_shapes(step)
                 _check_shapes(self.workdir, step, saved, wanted)
                 restored = self.manager.restore(step, args=ocp.args.Composite(**items))
             except ModelShapeError:
                 raise
             except Exception as e:  # noqa: BLE001 -- any read failure means "unusable checkpoint"
-                self._warn_unreadable(step, e)
+                self.quarantine(step, e)
+                damaged.append(step)
                 continue
             return restored["state"], step
-        if self.steps():
+        if damaged:
             raise ValueError(
-                f"workdir {self.workdir}: none of the checkpoints {self.steps()} in {self.directory} "
-                "is readable; remove them or use another --workdir"
+                f"workdir {self.workdir}: none of the checkpoints {sorted(damaged)} is readable (moved to "
+                f"{self.workdir / DAMAGED}); the run does not restart from scratch on its own: use another "
+                "--workdir, or move them back"
             )
         return None
 
@@ -182,6 +260,7 @@ class Checkpointer:
         """The array item ``item`` (``state`` or ``params``) of checkpoint ``step``, read onto the
         shardings of ``abstract_tree`` (``jax.ShapeDtypeStruct`` leaves) and nothing else;
         ``ModelShapeError`` when the saved arrays are of other shapes."""
+        self.verify(step)
         metadata = self.manager.item_metadata(step)[item]
         if metadata is None:
             raise FileNotFoundError(f"no {item!r} item in {self.directory / str(step)}")
@@ -190,11 +269,13 @@ class Checkpointer:
         return restored[item]
 
     def wait(self) -> None:
-        """Blocks until pending asynchronous saves are on disk."""
+        """Blocks until pending asynchronous saves are on disk (and digested)."""
         self.manager.wait_until_finished()
+        if not self.read_only:
+            self.write_digests()
 
     def close(self) -> None:
-        self.manager.wait_until_finished()
+        self.wait()
         self.manager.close()
 
 

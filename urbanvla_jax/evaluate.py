@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import logging
 import os
 from collections.abc import Sequence
 
@@ -34,6 +35,7 @@ from urbanvla_jax.sim import expert as expert_lib
 from urbanvla_jax.sim import metrics as metrics_lib
 from urbanvla_jax.sim import render as render_lib
 
+log = logging.getLogger(__name__)
 ABLATIONS = ("none", "cameras", "history", "route")
 GREY = 128                 # uint8 value of an ablated camera frame
 ROUTE_SHIFT_M = 3.0        # sideways shift of the route under `--ablate route`, metres (left)
@@ -173,6 +175,11 @@ def evaluate(config: env_lib.EnvConfig, policy_spec: str, episodes: int, *, seed
     if ablation not in ABLATIONS:
         raise ValueError(f"ablate: expected one of {ABLATIONS}, got {ablation!r}")
     policy = registry.make_policy(policy_spec)
+    image_size = [config.camera.height, config.camera.width]
+    spec = getattr(policy, "spec", None)
+    if spec is not None and list(spec.image_size) != image_size:
+        log.warning("%s was trained on %s images; the %s camera frames are resampled to that",
+                    policy_spec, "x".join(map(str, spec.image_size)), "x".join(map(str, image_size)))
     if ablation != "none":
         policy = AblatedPolicy(policy, ablation)
     if video_dir:
@@ -209,7 +216,7 @@ def evaluate(config: env_lib.EnvConfig, policy_spec: str, episodes: int, *, seed
                             "road_steps": r["road_steps"], "invalid_actions": r["invalid_actions"]})
     agg = metrics_lib.aggregate(per_episode)
     return {"policy": policy_spec, "task": config.task, "split": config.split,
-            "route_noise": config.route_noise, "ablation": ablation, "seed": seed,
+            "route_noise": config.route_noise, "ablation": ablation, "seed": seed, "image_size": image_size,
             "episodes": episodes, **agg,
             "per_episode": per_episode}
 

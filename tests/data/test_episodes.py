@@ -1,6 +1,7 @@
 """Episode format: round trip, atomic commit, validation errors naming file and index."""
 import json
 import os
+import stat
 
 import numpy as np
 import pytest
@@ -158,3 +159,17 @@ def test_validate_cli(tmp_path, capsys):
     assert capsys.readouterr().out.strip() == "2 episodes, 8 records, 0 bad"
     assert E.main([str(tmp_path / "missing")]) == 1
     assert "manifest is missing" in capsys.readouterr().out
+
+
+def test_dataset_files_take_the_mode_the_umask_gives(tmp_path):
+    previous = os.umask(0o022)
+    try:
+        E.atomic_write_json(str(tmp_path / "shared.json"), {"a": 1})
+        E.atomic_write_records(str(tmp_path / "shared.array_record"), iter([b"x"]))
+        os.umask(0o077)
+        E.atomic_write_json(str(tmp_path / "private.json"), {"a": 1})
+    finally:
+        os.umask(previous)
+    mode = lambda name: stat.S_IMODE((tmp_path / name).stat().st_mode)  # noqa: E731
+    assert mode("shared.json") == 0o644 and mode("shared.array_record") == 0o644
+    assert mode("private.json") == 0o600

@@ -317,3 +317,13 @@ def test_bfloat16_compute_tracks_float32_reference(name):
     want = ref[f"{tag}/last_hidden_state"]
     err = np.max(np.abs(np.asarray(out, np.float32) - want)) / np.max(np.abs(want))
     assert err < 0.05
+
+
+def test_a_converted_checkpoint_naming_another_class_is_refused(tmp_path):
+    script = load_convert_script()
+    description = {"module": "os.system", "config_class": "urbanvla_jax.models.vit.ViTConfig", "config": {}}
+    with pytest.raises(ValueError, match="'os.system' is not a class this converter writes"):
+        script.module_from_description(description)
+    description = {"module": "urbanvla_jax.models.vit.ViT", "config_class": "subprocess.Popen", "config": {}}
+    with pytest.raises(ValueError, match="'subprocess.Popen' is not a class"):
+        script.module_from_description(description)

@@ -76,3 +76,52 @@ def test_different_model_shape_is_a_clear_error(tmp_path):
 
 def test_empty_workdir_restores_nothing(tmp_path):
     assert Checkpointer(tmp_path).restore(_abstract(_state(3, 0)), iter(_dataset())) is None
+
+
+def _state_file(tmp_path, step):
+    files = sorted((f for f in (tmp_path / "checkpoints" / str(step) / "state").rglob("*") if f.is_file()),
+                   key=lambda f: f.stat().st_size)
+    return files[-1]                                   # the largest: array data
+
+
+def test_garbled_bytes_are_caught_by_the_digest_and_the_checkpoint_moved_aside(tmp_path, caplog):
+    checkpointer, _ = _save_steps(tmp_path, [1, 2])
+    target = _state_file(tmp_path, 2)
+    data = bytearray(target.read_bytes())
+    middle = len(data) // 2
+    data[middle:middle + 64] = bytes(b ^ 0x5A for b in data[middle:middle + 64])
+    target.write_bytes(bytes(data))
+    damaged_copy = bytes(data)
+    with caplog.at_level(logging.WARNING):
+        state, step = checkpointer.restore(_abstract(_state(3, 0)), iter(_dataset()))
+    assert step == 1 and "is altered since the checkpoint was saved" in caplog.text
+    np.testing.assert_array_equal(state.params["w"], _state(3, 1).params["w"])
+    moved = list((tmp_path / "checkpoints_damaged").iterdir())
+    assert len(moved) == 1 and moved[0].name.startswith("2-")
+    assert (moved[0] / target.relative_to(tmp_path / "checkpoints" / "2")).read_bytes() == damaged_copy
+    assert checkpointer.steps() == [1]
+    checkpointer.save(2, _state(3, 2), None, '{"name": "t"}')       # the run goes on: step 2 again
+    checkpointer.wait()
+    assert checkpointer.steps() == [1, 2]
+
+
+def test_a_truncated_latest_checkpoint_is_moved_aside_and_the_run_saves_it_again(tmp_path):
+    checkpointer, _ = _save_steps(tmp_path, [1, 2])
+    checkpointer.close()
+    for f in (tmp_path / "checkpoints" / "2" / "data").rglob("*"):
+        if f.is_file():
+            f.write_bytes(f.read_bytes()[: len(f.read_bytes()) // 2])
+    again = Checkpointer(tmp_path)
+    _, step = again.restore(_abstract(_state(3, 0)), iter(_dataset()))
+    assert step == 1
+    again.save(2, _state(3, 2), None, '{"name": "t"}')
+    again.close()
+    assert Checkpointer(tmp_path).steps() == [1, 2]
+
+
+def test_when_every_checkpoint_is_damaged_the_run_does_not_restart_from_scratch(tmp_path):
+    checkpointer, _ = _save_steps(tmp_path, [1])
+    target = _state_file(tmp_path, 1)
+    target.write_bytes(target.read_bytes()[:-1] + b"\x00")
+    with pytest.raises(ValueError, match=r"none of the checkpoints \[1\] is readable .*checkpoints_damaged"):
+        checkpointer.restore(_abstract(_state(3, 0)), iter(_dataset()))

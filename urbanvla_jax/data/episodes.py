@@ -273,6 +273,19 @@ class DatasetInfo:
                    attributes=dict(d.get("attributes", {})))
 
 
+def _umask() -> int:
+    """The process's umask (read by setting and restoring it)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def _as_created(path: str) -> None:
+    """Gives a temporary file (mkstemp makes them 0600) the mode a plain ``open`` would: 0666 less
+    the umask, so a shared dataset cache is readable by whom the umask allows."""
+    os.chmod(path, 0o666 & ~_umask())
+
+
 def _atomic_write_bytes(path: str, data: bytes) -> None:
     directory = os.path.dirname(path) or "."
     fd, tmp = tempfile.mkstemp(dir=directory, prefix=".tmp-", suffix=os.path.basename(path))
@@ -281,6 +294,7 @@ def _atomic_write_bytes(path: str, data: bytes) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        _as_created(tmp)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -298,6 +312,7 @@ def atomic_write_records(path: str, records: Iterator[bytes]) -> None:
         for record in records:
             writer.write(record)
         writer.close()
+        _as_created(tmp)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

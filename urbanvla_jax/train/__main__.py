@@ -50,6 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config = config_lib.load_config(args.config)
         config_lib.apply_overrides(config, overrides)
+        config_lib.validate(config)
     except ValueError as e:
         parser.error(str(e))
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")

@@ -163,3 +163,32 @@ def from_json(text: str) -> ml_collections.ConfigDict:
     config = ml_collections.ConfigDict(tuples(json.loads(text)))
     config.lock()
     return config
+
+
+# Run-level values checked before anything is loaded or compiled.
+POSITIVE_INTEGERS = ("steps", "batch_size", "log_every", "checkpoint_every", "keep_checkpoints",
+                     "data.max_tokens", "data.frame_stride", "eval.episodes", "eval.batch")
+COMPUTE_DTYPES = ("", "float32", "bfloat16", "float16")
+
+
+def _get(config, dotted: str):
+    node = config
+    for part in dotted.split("."):
+        if part not in node:
+            return None
+        node = node[part]
+    return node
+
+
+def validate(config: ml_collections.ConfigDict) -> None:
+    """``ValueError`` naming the first config key whose value is out of range (before any compute)."""
+    for key in POSITIVE_INTEGERS:
+        value = _get(config, key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+            raise ValueError(f"config.{key}: expected an integer >= 1, got {value!r}")
+    dtype = _get(config, "model.dtype")
+    if dtype is not None and dtype not in COMPUTE_DTYPES:
+        raise ValueError(f"config.model.dtype: expected one of {COMPUTE_DTYPES}, got {dtype!r}")
+    rate = _get(config, "optimizer.learning_rate")
+    if rate is not None and not rate > 0:
+        raise ValueError(f"config.optimizer.learning_rate: expected > 0, got {rate!r}")

@@ -32,6 +32,7 @@ import numpy as np
 import optax
 from jax.sharding import AbstractMesh, AxisType, NamedSharding, PartitionSpec
 
+from urbanvla_jax import rundir
 from urbanvla_jax.checkpoint import Checkpointer, StopRequest
 from urbanvla_jax.parallel import mesh as mesh_lib
 from urbanvla_jax.pytree import path_to_str
@@ -273,15 +274,33 @@ def train(
 
     Returns ``{"step", "last_metrics", "stopped_by", "evaluation"}``. With ``evaluate``
     (called on the workdir after the final checkpoint when ``config.eval.at_end``), its
-    result is also written to ``<workdir>/evaluation.json``.
+    result is also written to ``<workdir>/evaluation.json``. The workdir must be new, empty or
+    a run of this project (``rundir``); it is locked while training; a resume refuses config
+    changes beyond ``rundir.RESUMABLE``.
     """
+    workdir = Path(workdir).expanduser().resolve()
+    config_lib.validate(config)
+    rundir.check_workdir(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    with rundir.RunLock(workdir):
+        return _train(config, workdir, task, evaluate=evaluate, progress=progress, devices=devices)
+
+
+def _train(config, workdir: Path, task: Task, *, evaluate, progress: bool, devices) -> dict:
     from tqdm import tqdm
 
-    workdir = Path(workdir).expanduser().resolve()
-    workdir.mkdir(parents=True, exist_ok=True)
     config_json = config_lib.to_json(config)
     mesh = mesh_lib.make_mesh(dict(config.mesh), devices)
     checkpointer = Checkpointer(workdir, keep=config.keep_checkpoints)
+    if checkpointer.steps():
+        stored, step = checkpointer.latest_json("config")
+        changes = rundir.config_changes(stored, json.loads(config_json))
+        if changes:
+            checkpointer.close()
+            raise ValueError(
+                f"workdir {workdir}: resuming checkpoint {step} with another config ({'; '.join(changes)}); only "
+                f"{', '.join(rundir.RESUMABLE)} may change on resume: use a new --workdir for a new run")
+    rundir.mark(workdir)
     checkpointer.write_config(config_json)
     total = int(config.steps)
     with mesh_lib.use_mesh(mesh):

@@ -1,0 +1,125 @@
+"""A run directory belongs to one run: its marker, its lock, and what may change on resume.
+
+* ``check_workdir``: a new run refuses a folder that holds anything but a run of this project
+  (a ``run.json`` marker, or the ``checkpoints/`` of an older run), before anything is written.
+* ``RunLock``: ``<workdir>/run.lock`` holds the pid and host of the live trainer; a second
+  trainer on the same workdir is refused, naming the holder; a lock whose process is gone (same
+  host, pid not alive) is stale and taken over.
+* ``config_changes``: resuming compares the stored config with the new one; only the keys of
+  ``RESUMABLE`` (how long to train, how often to log and checkpoint, the evaluation, the input
+  workers) may differ, anything else is refused with each difference named.
+"""
+from __future__ import annotations
+
+import json
+import os
+import socket
+import time
+from pathlib import Path
+
+MARKER = "run.json"
+LOCK = "run.lock"
+PROJECT = "urbanvla_jax"
+# Dotted config keys (or prefixes ending in ".") that a resumed run may change.
+RESUMABLE = ("steps", "log_every", "checkpoint_every", "keep_checkpoints", "eval.", "data.read_threads",
+             "data.prefetch_buffer")
+
+
+def is_run(workdir: Path) -> bool:
+    """A run's marker, its lock (a run being started) or an older run's checkpoints are there."""
+    return (workdir / MARKER).is_file() or (workdir / LOCK).is_file() or (workdir / "checkpoints").is_dir()
+
+
+def check_workdir(workdir: Path) -> None:
+    """``ValueError`` when ``workdir`` exists, is not empty and is not a run of this project."""
+    if workdir.exists() and not workdir.is_dir():
+        raise ValueError(f"workdir: {workdir} is a file, not a directory")
+    if workdir.is_dir() and any(workdir.iterdir()) and not is_run(workdir):
+        found = sorted(p.name for p in workdir.iterdir())[:5]
+        raise ValueError(f"workdir: {workdir} is not empty and holds no run of this project (found {found}); "
+                         "choose a new or empty directory")
+
+
+def mark(workdir: Path) -> None:
+    """Writes the marker that makes ``workdir`` a run of this project (once)."""
+    path = workdir / MARKER
+    if not path.exists():
+        path.write_text(json.dumps({"project": PROJECT, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}))
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+class RunLock:
+    """Exclusive ownership of a workdir by this process (a context manager)."""
+
+    def __init__(self, workdir: Path):
+        self.path = Path(workdir) / LOCK
+        self.held = False
+
+    def acquire(self) -> None:
+        me = {"pid": os.getpid(), "host": socket.gethostname(), "since": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+        for _ in range(2):
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                holder = self._holder()
+                if holder is not None and not (holder.get("host") == me["host"] and not _alive(int(holder.get("pid", -1)))):
+                    raise ValueError(
+                        f"workdir: {self.path.parent} is in use by pid {holder.get('pid')} on host "
+                        f"{holder.get('host')} since {holder.get('since')} (lock {self.path}); wait for it "
+                        "to finish or stop it; delete the lock only if that process is gone") from None
+                self.path.unlink(missing_ok=True)          # stale: its process is gone
+                continue
+            with os.fdopen(fd, "w") as f:
+                json.dump(me, f)
+            self.held = True
+            return
+        raise ValueError(f"workdir: could not take the lock {self.path}")
+
+    def _holder(self) -> dict | None:
+        try:
+            return json.loads(self.path.read_text())
+        except (OSError, json.JSONDecodeError):
+            return None                                    # half-written or vanished: stale
+
+    def release(self) -> None:
+        if self.held:
+            self.path.unlink(missing_ok=True)
+            self.held = False
+
+    def __enter__(self) -> "RunLock":
+        self.acquire()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+def _flat(tree, prefix: str = "") -> dict:
+    if isinstance(tree, dict):
+        out = {}
+        for key, value in tree.items():
+            out.update(_flat(value, f"{prefix}{key}."))
+        return out
+    return {prefix[:-1]: tree}
+
+
+def config_changes(stored: dict, new: dict) -> list[str]:
+    """'key: stored A, now B' for every config value that differs and may not change on resume."""
+    a, b = _flat(stored), _flat(new)
+    changes = []
+    for key in sorted(set(a) | set(b)):
+        if key in a and key in b and a[key] == b[key]:
+            continue
+        if any(key == r or (r.endswith(".") and key.startswith(r)) for r in RESUMABLE):
+            continue
+        changes.append(f"{key}: stored {a.get(key, '<absent>')!r}, now {b.get(key, '<absent>')!r}")
+    return changes
