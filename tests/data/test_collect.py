@@ -155,3 +155,24 @@ def test_cached_sim_videoqa(tmp_path):
     stamp = os.path.getmtime(os.path.join(root, "manifest.json"))
     assert videoqa.cached_sim_videoqa(config, str(tmp_path), num_frames=2, every=1) == root
     assert os.path.getmtime(os.path.join(root, "manifest.json")) == stamp
+
+
+def test_collecting_into_a_dataset_of_other_settings_is_refused_and_it_stays_intact(tmp_path):
+    C.collect(_config(tmp_path / "a", episodes=2), progress=False)
+    before = {p: p.read_bytes() for p in (tmp_path / "a").rglob("*") if p.is_file()}
+    with pytest.raises(ValueError, match=r"holds a collection with other settings \(task: stored 'pointnav', "
+                                         r"now 'socialnav'\); use a new --out, or --overwrite"):
+        C.collect(_config(tmp_path / "a", episodes=2, task="socialnav"), progress=False)
+    assert {p: p.read_bytes() for p in (tmp_path / "a").rglob("*") if p.is_file()} == before
+    # More episodes of the same settings extend it; --overwrite replaces it.
+    assert C.collect(_config(tmp_path / "a", episodes=3), progress=False)["num_episodes"] == 3
+    manifest = C.collect(_config(tmp_path / "a", episodes=2, task="socialnav"), progress=False, overwrite=True)
+    assert manifest["task"] == "socialnav" and manifest["num_episodes"] == 2
+
+
+def test_collecting_into_a_foreign_folder_is_refused(tmp_path):
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "notes" / "thesis.tex").write_text("keep me")
+    with pytest.raises(ValueError, match="is not empty and holds no collection of this project"):
+        C.collect(_config(tmp_path / "notes"), progress=False)
+    assert (tmp_path / "notes" / "thesis.tex").read_text() == "keep me"

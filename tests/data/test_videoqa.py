@@ -124,3 +124,16 @@ def test_longvu_cli(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out) == {"examples": 1, "answer_distribution": {"": {"no": 1}}}
     ds = videoqa.VideoQADataset(str(tmp_path / "ds"))
     assert ds[0].question == "Bright?" and ds[0].frames.shape == (8, 16, 16, 3)   # 1.9 s at 4 fps
+
+
+def test_a_corrupt_record_is_found_before_training(tmp_path):
+    frames = np.zeros((2, 8, 8, 3), np.uint8)
+    examples = [videoqa.VideoQAExample(frames, np.array([-0.5, 0.0], np.float32), "Is it?", "yes", "c", f"id{i}")
+                for i in range(3)]
+    root = str(tmp_path / "vqa")
+    videoqa.write_videoqa(root, examples, source="sim")
+    assert videoqa.validate_videoqa(root) == 3
+    records = [videoqa._encode(examples[0]), b"\x93garbage", videoqa._encode(examples[2])]
+    E.atomic_write_records(f"{root}/{videoqa.EXAMPLES}", iter(records))
+    with pytest.raises(E.DatasetError, match=r"examples.*\[1\]: bad example record"):
+        videoqa.validate_videoqa(root)

@@ -52,7 +52,7 @@ def write_clip(root, stem, *, jitter=0.15, seed=0, nan_row=None, swap_rows=None)
 
 def test_ingest_known_walk(tmp_path):
     _, noisy = write_clip(tmp_path, "walk")
-    manifest, skipped = W.ingest(W.find_clips(str(tmp_path)), str(tmp_path / "ds"))
+    manifest, skipped = W.ingest(W.find_clips(str(tmp_path))[0], str(tmp_path / "ds"))
     assert skipped == [] and manifest["source"] == "web" and manifest["num_episodes"] == 1
     ds = E.open_dataset(str(tmp_path / "ds"))
     steps = list(ds.iter_episode(0))
@@ -113,8 +113,8 @@ def test_bad_pose_files_and_skip_bad(tmp_path):
     (tmp_path / "d_broken.mp4").write_bytes(b"\x00" * 64)
     (tmp_path / "d_broken.csv").write_text((tmp_path / "c_good.csv").read_text())
     with pytest.raises(E.DatasetError, match="a_nan.csv"):
-        W.ingest(W.find_clips(str(tmp_path)), str(tmp_path / "ds"))
-    manifest, skipped = W.ingest(W.find_clips(str(tmp_path)), str(tmp_path / "ds"), skip_bad=True)
+        W.ingest(W.find_clips(str(tmp_path))[0], str(tmp_path / "ds"))
+    manifest, skipped = W.ingest(W.find_clips(str(tmp_path))[0], str(tmp_path / "ds"), skip_bad=True)
     assert manifest["num_episodes"] == 1 and manifest["statistics"]["skipped_clips"] == 3
     assert [(p.rsplit("/", 1)[1], i) for p, i, _ in skipped] == [
         ("a_nan.csv", 17), ("b_order.csv", 31), ("d_broken.mp4", None)]
@@ -122,6 +122,33 @@ def test_bad_pose_files_and_skip_bad(tmp_path):
     (tmp_path / "e_lonely.avi").write_bytes(b"")
     with pytest.raises(E.DatasetError, match="no pose file e_lonely.csv"):
         W.find_clips(str(tmp_path))
+    clips, lonely = W.find_clips(str(tmp_path), skip_bad=True)
+    assert len(clips) == 4 and [(p.rsplit("/", 1)[1], i) for p, i, _ in lonely] == [("e_lonely.avi", None)]
+
+
+def test_zero_quaternions_name_the_file_and_row(tmp_path):
+    rows = "timestamp,tx,ty,tz,qx,qy,qz,qw\n0.0,0,0,0,0,0,0,1\n0.1,0.1,0,0,0,0,0,0\n"
+    (tmp_path / "q.csv").write_text(rows)
+    with pytest.raises(E.DatasetError, match=r"q.csv\[1\]: zero quaternion"):
+        W.read_poses(str(tmp_path / "q.csv"))
+
+
+def test_ingesting_into_an_existing_dataset_is_refused_and_a_failed_one_changes_nothing(tmp_path):
+    write_clip(tmp_path, "walk")
+    clips, _ = W.find_clips(str(tmp_path))
+    W.ingest(clips, str(tmp_path / "ds"))
+    before = {p: p.read_bytes() for p in (tmp_path / "ds").rglob("*") if p.is_file()}
+    with pytest.raises(ValueError, match="ds exists and is not empty; use a new --out, or --overwrite"):
+        W.ingest(clips, str(tmp_path / "ds"))
+    (tmp_path / "bad.csv").write_text("timestamp,x,y,yaw\n0,0,0,0\n")
+    (tmp_path / "bad.avi").write_bytes(b"\x00" * 64)
+    with pytest.raises(ValueError, match="none of the 1 clips could be ingested"):
+        W.ingest([(str(tmp_path / "bad.avi"), str(tmp_path / "bad.csv"))], str(tmp_path / "ds"),
+                 skip_bad=True, overwrite=True)
+    assert {p: p.read_bytes() for p in (tmp_path / "ds").rglob("*") if p.is_file()} == before
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".ds")] == []      # no staging left
+    manifest, _ = W.ingest(clips, str(tmp_path / "ds"), overwrite=True)
+    assert manifest["num_episodes"] == 1 and E.validate(str(tmp_path / "ds")).ok
 
 
 def test_camera_extrinsics_give_heading(tmp_path):
@@ -164,7 +191,7 @@ def test_ingest_simulator_rendered_walk(tmp_path):
         for i, ((x, y), a) in enumerate(zip(noisy, yaw + rng.normal(0, 0.05, len(yaw)))):
             f.write(f"{i / FPS},{x},{y},{a}\n")
     config = W.WebVideoConfig(image_size=(48, 64))
-    W.ingest(W.find_clips(str(tmp_path)), str(tmp_path / "ds"), config)
+    W.ingest(W.find_clips(str(tmp_path))[0], str(tmp_path / "ds"), config)
     steps = list(E.open_dataset(str(tmp_path / "ds")).iter_episode(0))
     for k in (2, 20, 50):
         # The stored image is the render of frame 5k (0.5 s at 10 fps), not of a neighbour.

@@ -33,6 +33,7 @@ import hashlib
 import json
 import multiprocessing
 import os
+import shutil
 import time
 
 import jax
@@ -263,8 +264,47 @@ def groups(config: CollectConfig) -> list[list[int]]:
     return [list(range(s, min(s + b, config.episodes))) for s in range(0, config.episodes, b)]
 
 
-def collect(config: CollectConfig, *, progress: bool = True) -> dict:
-    """Collect (or finish collecting) the dataset; returns its manifest."""
+SETTINGS = "collect.json"
+# CollectConfig fields that do not change what an episode holds: a collection may resume with others.
+NOT_CONTENT = ("out", "workers", "episodes")
+
+
+def _settings(config: CollectConfig) -> dict:
+    return {k: v for k, v in dataclasses.asdict(config).items() if k not in NOT_CONTENT}
+
+
+def claim(config: CollectConfig, *, overwrite: bool = False, keyed: bool = False) -> None:
+    """Makes ``config.out`` this collection's: a new or empty folder, or a collection with the same
+    settings (resumed). A folder with a collection of other settings, or anything else, is a
+    ``ValueError`` naming the differences, unless ``overwrite`` (its contents are then removed).
+    ``keyed``: the folder's name is the settings' digest (``cached``), so an episode folder written
+    before settings files existed is this collection too."""
+    root = config.out
+    settings_path = os.path.join(root, SETTINGS)
+    if os.path.isdir(root) and os.listdir(root):
+        problem = None
+        if os.path.isfile(settings_path):
+            stored = E.load_json(settings_path, "collection settings")
+            now = json.loads(json.dumps(_settings(config)))
+            differ = [f"{k}: stored {stored.get(k)!r}, now {now.get(k)!r}" for k in sorted(set(stored) | set(now))
+                      if stored.get(k) != now.get(k)]
+            if differ:
+                problem = f"holds a collection with other settings ({'; '.join(differ)})"
+        elif not (keyed and os.path.isdir(os.path.join(root, E.SHARDS))):
+            problem = "is not empty and holds no collection of this project"
+        if problem is not None:
+            if not overwrite:
+                raise ValueError(f"out: {root} {problem}; use a new --out, or --overwrite to replace it")
+            shutil.rmtree(root)
+    os.makedirs(root, exist_ok=True)
+    if not os.path.isfile(settings_path):
+        E.atomic_write_json(settings_path, _settings(config))
+
+
+def collect(config: CollectConfig, *, progress: bool = True, overwrite: bool = False, keyed: bool = False) -> dict:
+    """Collect (or finish collecting) the dataset; returns its manifest. ``overwrite``: replace a
+    folder holding anything else (see ``claim``)."""
+    claim(config, overwrite=overwrite, keyed=keyed)
     writer = E.DatasetWriter(config.out, dataset_info(config))
     writer.invalidate()
     todo = []
@@ -321,7 +361,7 @@ def cached(config: CollectConfig, cache_dir: str, *, progress: bool = True) -> s
     collected (resuming whatever an earlier interrupted run committed). Returns its directory."""
     root = os.path.join(os.path.expanduser(cache_dir), cache_key(config))
     if not os.path.exists(os.path.join(root, E.MANIFEST)):
-        collect(dataclasses.replace(config, out=root), progress=progress)
+        collect(dataclasses.replace(config, out=root), progress=progress, keyed=True)
     return root
 
 
@@ -339,12 +379,14 @@ def main(argv=None) -> None:
     parser.add_argument("--route-noise", choices=("sim", "app"), default="app")
     parser.add_argument("--max-steps", type=int, default=0, help="decisions per episode cap (0: horizon)")
     parser.add_argument("--gnss-noise", type=float, default=0.0, help="std of GNSS position noise, metres")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an --out holding anything but this collection (its contents are removed)")
     args = parser.parse_args(argv)
     manifest = collect(CollectConfig(task=args.task, split=args.split, episodes=args.episodes, out=args.out,
                                      policy=args.policy, workers=args.workers, seed=args.seed,
                                      batch_size=args.batch, image_size=args.image_size,
                                      route_noise=args.route_noise, max_steps=args.max_steps,
-                                     gnss_noise_m=args.gnss_noise))
+                                     gnss_noise_m=args.gnss_noise), overwrite=args.overwrite)
     st = manifest["statistics"]
     print(f"{manifest['num_episodes']} episodes, {manifest['num_steps']} steps in {args.out}: "
           f"success {st['success_rate']:.2f}, collision rate {st['collision_rate']:.3f}, "

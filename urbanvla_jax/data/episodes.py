@@ -273,7 +273,7 @@ class DatasetInfo:
                    attributes=dict(d.get("attributes", {})))
 
 
-def _umask() -> int:
+def umask() -> int:
     """The process's umask (read by setting and restoring it)."""
     mask = os.umask(0o022)
     os.umask(mask)
@@ -283,7 +283,7 @@ def _umask() -> int:
 def _as_created(path: str) -> None:
     """Gives a temporary file (mkstemp makes them 0600) the mode a plain ``open`` would: 0666 less
     the umask, so a shared dataset cache is readable by whom the umask allows."""
-    os.chmod(path, 0o666 & ~_umask())
+    os.chmod(path, 0o666 & ~umask())
 
 
 def _atomic_write_bytes(path: str, data: bytes) -> None:

@@ -350,6 +350,18 @@ class VideoQADataset:
             raise E.DatasetError(path, int(index), f"bad example record: {err}") from None
 
 
+def validate_videoqa(root: str) -> int:
+    """Reads and decodes every example of a VideoQA dataset (as ``data.episodes.validate`` does
+    for navigation data), so that a bad record is an error naming it before training, not at
+    the step that draws it. Returns the number of examples."""
+    dataset = VideoQADataset(root)
+    for index in range(len(dataset)):
+        example = dataset[index]
+        if not (len(example.frames) and np.shape(example.frame_time) == (len(example.frames),)):
+            raise E.DatasetError(os.path.join(root, EXAMPLES), index, "frames and frame_time do not match")
+    return len(dataset)
+
+
 # ----------------------------------------------------------------------------- samples
 
 def prompt_text(question: str) -> str:

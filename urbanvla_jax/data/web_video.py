@@ -23,7 +23,10 @@ import dataclasses
 import glob
 import json
 import os
+import shutil
+import tempfile
 
+import cv2
 import numpy as np
 from scipy.signal import savgol_filter
 from scipy.spatial.transform import Rotation
@@ -95,6 +98,9 @@ def read_poses(path: str) -> tuple[np.ndarray, np.ndarray]:
     t = values[:, 0]
     if columns[1] == "x":
         return t, values[:, 1:4]
+    norms = np.linalg.norm(values[:, 4:8], axis=1)
+    if np.any(norms < 1e-9):
+        raise E.DatasetError(path, int(np.argmax(norms < 1e-9)), "zero quaternion (qx, qy, qz, qw all 0): no orientation")
     forward = Rotation.from_quat(values[:, 4:8]).apply([0.0, 0.0, 1.0])
     return t, np.stack([values[:, 1], values[:, 2], np.arctan2(forward[:, 1], forward[:, 0])], -1)
 
@@ -168,40 +174,68 @@ def ingest_clip(video_path: str, pose_path: str, writer: E.DatasetWriter, index:
     return meta
 
 
-def find_clips(root: str) -> list[tuple[str, str]]:
-    """(video, pose file) pairs of a Sekai-layout directory, sorted by name; videos without a pose
-    file are an error naming them."""
-    clips = []
+def find_clips(root: str, *, skip_bad: bool = False) -> tuple[list[tuple[str, str]], list[tuple[str, int | None, str]]]:
+    """((video, pose file) pairs of a Sekai-layout directory, sorted by name; the problems of the
+    videos skipped). A video without a pose file is an error naming it, or skipped with ``skip_bad``."""
+    clips, skipped = [], []
     for video_path in sorted(p for p in glob.glob(os.path.join(root, "*")) if p.lower().endswith(VIDEO_EXTENSIONS)):
         stem = os.path.splitext(video_path)[0]
         pose = next((stem + ext for ext in (".csv", ".json") if os.path.exists(stem + ext)), None)
         if pose is None:
-            raise E.DatasetError(video_path, None, f"no pose file {os.path.basename(stem)}.csv or .json beside it")
+            problem = f"no pose file {os.path.basename(stem)}.csv or .json beside it"
+            if not skip_bad:
+                raise E.DatasetError(video_path, None, problem)
+            skipped.append((video_path, None, problem))
+            continue
         clips.append((video_path, pose))
-    return clips
+    return clips, skipped
 
 
 def ingest(clips: list[tuple[str, str]], out: str, config: WebVideoConfig = WebVideoConfig(), *,
-           split: str = "train", skip_bad: bool = False) -> tuple[dict, list[tuple[str, int | None, str]]]:
+           split: str = "train", skip_bad: bool = False, overwrite: bool = False
+           ) -> tuple[dict, list[tuple[str, int | None, str]]]:
     """Ingest clips into a web-navigation dataset at `out`. Returns (manifest, skipped problems);
-    without `skip_bad` the first bad clip raises its DatasetError."""
+    without `skip_bad` the first bad clip raises its DatasetError (every per-clip failure is one,
+    naming the file). The dataset is built in a sibling folder and renamed into place when
+    complete: an existing non-empty `out` is refused, or with `overwrite` replaced only then."""
+    out = os.path.abspath(out)
+    if os.path.exists(out) and (not os.path.isdir(out) or os.listdir(out)) and not overwrite:
+        raise ValueError(f"out: {out} exists and is not empty; use a new --out, or --overwrite to replace it "
+                         "(once the new dataset is complete)")
     info = E.DatasetInfo(source="web", split=split, cameras=camera_info(config),
                          decision_dt_s=config.decision_dt_s, num_waypoints=config.num_waypoints,
                          image_codec=config.image_codec, attributes={"config": dataclasses.asdict(config)})
-    writer = E.DatasetWriter(out, info)
-    writer.invalidate()
-    skipped, index = [], 0
-    for video_path, pose_path in clips:
-        try:
-            ingest_clip(video_path, pose_path, writer, index, config)
-            index += 1
-        except E.DatasetError as err:
-            if not skip_bad:
-                raise
-            skipped.append((err.path, err.index, err.problem))
-    if index == 0:
-        raise ValueError(f"clips: none of the {len(clips)} clips could be ingested: {skipped[:3]}")
-    manifest = writer.finalize(expected_episodes=index, statistics_fn=lambda _: {"skipped_clips": len(skipped)})
+    os.makedirs(os.path.dirname(out), exist_ok=True)
+    staging = tempfile.mkdtemp(prefix=f".{os.path.basename(out)}.partial-", dir=os.path.dirname(out))
+    try:
+        writer = E.DatasetWriter(staging, info)
+        skipped, index = [], 0
+        for video_path, pose_path in clips:
+            try:
+                ingest_clip(video_path, pose_path, writer, index, config)
+                index += 1
+            except (E.DatasetError, ValueError, OSError, cv2.error) as err:
+                if not isinstance(err, E.DatasetError):
+                    err = E.DatasetError(video_path, None, f"{type(err).__name__}: {err}")
+                if not skip_bad:
+                    raise err from None
+                skipped.append((err.path, err.index, err.problem))
+        if index == 0:
+            raise ValueError(f"clips: none of the {len(clips)} clips could be ingested: {skipped[:3]}")
+        manifest = writer.finalize(expected_episodes=index, statistics_fn=lambda _: {"skipped_clips": len(skipped)})
+        os.chmod(staging, 0o777 & ~E.umask())
+        if os.path.isdir(out) and os.listdir(out):
+            replaced = f"{out}.replaced-{os.getpid()}"
+            os.replace(out, replaced)
+            os.replace(staging, out)
+            shutil.rmtree(replaced)
+        else:
+            if os.path.isdir(out):
+                os.rmdir(out)
+            os.replace(staging, out)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
     return manifest, skipped
 
 
@@ -211,8 +245,11 @@ def main(argv=None) -> None:
     parser.add_argument("--out", required=True, help="output dataset directory")
     parser.add_argument("--split", default="train")
     parser.add_argument("--skip-bad", action="store_true", help="drop and count unusable clips")
+    parser.add_argument("--overwrite", action="store_true", help="replace a non-empty --out once the new dataset is complete")
     args = parser.parse_args(argv)
-    manifest, skipped = ingest(find_clips(args.root), args.out, split=args.split, skip_bad=args.skip_bad)
+    clips, missing = find_clips(args.root, skip_bad=args.skip_bad)
+    manifest, skipped = ingest(clips, args.out, split=args.split, skip_bad=args.skip_bad, overwrite=args.overwrite)
+    skipped = missing + skipped
     for path, index, problem in skipped:
         print(f"skipped {path}{'' if index is None else f'[{index}]'}: {problem}")
     print(json.dumps({"episodes": manifest["num_episodes"], "steps": manifest["num_steps"],

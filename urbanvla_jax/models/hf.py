@@ -92,13 +92,34 @@ class TensorReader:
             raise ValueError(f"{self.source}: unexpected tensors not mapped to any parameter: {shown}{more}")
 
 
+# Sizes a config.json must give as integers >= 1 when it gives them at all.
+POSITIVE_SIZES = ("hidden_size", "intermediate_size", "num_hidden_layers", "num_attention_heads",
+                  "num_key_value_heads", "vocab_size", "patch_size", "image_size", "num_channels")
+
+
+def _load_json(path: str, what: str):
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: {what} is not valid JSON ({e})") from None
+
+
 def read_config(hf_dir: str) -> dict:
-    """Parses ``hf_dir/config.json``."""
+    """Parses ``hf_dir/config.json`` (its nested ``text_config`` / ``vision_config`` too), checking
+    that the sizes it gives are integers >= 1; errors name the file and the key."""
     path = os.path.join(hf_dir, "config.json")
     if not os.path.isfile(path):
         raise ValueError(f"hf_dir: no config.json in {hf_dir!r}")
-    with open(path) as f:
-        return json.load(f)
+    config = _load_json(path, "config.json")
+    if not isinstance(config, dict):
+        raise ValueError(f"{path}: expected a JSON object, got {type(config).__name__}")
+    for section, values in (("", config), *((f"{k}.", v) for k, v in config.items() if isinstance(v, dict))):
+        for key in POSITIVE_SIZES:
+            value = values.get(key)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+                raise ValueError(f"{path}: {section}{key} must be an integer >= 1, got {value!r}")
+    return config
 
 
 def read_safetensors(hf_dir: str) -> dict[str, np.ndarray]:
@@ -107,8 +128,10 @@ def read_safetensors(hf_dir: str) -> dict[str, np.ndarray]:
         raise ValueError(f"hf_dir: {hf_dir!r} is not a directory")
     index_path = os.path.join(hf_dir, "model.safetensors.index.json")
     if os.path.isfile(index_path):
-        with open(index_path) as f:
-            weight_map = json.load(f)["weight_map"]
+        index = _load_json(index_path, "the shard index")
+        weight_map = index.get("weight_map") if isinstance(index, dict) else None
+        if not isinstance(weight_map, dict) or not all(isinstance(v, str) for v in weight_map.values()):
+            raise ValueError(f"{index_path}: expected a 'weight_map' object of tensor name -> shard file")
         files = sorted(set(weight_map.values()))
     else:
         weight_map = None
@@ -123,7 +146,10 @@ def read_safetensors(hf_dir: str) -> dict[str, np.ndarray]:
         path = os.path.join(hf_dir, name)
         if not os.path.isfile(path):
             raise ValueError(f"hf_dir: shard {name!r} listed in the index is missing from {hf_dir!r}")
-        shard = load_file(path)
+        try:
+            shard = load_file(path)
+        except Exception as e:  # noqa: BLE001 -- safetensors raises its own error types on bad files
+            raise ValueError(f"{path}: not a readable safetensors file ({type(e).__name__}: {e})") from None
         duplicated = set(shard) & set(tensors)
         if duplicated:
             raise ValueError(f"hf_dir: tensors {sorted(duplicated)[:5]} appear in several shards")

@@ -62,7 +62,9 @@ def videoqa_dataset(config, model: UrbanVLAConfig, episodes: int) -> Path:
     d = config.data
     collection = collect_config(config, model, "socialnav", episodes, d.collect_seed + 1,
                                 policy="drifting_expert")
-    return Path(videoqa.cached_sim_videoqa(collection, d.cache_dir, num_frames=model.max_frames))
+    root = videoqa.cached_sim_videoqa(collection, d.cache_dir, num_frames=model.max_frames)
+    videoqa.validate_videoqa(root)
+    return Path(root)
 
 
 def ensure_sft_datasets(config, model: UrbanVLAConfig) -> tuple[list[Path], list[Path]]:
