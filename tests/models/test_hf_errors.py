@@ -41,3 +41,43 @@ def test_a_truncated_safetensors_file_names_it(checkpoint):
     (checkpoint / "model.safetensors").write_bytes(data[: len(data) // 2])
     with pytest.raises(ValueError, match=r"model.safetensors: not a readable safetensors file"):
         hf.load_pretrained(str(checkpoint))
+
+
+def test_loading_peaks_near_the_weights_not_twice_them(tmp_path):
+    import tracemalloc
+
+    import numpy as np
+    from safetensors.numpy import save_file
+
+    d, f, layers, heads, kv, vocab = 256, 1024, 8, 4, 2, 512
+    dh = d // heads
+    config = json.loads((FIXTURE / "config.json").read_text())
+    config.update(hidden_size=d, intermediate_size=f, num_hidden_layers=layers, num_attention_heads=heads,
+                  num_key_value_heads=kv, vocab_size=vocab, layer_types=["full_attention"] * layers,
+                  tie_word_embeddings=True)
+    rng = np.random.default_rng(0)
+    tensors = {"model.embed_tokens.weight": rng.standard_normal((vocab, d), np.float32),
+               "model.norm.weight": np.ones(d, np.float32)}
+    for i in range(layers):
+        p = f"model.layers.{i}."
+        for name, rows in (("q_proj", heads * dh), ("k_proj", kv * dh), ("v_proj", kv * dh)):
+            tensors[f"{p}self_attn.{name}.weight"] = rng.standard_normal((rows, d), np.float32)
+            tensors[f"{p}self_attn.{name}.bias"] = np.zeros(rows, np.float32)
+        tensors[f"{p}self_attn.o_proj.weight"] = rng.standard_normal((d, heads * dh), np.float32)
+        tensors[f"{p}mlp.gate_proj.weight"] = rng.standard_normal((f, d), np.float32)
+        tensors[f"{p}mlp.up_proj.weight"] = rng.standard_normal((f, d), np.float32)
+        tensors[f"{p}mlp.down_proj.weight"] = rng.standard_normal((d, f), np.float32)
+        tensors[f"{p}input_layernorm.weight"] = np.ones(d, np.float32)
+        tensors[f"{p}post_attention_layernorm.weight"] = np.ones(d, np.float32)
+    root = tmp_path / "wide"
+    root.mkdir()
+    (root / "config.json").write_text(json.dumps(config))
+    save_file(tensors, str(root / "model.safetensors"))
+    weights = sum(t.nbytes for t in tensors.values())
+    del tensors
+    tracemalloc.start()
+    _, params = hf.load_pretrained(str(root))
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert sum(np.asarray(x).nbytes for x in __import__("jax").tree.leaves(params)) == weights
+    assert peak < 1.5 * weights, (peak, weights)

@@ -214,7 +214,7 @@ def _copy_fixture(tmp_path, name: str) -> tuple[str, dict]:
     dst = tmp_path / name
     dst.mkdir()
     shutil.copy(os.path.join(src, "config.json"), dst / "config.json")
-    tensors = hf.read_safetensors(src)
+    tensors = dict(hf.read_safetensors(src))          # read into memory, to edit
     return str(dst), tensors
 
 

@@ -74,3 +74,43 @@ def test_sigkill_then_resume_gives_the_same_losses(tmp_path):
     _run(killed, env)
     resumed = _losses(killed)
     assert resumed == full          # bitwise: float32 losses round-trip exactly through JSON
+
+
+def _kill_at_step(workdir: Path, env: dict, step: int) -> None:
+    """Starts the run and SIGKILLs it once it has logged ``step`` (or at once, if it already has)."""
+    proc = subprocess.Popen([sys.executable, "-c", SCRIPT, str(workdir), "0.3"], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    metrics = workdir / "metrics.jsonl"
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None:
+        if metrics.exists() and max(_losses(workdir), default=0) >= step:
+            break
+        time.sleep(0.02)
+    if proc.poll() is None:
+        os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+
+
+@pytest.mark.slow
+def test_random_kills_and_bit_flips_end_in_the_uninterrupted_losses(tmp_path):
+    import numpy as np
+
+    env = _env(tmp_path / "jax_cache")
+    _run(tmp_path / "full", env)
+    full = _losses(tmp_path / "full")
+    rng = np.random.default_rng(2026)
+    workdir = tmp_path / "faulty"
+    for step in rng.integers(1, STEPS, size=5):          # checkpoints every 2 steps: some kills land in a save
+        _kill_at_step(workdir, env, int(step))
+    _run(workdir, env)
+    assert _losses(workdir) == full
+    # A flipped bit in a random file of the newest checkpoint: moved aside, the run redoes its steps.
+    newest = max(int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit())
+    files = sorted(p for p in (workdir / "checkpoints" / str(newest)).rglob("*") if p.is_file())
+    victim = files[int(rng.integers(len(files)))]
+    data = bytearray(victim.read_bytes())
+    data[int(rng.integers(len(data)))] ^= 1 << int(rng.integers(8))
+    victim.write_bytes(bytes(data))
+    _run(workdir, env)
+    assert _losses(workdir) == full
+    assert any(p.name.startswith(f"{newest}-") for p in (workdir / "checkpoints_damaged").iterdir())

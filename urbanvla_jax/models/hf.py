@@ -16,11 +16,11 @@ from __future__ import annotations
 import importlib
 import json
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
-from safetensors.numpy import load_file
+from safetensors import safe_open
 
 Builder = Callable[[dict, "TensorReader"], tuple[Any, dict]]
 _BUILDERS: dict[str, Builder] = {}
@@ -44,10 +44,62 @@ def register_architecture(name: str) -> Callable[[Builder], Builder]:
     return wrap
 
 
+class ShardedTensors(Mapping):
+    """The tensors of safetensors shards, read one at a time when asked for (the files are
+    memory-mapped by safetensors; nothing is held but what the caller keeps)."""
+
+    def __init__(self, files: dict[str, str]):
+        self._file_of = files                    # tensor name -> shard path
+        self._handles: dict[str, Any] = {}
+
+    def _handle(self, path: str):
+        if path not in self._handles:
+            self._handles[path] = safe_open(path, framework="numpy")
+        return self._handles[path]
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        path = self._file_of[name]
+        try:
+            return self._handle(path).get_tensor(name)
+        except Exception as e:  # noqa: BLE001 -- safetensors raises its own error types on bad files
+            raise ValueError(f"{path}: tensor {name!r} does not read ({type(e).__name__}: {e})") from None
+
+    def shape(self, name: str) -> tuple[int, ...]:
+        return tuple(self._handle(self._file_of[name]).get_slice(name).get_shape())
+
+    def __iter__(self):
+        return iter(self._file_of)
+
+    def __len__(self) -> int:
+        return len(self._file_of)
+
+
+def stack_layers(make_layer: Callable[[int], dict], count: int) -> dict:
+    """Per-layer param trees (nested dicts of arrays) stacked on a new leading layer axis, filled
+    layer by layer into arrays allocated once: the peak is the stack plus one layer."""
+    def alloc(tree):
+        return {k: alloc(v) for k, v in tree.items()} if isinstance(tree, dict) else np.empty((count, *tree.shape), tree.dtype)
+
+    def fill(target, tree, i):
+        for k, v in tree.items():
+            if isinstance(v, dict):
+                fill(target[k], v, i)
+            else:
+                target[k][i] = v
+
+    first = make_layer(0)
+    stacked = alloc(first)
+    fill(stacked, first, 0)
+    del first
+    for i in range(1, count):
+        fill(stacked, make_layer(i), i)
+    return stacked
+
+
 class TensorReader:
     """Hands out a checkpoint's tensors by name and checks that all were used."""
 
-    def __init__(self, tensors: dict[str, np.ndarray], source: str):
+    def __init__(self, tensors: Mapping[str, np.ndarray], source: str):
         self._tensors = tensors
         self._used: set[str] = set()
         self.source = source
@@ -67,7 +119,7 @@ class TensorReader:
             raise ValueError(f"{self.source}: missing tensor {name!r} (expected shape {shape})")
         if name in self._used:
             raise ValueError(f"{self.source}: tensor {name!r} consumed twice")
-        array = np.asarray(self._tensors[name], dtype=np.float32)
+        array = np.asarray(self._tensors[name]).astype(np.float32, copy=False)
         if transpose:
             array = array.T
         if tuple(array.shape) != tuple(shape):
@@ -83,11 +135,15 @@ class TensorReader:
         if name in self._tensors:
             self._used.add(name)
 
+    def _shape(self, name: str) -> tuple[int, ...]:
+        tensors = self._tensors
+        return tensors.shape(name) if isinstance(tensors, ShardedTensors) else tuple(np.shape(tensors[name]))
+
     def finish(self) -> None:
         """Raises if any tensor of the checkpoint was not consumed."""
         unused = sorted(set(self._tensors) - self._used)
         if unused:
-            shown = ", ".join(f"{n} {tuple(self._tensors[n].shape)}" for n in unused[:10])
+            shown = ", ".join(f"{n} {self._shape(n)}" for n in unused[:10])
             more = f" (+{len(unused) - 10} more)" if len(unused) > 10 else ""
             raise ValueError(f"{self.source}: unexpected tensors not mapped to any parameter: {shown}{more}")
 
@@ -122,8 +178,9 @@ def read_config(hf_dir: str) -> dict:
     return config
 
 
-def read_safetensors(hf_dir: str) -> dict[str, np.ndarray]:
-    """All tensors of a checkpoint directory: one ``*.safetensors`` file or a sharded index."""
+def read_safetensors(hf_dir: str) -> ShardedTensors:
+    """The tensors of a checkpoint directory, one ``*.safetensors`` file or a sharded index, read
+    lazily (``ShardedTensors``); every file's header is checked here, naming a bad file."""
     if not os.path.isdir(hf_dir):
         raise ValueError(f"hf_dir: {hf_dir!r} is not a directory")
     index_path = os.path.join(hf_dir, "model.safetensors.index.json")
@@ -141,24 +198,38 @@ def read_safetensors(hf_dir: str) -> dict[str, np.ndarray]:
             f"hf_dir: no *.safetensors weights in {hf_dir!r} (expected model.safetensors "
             "or model.safetensors.index.json with its shards)"
         )
-    tensors: dict[str, np.ndarray] = {}
+    file_of: dict[str, str] = {}
     for name in files:
         path = os.path.join(hf_dir, name)
         if not os.path.isfile(path):
             raise ValueError(f"hf_dir: shard {name!r} listed in the index is missing from {hf_dir!r}")
         try:
-            shard = load_file(path)
+            with safe_open(path, framework="numpy") as shard:
+                keys = list(shard.keys())
+                for key in keys:            # a header that promises more bytes than the file has
+                    shard.get_slice(key).get_shape()
+            if os.path.getsize(path) < _data_end(path):
+                raise ValueError("the file is shorter than its header says")
         except Exception as e:  # noqa: BLE001 -- safetensors raises its own error types on bad files
             raise ValueError(f"{path}: not a readable safetensors file ({type(e).__name__}: {e})") from None
-        duplicated = set(shard) & set(tensors)
+        duplicated = set(keys) & set(file_of)
         if duplicated:
             raise ValueError(f"hf_dir: tensors {sorted(duplicated)[:5]} appear in several shards")
-        tensors.update(shard)
+        file_of.update({key: path for key in keys})
     if weight_map is not None:
-        missing = sorted(set(weight_map) - set(tensors))
+        missing = sorted(set(weight_map) - set(file_of))
         if missing:
             raise ValueError(f"hf_dir: index lists tensors absent from the shards: {missing[:5]}")
-    return tensors
+    return ShardedTensors(file_of)
+
+
+def _data_end(path: str) -> int:
+    """Bytes a safetensors file must have: 8 + its header + the last tensor's end offset."""
+    with open(path, "rb") as f:
+        header_size = int.from_bytes(f.read(8), "little")
+        header = json.loads(f.read(header_size))
+    ends = [v["data_offsets"][1] for k, v in header.items() if k != "__metadata__"]
+    return 8 + header_size + max(ends, default=0)
 
 
 def load_pretrained(hf_dir: str) -> tuple[Any, dict]:

@@ -578,10 +578,9 @@ def _hf_layer_tensors(reader: hf.TensorReader, cfg: Qwen2Config, i: int) -> dict
 
 def params_from_hf(reader: hf.TensorReader, cfg: Qwen2Config) -> dict:
     """Our ``Qwen2Model`` params (host float32 arrays) from HF ``Qwen2ForCausalLM`` tensors."""
-    layers = [_hf_layer_tensors(reader, cfg, i) for i in range(cfg.num_layers)]
     params = {
         "embed_tokens": {"embedding": reader.take("model.embed_tokens.weight", (cfg.vocab_size, cfg.hidden_size))},
-        "layers": jax.tree.map(lambda *xs: np.stack(xs), *layers),
+        "layers": hf.stack_layers(lambda i: _hf_layer_tensors(reader, cfg, i), cfg.num_layers),
         "norm": {"scale": reader.take("model.norm.weight", (cfg.hidden_size,))},
     }
     if cfg.tie_word_embeddings:
