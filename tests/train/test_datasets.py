@@ -1,9 +1,10 @@
 """Which simulator datasets an SFT config asks for: expert, perturbed-expert (DART) and drifting
 episodes, with the configured nav-app route noise."""
 import numpy as np
+import pytest
 
 from urbanvla_jax import geometry
-from urbanvla_jax.data import collect, episodes
+from urbanvla_jax.data import collect, episodes, videoqa
 from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.train import config as config_lib
 from urbanvla_jax.train import datasets, sft
@@ -63,3 +64,15 @@ def test_route_noise_changes_the_collected_routes(tmp_path):
         dense = geometry.resample(nav, 0.25)
         gaps[noise] = np.max(np.abs(geometry.project(reference, dense).lateral_m))
     assert gaps["sim"] < 0.06 and gaps["app"] > 1.0
+
+
+def test_a_corrupt_videoqa_cache_is_an_error_before_training(monkeypatch, tmp_path):
+    frames = np.zeros((2, 8, 8, 3), np.uint8)
+    good = videoqa.VideoQAExample(frames, np.array([-0.5, 0.0], np.float32), "Is it?", "yes", "c", "a")
+    root = str(tmp_path / "vqa")
+    videoqa.write_videoqa(root, [good, good], source="sim")
+    episodes.atomic_write_records(f"{root}/{videoqa.EXAMPLES}", iter([videoqa._encode(good), b"\x93bad"]))
+    monkeypatch.setattr(videoqa, "cached_sim_videoqa", lambda *a, **k: root)
+    config = config_lib.load_config("sft.py:tiny")
+    with pytest.raises(episodes.DatasetError, match=r"\[1\]: bad example record"):
+        datasets.videoqa_dataset(config, sft.model_config(config), 2)

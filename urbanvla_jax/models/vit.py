@@ -536,10 +536,6 @@ def _patch_projection(reader, name: str, cfg: ViTConfig) -> dict:
     return {"kernel": weight.reshape(d, -1).T, "bias": reader.take(f"{name}.bias", (d,))}
 
 
-def _stack_layers(layers: list[dict]) -> dict:
-    return jax.tree.map(lambda *xs: np.stack(xs), *layers)
-
-
 def _dinov2_params(reader: hf.TensorReader, cfg: ViTConfig) -> dict:
     d = cfg.hidden_size
     # Hub checkpoints use the legacy ViT names; transformers >= 5 modules use q_proj/o_proj.
@@ -549,28 +545,28 @@ def _dinov2_params(reader: hf.TensorReader, cfg: ViTConfig) -> dict:
         "value": ("attention.attention.value", "attention.v_proj"),
         "out": ("attention.output.dense", "attention.o_proj"),
     }
-    layers = []
-    for i in range(cfg.num_layers):
+
+    def layer(i: int) -> dict:
         prefix = f"encoder.layer.{i}."
         pick = lambda key: _first_present(reader, [prefix + n for n in names[key]])  # noqa: E731
-        layers.append(
-            {
-                "norm1": _norm(reader, prefix + "norm1", d),
-                "attention": {
-                    "query": _heads_in(reader, pick("query"), cfg),
-                    "key": _heads_in(reader, pick("key"), cfg),
-                    "value": _heads_in(reader, pick("value"), cfg),
-                    "out": _heads_out(reader, pick("out"), cfg),
-                },
-                "layerscale1": reader.take(prefix + "layer_scale1.lambda1", (d,)),
-                "norm2": _norm(reader, prefix + "norm2", d),
-                "mlp": {
-                    "fc1": _linear(reader, prefix + "mlp.fc1", d, cfg.mlp_dim),
-                    "fc2": _linear(reader, prefix + "mlp.fc2", cfg.mlp_dim, d),
-                },
-                "layerscale2": reader.take(prefix + "layer_scale2.lambda1", (d,)),
-            }
-        )
+        return {
+            "norm1": _norm(reader, prefix + "norm1", d),
+            "attention": {
+                "query": _heads_in(reader, pick("query"), cfg),
+                "key": _heads_in(reader, pick("key"), cfg),
+                "value": _heads_in(reader, pick("value"), cfg),
+                "out": _heads_out(reader, pick("out"), cfg),
+            },
+            "layerscale1": reader.take(prefix + "layer_scale1.lambda1", (d,)),
+            "norm2": _norm(reader, prefix + "norm2", d),
+            "mlp": {
+                "fc1": _linear(reader, prefix + "mlp.fc1", d, cfg.mlp_dim),
+                "fc2": _linear(reader, prefix + "mlp.fc2", cfg.mlp_dim, d),
+            },
+            "layerscale2": reader.take(prefix + "layer_scale2.lambda1", (d,)),
+        }
+
+    layers = hf.stack_layers(layer, cfg.num_layers)
     # Only used by masked-image-modelling pretraining (HF bool_masked_pos), which this
     # encoder does not do; it has no effect on the features.
     reader.skip("embeddings.mask_token")
@@ -581,32 +577,32 @@ def _dinov2_params(reader: hf.TensorReader, cfg: ViTConfig) -> dict:
             "position_embeddings": reader.take("embeddings.position_embeddings", (1, num_positions, d))[0],
             "cls_token": reader.take("embeddings.cls_token", (1, 1, d))[0, 0],
         },
-        "encoder": {"layers": _stack_layers(layers)},
+        "encoder": {"layers": layers},
         "post_norm": _norm(reader, "layernorm", d),
     }
 
 
 def _siglip_params(reader: hf.TensorReader, cfg: ViTConfig, prefix: str) -> dict:
     d = cfg.hidden_size
-    layers = []
-    for i in range(cfg.num_layers):
+
+    def layer(i: int) -> dict:
         p = f"{prefix}encoder.layers.{i}."
-        layers.append(
-            {
-                "norm1": _norm(reader, p + "layer_norm1", d),
-                "attention": {
-                    "query": _heads_in(reader, p + "self_attn.q_proj", cfg),
-                    "key": _heads_in(reader, p + "self_attn.k_proj", cfg),
-                    "value": _heads_in(reader, p + "self_attn.v_proj", cfg),
-                    "out": _heads_out(reader, p + "self_attn.out_proj", cfg),
-                },
-                "norm2": _norm(reader, p + "layer_norm2", d),
-                "mlp": {
-                    "fc1": _linear(reader, p + "mlp.fc1", d, cfg.mlp_dim),
-                    "fc2": _linear(reader, p + "mlp.fc2", cfg.mlp_dim, d),
-                },
-            }
-        )
+        return {
+            "norm1": _norm(reader, p + "layer_norm1", d),
+            "attention": {
+                "query": _heads_in(reader, p + "self_attn.q_proj", cfg),
+                "key": _heads_in(reader, p + "self_attn.k_proj", cfg),
+                "value": _heads_in(reader, p + "self_attn.v_proj", cfg),
+                "out": _heads_out(reader, p + "self_attn.out_proj", cfg),
+            },
+            "norm2": _norm(reader, p + "layer_norm2", d),
+            "mlp": {
+                "fc1": _linear(reader, p + "mlp.fc1", d, cfg.mlp_dim),
+                "fc2": _linear(reader, p + "mlp.fc2", cfg.mlp_dim, d),
+            },
+        }
+
+    layers = hf.stack_layers(layer, cfg.num_layers)
     # A non-persistent index buffer (arange) that older checkpoints saved.
     reader.skip(prefix + "embeddings.position_ids")
     params = {
@@ -616,7 +612,7 @@ def _siglip_params(reader: hf.TensorReader, cfg: ViTConfig, prefix: str) -> dict
                 prefix + "embeddings.position_embedding.weight", (cfg.position_grid**2, d)
             ),
         },
-        "encoder": {"layers": _stack_layers(layers)},
+        "encoder": {"layers": layers},
         "post_norm": _norm(reader, prefix + "post_layernorm", d),
     }
     if cfg.use_head:
