@@ -21,7 +21,6 @@ import importlib
 import json
 import logging
 import math
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any

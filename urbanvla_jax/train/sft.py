@@ -7,7 +7,6 @@ only (``loss_mask``), the prompt being context.
 """
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable, Sequence
 from typing import Any
 
