@@ -42,7 +42,7 @@ import cv2
 import jax
 import numpy as np
 
-from urbanvla_jax import geometry
+from urbanvla_jax import evaluate, geometry
 from urbanvla_jax.client import PolicyClient, ServerError
 from urbanvla_jax.data import episodes as E
 from urbanvla_jax.route import geo
@@ -113,6 +113,7 @@ class SimRobot:
         self.done = False
         self.contacts: list[np.ndarray] = []
         self.clearance: list[np.ndarray] = []
+        self.invalid: list[bool] = []
 
     def read(self, now: float) -> Reading:
         o = jax.tree.map(lambda x: np.asarray(x[0]), self.obs)
@@ -124,6 +125,7 @@ class SimRobot:
         self.state, self.obs, _, done, info = env_lib.batch_step(self.params, self.state, np.asarray(trajectory)[None])
         self.contacts.append(np.asarray(info["contacts"])[0])
         self.clearance.append(np.asarray(info["min_pedestrian_distance_m"])[0])
+        self.invalid.append(bool(np.asarray(info["invalid_action"])[0]))
         self.done = bool(np.asarray(done)[0])
 
     def stop(self, reason: str) -> None:
@@ -132,14 +134,9 @@ class SimRobot:
 
     def record(self) -> dict:
         """The episode's raw record, as ``evaluate.rollout`` gives it."""
-        s, p = self.state, self.params
-        steps = int(s.t[0])
         contacts = np.stack(self.contacts) if self.contacts else np.zeros((0, 4), bool)
-        return dict(seed=self.seed, steps=steps, route_completion=float(s.progress_m[0] / p.reference_length_m[0]),
-                    out_of_corridor=bool(s.out_of_corridor[0]), reached_goal=bool(s.reached_goal[0]),
-                    driven_length_m=float(s.driven_m[0]), reference_length_m=float(p.reference_length_m[0]),
-                    contacts=contacts[:steps, :3], road_steps=int(contacts[:steps, 3].sum()),
-                    min_pedestrian_distance_m=np.asarray(self.clearance)[:steps])
+        return evaluate.episode_record(self.seed, self.state, self.params, 0, contacts,
+                                       np.asarray(self.clearance), np.asarray(self.invalid, bool))
 
 
 class OpenCVCamera:
@@ -302,7 +299,7 @@ class Recorder:
         self.info = E.DatasetInfo(source="teleop", split="train", task="", cameras=cameras, decision_dt_s=period_s,
                                   num_waypoints=num_waypoints, image_codec="png")
         self.writer = E.DatasetWriter(root, self.info)
-        self.corridor_m, self.steps, self.readings = corridor_m, [], []
+        self.corridor_m, self.readings = corridor_m, []
 
     def add(self, reading: Reading, decision: Decision, true_pose: np.ndarray | None = None) -> None:
         self.readings.append((reading, decision, true_pose))

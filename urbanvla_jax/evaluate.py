@@ -131,20 +131,28 @@ def rollout(config: env_lib.EnvConfig, seeds: Sequence[int], policy: Policy, *,
     contacts, clearance, invalid = np.stack(contacts, 1), np.stack(clearance, 1), np.stack(invalid, 1)
     records = []
     for b, seed in enumerate(seeds):
-        steps = int(state.t[b])
-        records.append(dict(
-            seed=int(seed), steps=steps,
-            route_completion=float(state.progress_m[b] / params.reference_length_m[b]),
-            out_of_corridor=bool(state.out_of_corridor[b]), reached_goal=bool(state.reached_goal[b]),
-            driven_length_m=float(state.driven_m[b]),
-            reference_length_m=float(params.reference_length_m[b]),
-            contacts=contacts[b, :steps, :3], road_steps=int(contacts[b, :steps, 3].sum()),
-            min_pedestrian_distance_m=clearance[b, :steps],
-            invalid_actions=int(invalid[b, :steps].sum())))
+        records.append(episode_record(int(seed), state, params, b, contacts[b], clearance[b], invalid[b]))
         if video_dir:
             viz.write_episode_video(os.path.join(video_dir, f"episode_{seed:06d}.mp4"),
                                     video["frames"][b], video["birdseye"][b], fps=2)
     return records
+
+
+def episode_record(seed: int, state: env_lib.EnvState, params: env_lib.EnvParams, b: int, contacts: np.ndarray,
+                   clearance: np.ndarray, invalid: np.ndarray) -> dict:
+    """The raw record of episode ``b`` of a batch at its end: outcome from the batched ``state`` and
+    ``params``, and its per-decision ``contacts`` (T, 4), ``clearance`` (T,) metres and ``invalid``
+    (T,) flags, cut at the episode's own length."""
+    steps = int(state.t[b])
+    return dict(
+        seed=seed, steps=steps,
+        route_completion=float(state.progress_m[b] / params.reference_length_m[b]),
+        out_of_corridor=bool(state.out_of_corridor[b]), reached_goal=bool(state.reached_goal[b]),
+        driven_length_m=float(state.driven_m[b]),
+        reference_length_m=float(params.reference_length_m[b]),
+        contacts=contacts[:steps, :3], road_steps=int(contacts[:steps, 3].sum()),
+        min_pedestrian_distance_m=clearance[:steps],
+        invalid_actions=int(invalid[:steps].sum()))
 
 
 def _record_frames(video, state, obs, finished):

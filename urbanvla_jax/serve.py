@@ -161,12 +161,8 @@ class PolicyServer:
             return wire.pack({"type": "error", "id": request_id, "field": field, "message": str(e)})
 
     def _build_inputs(self, history: CameraHistory, observation: dict) -> dict:
-        arrays = transforms.observation_arrays(observation, len(self.policy.spec.azimuths))
-        if len(arrays["images"]) != 1:
-            raise wire.WireError(f"expected a batch of 1 (one robot per connection), got {len(arrays['images'])}",
-                                 "observation.images")
-        history.push(arrays["images"])
-        return transforms.policy_inputs(self.policy.spec, self.policy.tokenizer, history, arrays)
+        """One robot's inputs (one robot per connection: a batch of 1)."""
+        return transforms.decision_inputs(self.policy.spec, self.policy.tokenizer, history, observation, batch_size=1)
 
     # ------------------------------------------------------------------ batching
 

@@ -25,8 +25,7 @@ from safetensors.numpy import save_file
 
 from urbanvla_jax.models import presets
 from urbanvla_jax.policy import bundle as bundle_lib
-from urbanvla_jax.policy.checkpoint import PolicyRecord, abstract_params, make_act
-from urbanvla_jax.policy.runtime import RuntimePolicy
+from urbanvla_jax.policy.checkpoint import CheckpointPolicy, PolicyRecord, abstract_params, make_act
 from urbanvla_jax.pytree import flatten_dict
 
 PLATFORMS = ("cpu", "cuda", "rocm", "tpu")
@@ -106,9 +105,7 @@ def export_bundle(out: str | Path, record: PolicyRecord, params, *, batch: int =
         save_file(flatten_dict(params), str(staging / bundle_lib.PARAMS))
         (staging / bundle_lib.TOKENIZER).write_text(record.tokenizer_json)
         example = example_observation(record, batch)
-        device_params = jax.device_put(params)
-        act = jax.jit(make_act(record.model))
-        policy = RuntimePolicy(record.inputs, record.tokenizer(), lambda x: np.asarray(act(device_params, x)))
+        policy = CheckpointPolicy(record, jax.device_put(params))
         policy.reset(batch)
         np.savez(staging / bundle_lib.EXAMPLE, trajectory=policy(example), **example)
         output = exported[platforms[0]].out_avals[0]

@@ -45,9 +45,7 @@ class RuntimePolicy:
 
     def inputs(self, observation) -> dict[str, np.ndarray]:
         """Model inputs for a batched observation (advances the camera history)."""
-        arrays = transforms.observation_arrays(observation, len(self.spec.azimuths))
-        self.history.push(arrays["images"])
-        return transforms.policy_inputs(self.spec, self.tokenizer, self.history, arrays)
+        return transforms.decision_inputs(self.spec, self.tokenizer, self.history, observation)
 
     def __call__(self, observation) -> np.ndarray:
         """(B, N, 3) float32 egocentric trajectory for a batched observation."""

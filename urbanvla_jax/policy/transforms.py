@@ -288,3 +288,15 @@ def policy_inputs(spec: InputSpec, tokenizer: Tokenizer, history: CameraHistory,
     inputs.update({k: np.stack([one[k] for one in instructions]) for k in text_keys})
     return {k: inputs[k] for k in spec.model_keys}
 
+
+
+def decision_inputs(spec: InputSpec, tokenizer: Tokenizer, history: CameraHistory, observation, *,
+                    batch_size: int | None = None) -> dict[str, np.ndarray]:
+    """One decision's model inputs: the observation checked (``observation_arrays``; with
+    ``batch_size``, also its batch), its newest frames pushed onto ``history``, then
+    ``policy_inputs``."""
+    arrays = observation_arrays(observation, len(spec.azimuths))
+    if batch_size is not None and len(arrays["images"]) != batch_size:
+        raise ValueError(f"observation.images: expected a batch of {batch_size}, got {len(arrays['images'])}")
+    history.push(arrays["images"])
+    return policy_inputs(spec, tokenizer, history, arrays)
