@@ -104,7 +104,14 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
                 # R of the numeric roadbook token (models.roadbook_token); 0 = the roadbook as
                 # text only, as in the paper; -1 = the preset's (20 tiny/small, 0 navfom7b).
                 "roadbook_waypoints": -1,
+                # text.chat format of instructions and VideoQA prompts: "none", "chatml"; "" = the
+                # LLM's (ChatML for a Qwen2 tokenizer, with init.llm), else none.
+                "chat_format": "",
             },
+            # Pretrained weights of a new run (train.pretrained); "" = fresh. llm / dinov2 / siglip:
+            # a downloaded Hugging Face directory or its third_party_weights/convert.py output;
+            # urbanvla: another run's directory (all of its params). The tokenizer follows init.llm.
+            "init": {"llm": "", "dinov2": "", "siglip": "", "urbanvla": ""},
             # Mesh axis sizes; one may be -1 (filled with the remaining devices).
             "mesh": {"data": -1, "fsdp": 1, "tensor": 1}
             if size != "navfom7b"

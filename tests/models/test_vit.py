@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from safetensors.numpy import load_file, save_file
 
-from urbanvla_jax.models import hf
+from urbanvla_jax.models import converted, hf
 from urbanvla_jax.models.vit import ViT, ViTConfig, bicubic_resize_matrix
 
 FIXTURES = os.path.join(os.path.dirname(__file__), os.pardir, "fixtures")
@@ -228,7 +228,7 @@ def test_convert_writes_orbax_checkpoint_that_reloads_identically(tmp_path):
     script = load_convert_script()
     out = tmp_path / "dinov2_orbax"
     assert script.main([os.path.join(FIXTURES, "dinov2_tiny"), str(out)]) == 0
-    module, params = script.load_converted(str(out))
+    module, params = converted.load(str(out))
     original_module, original = loaded("dinov2_tiny")
     assert module == original_module and isinstance(module.config, ViTConfig)
     assert jax.tree.structure(params) == jax.tree.structure(original)
@@ -320,10 +320,9 @@ def test_bfloat16_compute_tracks_float32_reference(name):
 
 
 def test_a_converted_checkpoint_naming_another_class_is_refused(tmp_path):
-    script = load_convert_script()
     description = {"module": "os.system", "config_class": "urbanvla_jax.models.vit.ViTConfig", "config": {}}
     with pytest.raises(ValueError, match="'os.system' is not a class this converter writes"):
-        script.module_from_description(description)
+        converted.module_from_description(description)
     description = {"module": "urbanvla_jax.models.vit.ViT", "config_class": "subprocess.Popen", "config": {}}
     with pytest.raises(ValueError, match="'subprocess.Popen' is not a class"):
-        script.module_from_description(description)
+        converted.module_from_description(description)

@@ -71,7 +71,8 @@ class PipelineConfig:
       roadbook route, uniform over the disc (a map-misregistration augmentation: the route's
       lateral offset from the agent stops telling where the sidewalk is); 0 = none.
     reward_weights: (completion, collision, deviation) λ; () = each dataset's manifest.
-    tokenizer: tokenizer.json path; "" = the bundled default.
+    tokenizer_json: the text of a tokenizer.json (the run's); "" = the bundled default.
+    chat_format: ``text.chat`` format of the instructions and VideoQA prompts.
     num_epochs: passes over the data; 0 = repeat forever.
     read_threads / prefetch_buffer: grain ReadOptions for the per-sample work.
     skip_bad: drop (and count) samples whose records are bad instead of raising.
@@ -95,7 +96,8 @@ class PipelineConfig:
     roadbook_horizon_m: float = transforms.ROADBOOK_HORIZON_M
     roadbook_step_m: float = transforms.ROADBOOK_STEP_M
     reward_weights: tuple = ()
-    tokenizer: str = ""
+    tokenizer_json: str = ""
+    chat_format: str = "none"
     seed: int = 0
     shuffle: bool = True
     num_epochs: int = 0
@@ -243,7 +245,8 @@ class NavigationSampler:
         state = {"images": images, "frame_mask": valid, "frame_time": frame_time, "azimuth": self.azimuth,
                  "camera_mask": self.camera_mask,
                  **roadbook_inputs(route_xy, pose, self.tokenizer, max_tokens=cfg.max_tokens,
-                                   horizon_m=cfg.roadbook_horizon_m, step_m=cfg.roadbook_step_m, turns=turns)}
+                                   horizon_m=cfg.roadbook_horizon_m, step_m=cfg.roadbook_step_m, turns=turns,
+                                   chat_format=cfg.chat_format)}
         return state, current
 
     def sample(self, index: int, rng: np.random.Generator) -> dict | None:
@@ -297,13 +300,14 @@ class _VideoQASample(grain.transforms.RandomMap):
             logging.warning("skipping bad VideoQA example: %s", err)
             return None
         return vqa.make_videoqa_sample(example, self.tokenizer, num_frames=self.config.num_frames,
-                                       max_tokens=self.config.videoqa_max_tokens, image_size=self.config.image_size)
+                                       max_tokens=self.config.videoqa_max_tokens, image_size=self.config.image_size,
+                                       chat_format=self.config.chat_format)
 
 
 # ----------------------------------------------------------------------------- pipelines
 
 def _tokenizer(config: PipelineConfig) -> Tokenizer:
-    return Tokenizer.from_file(config.tokenizer) if config.tokenizer else Tokenizer.default()
+    return Tokenizer.from_json(config.tokenizer_json) if config.tokenizer_json else Tokenizer.default()
 
 
 def resolve_trajectory_scale(config: PipelineConfig) -> np.ndarray:

@@ -24,6 +24,7 @@ from urbanvla_jax.data import episodes as E
 from urbanvla_jax.data import video
 from urbanvla_jax.policy.transforms import pad_tokens, resize_images
 from urbanvla_jax.route import corners as corners_lib
+from urbanvla_jax.text import chat
 
 KIND = "videoqa"
 EXAMPLES = "examples.array_record"
@@ -365,12 +366,20 @@ def validate_videoqa(root: str) -> int:
 # ----------------------------------------------------------------------------- samples
 
 def prompt_text(question: str) -> str:
-    """The VideoQA prompt the model sees before the answer."""
+    """The VideoQA prompt the model sees before the answer (without a chat format)."""
     return f"Question: {question}\nAnswer:"
 
 
+def prompt_and_answer(question: str, answer: str, chat_format: str = "none") -> tuple[str, str]:
+    """(prompt, answer) texts: ``Question: ...\nAnswer:`` and `` answer`` as plain text, or the
+    question as the user's turn and the answer as the assistant's in a chat format."""
+    if chat_format == "none":
+        return prompt_text(question), " " + answer
+    return question + chat.get(chat_format).suffix, answer
+
+
 def make_videoqa_sample(example: VideoQAExample, tokenizer, *, num_frames: int, max_tokens: int,
-                        image_size: tuple[int, int]) -> dict:
+                        image_size: tuple[int, int], chat_format: str = "none") -> dict:
     """One VideoQA model sample (the contract's keys, no batch dim; C = 1 front camera).
 
     images (T, 1, H, W, 3) uint8 (left-padded, uniformly subsampled past T), frame_mask (T,),
@@ -389,8 +398,9 @@ def make_videoqa_sample(example: VideoQAExample, tokenizer, *, num_frames: int, 
     frame_time[pad:] = times
     frame_mask = np.arange(num_frames) >= pad
 
-    prompt = tokenizer.encode(prompt_text(example.question))
-    answer = tokenizer.encode(" " + example.answer) + [tokenizer.eos_id]
+    prompt_str, answer_str = prompt_and_answer(example.question, example.answer, chat_format)
+    prompt = tokenizer.encode(prompt_str)
+    answer = tokenizer.encode(answer_str) + [tokenizer.eos_id]
     ids = (prompt + answer)[:max_tokens]
     if len(prompt) >= max_tokens:
         raise ValueError(f"max_tokens: prompt of example {example.id!r} needs {len(prompt) + 1} tokens, "

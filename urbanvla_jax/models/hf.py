@@ -7,7 +7,8 @@ nothing silently stays at random initialisation.
 
 Each supported architecture registers a builder with ``register_architecture``;
 the builder receives the parsed ``config.json`` and a ``TensorReader`` and returns
-``(module, params)``. Builders live beside the model they build
+``(module, params)`` with ``LazyTensor`` leaves: ``read_pretrained`` checks a checkpoint from its
+headers alone, ``load_pretrained`` also reads it. Builders live beside the model they build
 (``qwen2.py``, ``vit.py``) and register themselves when ``load_pretrained``
 imports the module listed for the checkpoint's architecture.
 """
@@ -19,6 +20,7 @@ import os
 from collections.abc import Callable, Mapping
 from typing import Any
 
+import jax
 import numpy as np
 from safetensors import safe_open
 
@@ -74,26 +76,87 @@ class ShardedTensors(Mapping):
         return len(self._file_of)
 
 
+class LazyTensor:
+    """A float32 array of a checkpoint, not read until ``read()``: its shape comes from the file's
+    header. ``reshape``, ``T`` and indexing give new lazy tensors (applied when read), so a builder
+    describes the whole param tree, and it can be checked, before any tensor data is touched.
+
+    ``source`` names the checkpoint tensor(s) it is made of (for error messages).
+    """
+
+    dtype = np.dtype(np.float32)
+
+    def __init__(self, shape: tuple[int, ...], source: str, read: Callable[[], np.ndarray]):
+        self.shape, self.source, self._read = tuple(int(n) for n in shape), source, read
+
+    @property
+    def nbytes(self) -> int:
+        return int(np.prod(self.shape)) * self.dtype.itemsize
+
+    def read(self) -> np.ndarray:
+        """The array (float32, ``shape``); a view of the file's data where no conversion was needed."""
+        return self._read()
+
+    def reshape(self, *shape: int) -> LazyTensor:
+        shape = tuple(shape[0]) if len(shape) == 1 and isinstance(shape[0], tuple) else shape
+        if -1 in shape:
+            known = int(np.prod([n for n in shape if n != -1]))
+            shape = tuple(int(np.prod(self.shape)) // known if n == -1 else n for n in shape)
+        if int(np.prod(shape)) != int(np.prod(self.shape)):
+            raise ValueError(f"{self.source}: cannot reshape {self.shape} to {shape}")
+        return LazyTensor(shape, self.source, lambda: self.read().reshape(shape))
+
+    @property
+    def T(self) -> LazyTensor:  # noqa: N802 -- numpy's name
+        return LazyTensor(self.shape[::-1], self.source, lambda: self.read().T)
+
+    def __getitem__(self, index) -> LazyTensor:
+        shape = np.broadcast_to(np.empty((), np.uint8), self.shape)[index].shape   # no data allocated
+        return LazyTensor(shape, self.source, lambda: self.read()[index])
+
+    def __repr__(self) -> str:
+        return f"LazyTensor({self.shape}, {self.source!r})"
+
+
+def is_lazy(x) -> bool:
+    return isinstance(x, LazyTensor)
+
+
 def stack_layers(make_layer: Callable[[int], dict], count: int) -> dict:
-    """Per-layer param trees (nested dicts of arrays) stacked on a new leading layer axis, filled
-    layer by layer into arrays allocated once: the peak is the stack plus one layer."""
-    def alloc(tree):
-        return {k: alloc(v) for k, v in tree.items()} if isinstance(tree, dict) else np.empty((count, *tree.shape), tree.dtype)
+    """Per-layer param trees (nested dicts of ``LazyTensor``) stacked on a new leading layer axis.
 
-    def fill(target, tree, i):
-        for k, v in tree.items():
-            if isinstance(v, dict):
-                fill(target[k], v, i)
-            else:
-                target[k][i] = v
+    Each stacked leaf, when read, is allocated once and filled layer by layer: the peak is the
+    stacked leaf plus one layer's tensor.
+    """
+    layers = [make_layer(i) for i in range(count)]
 
-    first = make_layer(0)
-    stacked = alloc(first)
-    fill(stacked, first, 0)
-    del first
-    for i in range(1, count):
-        fill(stacked, make_layer(i), i)
-    return stacked
+    def stack(path: tuple[str, ...]) -> LazyTensor:
+        leaves = [_at(layer, path) for layer in layers]
+
+        def read() -> np.ndarray:
+            out = np.empty((count, *leaves[0].shape), np.float32)
+            for i, leaf in enumerate(leaves):
+                out[i] = leaf.read()
+            return out
+
+        source = leaves[0].source if count == 1 else f"{leaves[0].source} .. {leaves[-1].source}"
+        return LazyTensor((count, *leaves[0].shape), source, read)
+
+    def build(tree, path=()):
+        return {k: build(v, (*path, k)) if isinstance(v, dict) else stack((*path, k)) for k, v in tree.items()}
+
+    return build(layers[0])
+
+
+def _at(tree: dict, path: tuple[str, ...]):
+    for key in path:
+        tree = tree[key]
+    return tree
+
+
+def materialize(tree):
+    """A tree of ``LazyTensor`` (and arrays) read into contiguous float32 numpy arrays, leaf by leaf."""
+    return jax.tree.map(lambda x: np.ascontiguousarray(x.read() if is_lazy(x) else x), tree, is_leaf=is_lazy)
 
 
 class TensorReader:
@@ -110,25 +173,28 @@ class TensorReader:
     def names(self) -> list[str]:
         return sorted(self._tensors)
 
-    def take(self, name: str, shape: tuple[int, ...], *, transpose: bool = False) -> np.ndarray:
-        """Returns tensor ``name`` as float32, optionally transposed, with ``shape`` checked.
-
-        ``shape`` is the shape *after* the optional transpose (i.e. ours).
-        """
+    def take(self, name: str, shape: tuple[int, ...], *, transpose: bool = False) -> LazyTensor:
+        """Tensor ``name`` as a float32 ``LazyTensor``, optionally transposed, its ``shape`` (ours,
+        i.e. after the optional transpose) checked against the file's header now."""
         if name not in self._tensors:
             raise ValueError(f"{self.source}: missing tensor {name!r} (expected shape {shape})")
         if name in self._used:
             raise ValueError(f"{self.source}: tensor {name!r} consumed twice")
-        array = np.asarray(self._tensors[name]).astype(np.float32, copy=False)
-        if transpose:
-            array = array.T
-        if tuple(array.shape) != tuple(shape):
+        stored = self._shape(name)
+        got = stored[::-1] if transpose else stored
+        if tuple(got) != tuple(shape):
             raise ValueError(
-                f"{self.source}: tensor {name!r} has shape {tuple(array.shape)}"
+                f"{self.source}: tensor {name!r} has shape {tuple(got)}"
                 f"{' after transpose' if transpose else ''}, expected {tuple(shape)}"
             )
         self._used.add(name)
-        return array
+        tensors = self._tensors
+
+        def read() -> np.ndarray:
+            array = np.asarray(tensors[name]).astype(np.float32, copy=False)
+            return array.T if transpose else array
+
+        return LazyTensor(got, name, read)
 
     def skip(self, name: str) -> None:
         """Marks ``name`` as deliberately unused (e.g. buffers like ``position_ids``)."""
@@ -232,14 +298,13 @@ def _data_end(path: str) -> int:
     return 8 + header_size + max(ends, default=0)
 
 
-def load_pretrained(hf_dir: str) -> tuple[Any, dict]:
-    """Builds our Flax module and its params from a downloaded HF checkpoint directory.
+def read_pretrained(hf_dir: str) -> tuple[Any, dict]:
+    """Our Flax module and its params as ``LazyTensor`` leaves, from a downloaded HF checkpoint
+    directory: only ``config.json`` and the safetensors headers are read, and every tensor's name
+    and shape is checked (``TensorReader``).
 
-    Supports ``Qwen2ForCausalLM``, ``Dinov2Model``, ``SiglipVisionModel`` and the
-    vision tower of ``SiglipModel``.
-
-    Returns:
-      ``(module, params)``; ``module.apply({"params": params}, x)`` runs it.
+    Supports ``Qwen2ForCausalLM``, ``Dinov2Model``, ``SiglipVisionModel`` and the vision tower of
+    ``SiglipModel``.
     """
     config = read_config(hf_dir)
     architectures = config.get("architectures") or [config.get("model_type", "")]
@@ -255,3 +320,10 @@ def load_pretrained(hf_dir: str) -> tuple[Any, dict]:
         f"hf_dir: architecture {architectures} in {hf_dir!r}/config.json is not supported; "
         f"supported: {sorted(_BUILDER_MODULES)}"
     )
+
+
+def load_pretrained(hf_dir: str) -> tuple[Any, dict]:
+    """``read_pretrained`` with the tensors read: ``(module, params)`` of float32 numpy arrays;
+    ``module.apply({"params": params}, x)`` runs it."""
+    module, params = read_pretrained(hf_dir)
+    return module, materialize(params)

@@ -2,8 +2,11 @@
 
 One sequence per sample (paper §III-B, NavFoM layout)::
 
-    [visual blocks, frames oldest -> newest, cameras in order][instruction tokens]
+    [text prefix][visual blocks, frames oldest -> newest, cameras in order][instruction tokens]
     [roadbook token, if configured][action token]
+
+The text prefix is fixed token ids of the config (a chat format's opening turns, ``text.chat``;
+empty for the presets trained from scratch).
 
 Each (frame, camera) block is an indicator token followed by its pooled patch
 tokens (fine grid for the newest frame, coarse for history). Instruction tokens
@@ -69,6 +72,7 @@ class UrbanVLAConfig:
       roadbook_waypoints: R of the numeric roadbook token (``models.roadbook_token``);
         0 leaves the token out (the paper's text-only roadbook).
       roadbook_scale_m: metres per input unit of the roadbook token's MLP.
+      text_prefix: token ids placed before the visual blocks (a chat format's opening, ``text.chat``).
     """
 
     vision: VisionConfig
@@ -83,8 +87,13 @@ class UrbanVLAConfig:
     value_head_hidden: int = 256
     roadbook_waypoints: int = 0
     roadbook_scale_m: float = 10.0
+    text_prefix: tuple[int, ...] = ()
 
     def __post_init__(self):
+        object.__setattr__(self, "text_prefix", tuple(int(i) for i in self.text_prefix))
+        if any(not 0 <= i < self.llm.vocab_size for i in self.text_prefix):
+            raise ValueError(f"UrbanVLAConfig.text_prefix: expected ids in [0, {self.llm.vocab_size}), "
+                             f"got {self.text_prefix}")
         if self.vision.llm_width != self.llm.hidden_size:
             raise ValueError(
                 f"UrbanVLAConfig.vision.llm_width: expected llm.hidden_size={self.llm.hidden_size}, "
@@ -275,15 +284,16 @@ def dummy_inputs(
 
 def sequence_mask_and_positions(
     frame_mask: jax.Array, camera_mask: jax.Array, block_index: np.ndarray,
-    token_mask: jax.Array, trailing_tokens: int,
+    token_mask: jax.Array, trailing_tokens: int, leading_tokens: int = 0,
 ) -> tuple[jax.Array, jax.Array]:
-    """Key mask and RoPE positions of ``[visual][text][trailing]``.
+    """Key mask and RoPE positions of ``[leading][visual][text][trailing]``.
 
     Args:
       frame_mask: (B, T) bool; camera_mask: (B, C) bool.
       block_index: (S_vis,) int, ``t*C + c`` of each visual token.
       token_mask: (B, L) bool.
       trailing_tokens: always-valid tokens after the text (roadbook and action tokens).
+      leading_tokens: always-valid tokens before the visual blocks (the text prefix).
     Returns:
       mask (B, S) bool and positions (B, S) int32 = ``cumsum(mask) - 1`` (clipped at 0),
       so valid tokens are numbered 0, 1, ... whatever padding lies between them.
@@ -291,9 +301,11 @@ def sequence_mask_and_positions(
     frame_mask = jnp.asarray(frame_mask, bool)
     camera_mask = jnp.asarray(camera_mask, bool)
     block_valid = (frame_mask[:, :, None] & camera_mask[:, None, :]).reshape(frame_mask.shape[0], -1)
-    masks = [jnp.take(block_valid, jnp.asarray(block_index), axis=1), jnp.asarray(token_mask, bool)]
+    batch = frame_mask.shape[0]
+    masks = [jnp.ones((batch, int(leading_tokens)), bool)] if leading_tokens else []
+    masks += [jnp.take(block_valid, jnp.asarray(block_index), axis=1), jnp.asarray(token_mask, bool)]
     if trailing_tokens:
-        masks.append(jnp.ones((frame_mask.shape[0], int(trailing_tokens)), bool))
+        masks.append(jnp.ones((batch, int(trailing_tokens)), bool))
     mask = jnp.concatenate(masks, axis=1)
     positions = jnp.maximum(jnp.cumsum(mask, axis=1, dtype=jnp.int32) - 1, 0)
     return mask, positions
@@ -328,39 +340,44 @@ class UrbanVLA(nn.Module):
                                                 cfg.roadbook_scale_m)
 
     def _sequence(self, inputs: dict, with_action: bool):
-        """Embeddings (B, S, D), key mask (B, S) bool, positions (B, S) int32, visual length.
+        """Embeddings (B, S, D), key mask (B, S) bool, positions (B, S) int32, and the index of
+        the first instruction token (prefix + visual length).
 
         ``with_action``: the navigation sequence (roadbook token if configured, action token).
         """
         validate_inputs(self.config, navigation=with_action, **inputs)
         dtype = self.config.llm.compute_dtype
         visual, block_index = self.visual(inputs["images"], inputs["frame_time"], inputs["azimuth"])
+        batch, width = visual.shape[0], visual.shape[-1]
+        prefix = self.config.text_prefix
         parts = [visual.astype(dtype), self.llm.embed(inputs["tokens"]).astype(dtype)]
+        if prefix:
+            embedded = self.llm.embed(jnp.asarray(prefix, jnp.int32)[None]).astype(dtype)
+            parts.insert(0, jnp.broadcast_to(embedded, (batch, len(prefix), width)))
         if with_action:
-            batch, width = visual.shape[0], visual.shape[-1]
             if self.config.roadbook_waypoints:
                 parts.append(self.roadbook_token(inputs[ROADBOOK_KEY]).astype(dtype))
             parts.append(jnp.broadcast_to(self.action_query.astype(dtype), (batch, 1, width)))
         embeds = nn.with_logical_constraint(jnp.concatenate(parts, axis=1), ("batch", "length", "embed"))
         trailing = (1 + bool(self.config.roadbook_waypoints)) if with_action else 0
         mask, positions = sequence_mask_and_positions(
-            inputs["frame_mask"], inputs["camera_mask"], block_index, inputs["token_mask"], trailing
+            inputs["frame_mask"], inputs["camera_mask"], block_index, inputs["token_mask"], trailing, len(prefix)
         )
-        return embeds, mask, positions, visual.shape[1]
+        return embeds, mask, positions, len(prefix) + visual.shape[1]
 
     def _navigate(self, inputs: dict):
-        embeds, mask, positions, num_visual = self._sequence(inputs, with_action=True)
+        embeds, mask, positions, text_start = self._sequence(inputs, with_action=True)
         out = self.llm(embeds, mask, positions, return_last_token_states=True)
         action_hidden = out.last_hidden_state[:, -1]
         value_state = out.last_token_states[self.config.value_layer].astype(jnp.float32)
         nav = NavOutput(self.action_head(action_hidden), value_state)
-        return nav, out.last_hidden_state, num_visual
+        return nav, out.last_hidden_state, text_start
 
     def __call__(self, **inputs) -> UrbanVLAOutput:
         """Every output of one navigation-sequence forward (also the ``init`` entry point)."""
-        nav, hidden, num_visual = self._navigate(inputs)
+        nav, hidden, text_start = self._navigate(inputs)
         length = np.shape(inputs["tokens"])[1]
-        logits = self.llm.logits(hidden[:, num_visual:num_visual + length])
+        logits = self.llm.logits(hidden[:, text_start:text_start + length])
         q, v = self.value(nav.value_state, nav.trajectory)
         return UrbanVLAOutput(nav.trajectory, nav.value_state, logits, q, v)
 
@@ -373,9 +390,9 @@ class UrbanVLA(nn.Module):
 
         ``logits[:, l]`` is the next-token distribution after ``tokens[:, :l + 1]``.
         """
-        embeds, mask, positions, num_visual = self._sequence(inputs, with_action=False)
+        embeds, mask, positions, text_start = self._sequence(inputs, with_action=False)
         out = self.llm(embeds, mask, positions)
-        return self.llm.logits(out.last_hidden_state[:, num_visual:])
+        return self.llm.logits(out.last_hidden_state[:, text_start:])
 
     def q_values(self, value_state: jax.Array, action: jax.Array) -> jax.Array:
         """Twin Q (B, 2) of a stop-gradient (B, D) value state and (B, N, 3) normalised action."""

@@ -15,7 +15,6 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
-import tokenizers
 
 from urbanvla_jax.checkpoint import Checkpointer
 from urbanvla_jax.models import heads
@@ -51,10 +50,13 @@ class PolicyRecord:
 
     @classmethod
     def create(cls, model: UrbanVLAConfig, inputs: InputSpec, tokenizer: Tokenizer) -> PolicyRecord:
-        return cls(model, inputs, tokenizer.backend.to_str())
+        if tokenizer.vocab_size > model.llm.vocab_size:
+            raise ValueError(f"policy record: the tokenizer has {tokenizer.vocab_size} ids (special tokens "
+                             f"included), the model's embedding table only {model.llm.vocab_size} rows")
+        return cls(model, inputs, tokenizer.to_json())
 
     def tokenizer(self) -> Tokenizer:
-        return Tokenizer(tokenizers.Tokenizer.from_str(self.tokenizer_json))
+        return Tokenizer.from_json(self.tokenizer_json)
 
     def to_json(self) -> dict:
         return {"format": RECORD_FORMAT, "model": self.model.to_dict(), "inputs": self.inputs.to_dict(),

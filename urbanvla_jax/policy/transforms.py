@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from urbanvla_jax.route.roadbook import Turn, make_roadbook
+from urbanvla_jax.text import chat
 from urbanvla_jax.text.tokenizer import Tokenizer
 
 OBSERVATION_KEYS = ("images", "gnss_pose", "nav_route", "nav_route_len")
@@ -55,6 +56,8 @@ class InputSpec:
       roadbook_token: whether the model reads the roadbook's waypoints (``roadbook``) besides its text.
       num_waypoints: N waypoints of the trajectory.
       trajectory_scale: (3,) scales (x m, y m, yaw rad) of the model's normalised trajectory.
+      chat_format: ``text.chat`` format wrapping the instruction (its suffix follows the roadbook
+        text; the prefix is part of the model).
     """
 
     num_frames: int
@@ -69,8 +72,10 @@ class InputSpec:
     roadbook_token: bool
     num_waypoints: int
     trajectory_scale: tuple[float, float, float]
+    chat_format: str = "none"
 
     def __post_init__(self):
+        chat.get(self.chat_format)
         object.__setattr__(self, "image_size", tuple(int(s) for s in self.image_size))
         object.__setattr__(self, "azimuths", tuple(float(a) for a in self.azimuths))
         object.__setattr__(self, "trajectory_scale", tuple(float(s) for s in self.trajectory_scale))
@@ -104,6 +109,7 @@ class InputSpec:
     def from_dict(cls, data: Mapping[str, Any]) -> InputSpec:
         """Inverse of ``to_dict``; unknown or missing keys are a ``ValueError`` naming them."""
         fields = {f.name for f in dataclasses.fields(cls)}
+        data = {"chat_format": "none", **data}       # absent in records written before chat formats
         unknown, missing = sorted(set(data) - fields), sorted(fields - set(data))
         if unknown or missing:
             raise ValueError(f"input spec: unknown keys {unknown}, missing keys {missing}")
@@ -162,15 +168,15 @@ def pad_tokens(ids: Sequence[int], length: int, pad_id: int) -> tuple[np.ndarray
 
 
 def roadbook_inputs(route_xy: np.ndarray, pose: np.ndarray, tokenizer: Tokenizer, *, max_tokens: int,
-                    horizon_m: float, step_m: float, turns=None) -> dict[str, np.ndarray]:
+                    horizon_m: float, step_m: float, turns=None, chat_format: str = "none") -> dict[str, np.ndarray]:
     """The roadbook's model inputs at `pose` (3,) on the world route `route_xy` (M, 2) metres.
 
-    Returns tokens (L,) int32 / token_mask (L,) bool (the instruction text, right-padded) and
-    roadbook (R, 2) float32 egocentric waypoints, metres. `turns`: as `make_roadbook` (None:
-    corner detection on the route).
+    Returns tokens (L,) int32 / token_mask (L,) bool (the instruction text and the chat format's
+    suffix, right-padded) and roadbook (R, 2) float32 egocentric waypoints, metres. `turns`: as
+    `make_roadbook` (None: corner detection on the route).
     """
     roadbook = make_roadbook(route_xy, pose, horizon_m=horizon_m, step_m=step_m, turns=turns)
-    ids = tokenizer.encode(roadbook.text)
+    ids = tokenizer.encode(roadbook.text + chat.get(chat_format).suffix)
     if len(ids) > max_tokens:
         logging.warning("roadbook of %d tokens truncated to max_tokens=%d: %r", len(ids), max_tokens,
                         roadbook.text)
@@ -274,7 +280,8 @@ def policy_inputs(spec: InputSpec, tokenizer: Tokenizer, history: CameraHistory,
     instructions = [
         roadbook_inputs(route[: max(int(n), 2)].astype(np.float64), pose.astype(np.float64), tokenizer,
                         max_tokens=spec.max_tokens, horizon_m=spec.roadbook_horizon_m,
-                        step_m=spec.roadbook_step_m, turns=None if turns is None else app_turns(turns[b]))
+                        step_m=spec.roadbook_step_m, turns=None if turns is None else app_turns(turns[b]),
+                        chat_format=spec.chat_format)
         for b, (route, n, pose) in enumerate(zip(arrays["nav_route"], arrays["nav_route_len"], arrays["gnss_pose"]))
     ]
     inputs = {

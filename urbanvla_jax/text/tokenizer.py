@@ -50,6 +50,7 @@ class Tokenizer:
           backend: the HF tokenizer (modified in place when tokens are missing).
         """
         missing = [t for t in SPECIAL_TOKENS if backend.token_to_id(t) is None]
+        self._appended = frozenset(missing)
         if missing:
             backend.add_special_tokens(
                 [tokenizers.AddedToken(t, special=True, normalized=False) for t in missing]
@@ -66,7 +67,19 @@ class Tokenizer:
         """
         if not os.path.isfile(path):
             raise ValueError(f"path must be an existing tokenizer.json file, got {str(path)!r}")
-        return cls(tokenizers.Tokenizer.from_file(os.fspath(path)))
+        try:
+            return cls(tokenizers.Tokenizer.from_file(os.fspath(path)))
+        except Exception as e:  # noqa: BLE001 -- tokenizers raises its own exception type
+            raise ValueError(f"{path}: not a readable tokenizer.json ({e})") from None
+
+    @classmethod
+    def from_json(cls, text: str) -> "Tokenizer":
+        """A tokenizer from the text of a ``tokenizer.json`` (as runs and bundles store it)."""
+        return cls(tokenizers.Tokenizer.from_str(text))
+
+    def to_json(self) -> str:
+        """The ``tokenizer.json`` text of this tokenizer (special tokens included)."""
+        return self._backend.to_str()
 
     @classmethod
     def default(cls) -> "Tokenizer":
@@ -115,6 +128,10 @@ class Tokenizer:
     @property
     def indicator_id(self) -> int:
         return self._ids[INDICATOR_TOKEN]
+
+    def defines(self, token: str) -> bool:
+        """Whether ``token`` was in the tokenizer file (not appended by this wrapper)."""
+        return token not in self._appended and self._backend.token_to_id(token) is not None
 
     def token_to_id(self, token: str) -> int | None:
         """Id of a token string, or None."""

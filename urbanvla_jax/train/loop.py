@@ -31,7 +31,7 @@ import numpy as np
 import optax
 from jax.sharding import AbstractMesh, AxisType, NamedSharding, PartitionSpec
 
-from urbanvla_jax import rundir
+from urbanvla_jax import pytree, rundir
 from urbanvla_jax.checkpoint import Checkpointer, StopRequest
 from urbanvla_jax.parallel import mesh as mesh_lib
 from urbanvla_jax.pytree import path_to_str
@@ -77,6 +77,8 @@ class Task:
         with it, every checkpoint also holds ``policy_params(params)`` as its own ``params`` item,
         so that driving reads the policy's params alone.
       policy_params: the policy's params of the job's params (default: all of them).
+      init_report: what ``warm_start`` reads from which checkpoint, for the dry run.
+      init_paths: the param paths ``warm_start`` replaces, for the dry run's memory report.
     """
 
     init_params: Callable[[jax.Array], Any]
@@ -88,6 +90,8 @@ class Task:
     warm_start: Callable[[Any, Any], Any] | None = None
     policy: dict | None = None
     policy_params: Callable[[Any], Any] = lambda params: params
+    init_report: str | None = None
+    init_paths: tuple[str, ...] = ()
 
 
 # ----------------------------------------------------------------------------- sharding
@@ -258,6 +262,23 @@ def save_checkpoint(checkpointer: Checkpointer, task: Task, step: int, state, da
                       params=task.policy_params(state.params) if policy else None)
 
 
+def _check_policy_unchanged(checkpointer: Checkpointer, task: Task, workdir: Path) -> None:
+    """A resumed run must train the policy it started (model, inputs, tokenizer): what the config
+    does not pin, e.g. the contents of an ``init.llm`` tokenizer file, must not have changed."""
+    if task.policy is None:
+        return
+    try:
+        stored, step = checkpointer.latest_json("policy")
+    except ValueError:
+        return                                   # a run from before policies were saved
+    if stored != json.loads(json.dumps(task.policy)):
+        checkpointer.close()
+        keys = sorted(k for k in stored if stored.get(k) != json.loads(json.dumps(task.policy)).get(k))
+        raise ValueError(f"workdir {workdir}: checkpoint {step} trained another policy ({', '.join(keys)} differ); "
+                         "a file the run read at its start (a tokenizer, an init checkpoint) has changed: "
+                         "restore it, or start a new --workdir")
+
+
 def train(
     config,
     workdir: str | Path,
@@ -299,6 +320,7 @@ def _train(config, workdir: Path, task: Task, *, evaluate, progress: bool, devic
             raise ValueError(
                 f"workdir {workdir}: resuming checkpoint {step} with another config ({'; '.join(changes)}); only "
                 f"{', '.join(rundir.RESUMABLE)} may change on resume: use a new --workdir for a new run")
+        _check_policy_unchanged(checkpointer, task, workdir)
     rundir.mark(workdir)
     checkpointer.write_config(config_json)
     total = int(config.steps)
@@ -364,9 +386,11 @@ def describe(task: Task, config, num_devices: int, rng_seed: int = 0) -> dict:
 
     Returns a dict with ``mesh`` (axis sizes), ``params_per_module`` (path prefix of depth
     <= 2 -> count), ``params_total``, ``params_trainable``, ``params_frozen``,
-    ``tokens_per_sample``, and per-device bytes ``param_bytes_per_device``,
+    ``tokens_per_sample``, per-device bytes ``param_bytes_per_device``,
     ``optimizer_bytes_per_device``, ``state_bytes_per_device`` (each array's shard shape on
-    an abstract mesh of ``num_devices``; no devices needed).
+    an abstract mesh of ``num_devices``; no devices needed) and ``loaded_bytes_per_device`` (of
+    the params read from pretrained checkpoints, ``task.init_paths``), and ``init`` (the task's
+    ``init_report``, None without one).
     """
     shape = mesh_lib.resolve_mesh_shape(dict(config.mesh), num_devices)
     mesh = AbstractMesh(shape, mesh_lib.MESH_AXES, axis_types=(AxisType.Auto,) * len(shape))
@@ -389,6 +413,9 @@ def describe(task: Task, config, num_devices: int, rng_seed: int = 0) -> dict:
         )
 
     param_bytes = bytes_per_device(abstract.params, shardings.params)
+    loaded = set(task.init_paths)
+    flat_params, flat_shardings = pytree.flatten_dict(abstract.params), pytree.flatten_dict(shardings.params)
+    loaded_bytes = bytes_per_device([flat_params[p] for p in loaded], [flat_shardings[p] for p in loaded])
     opt_bytes = bytes_per_device(abstract.opt_state, shardings.opt_state)
     return {
         "mesh": dict(zip(mesh_lib.MESH_AXES, shape)),
@@ -400,6 +427,8 @@ def describe(task: Task, config, num_devices: int, rng_seed: int = 0) -> dict:
         "param_bytes_per_device": param_bytes,
         "optimizer_bytes_per_device": opt_bytes,
         "state_bytes_per_device": param_bytes + opt_bytes,
+        "loaded_bytes_per_device": loaded_bytes,
+        "init": task.init_report,
     }
 
 
@@ -418,4 +447,7 @@ def format_description(report: dict, accelerator_bytes: float = 80e9) -> str:
         f"({'fits' if report['state_bytes_per_device'] < accelerator_bytes else 'does NOT fit'} "
         f"an {accelerator_bytes / 1e9:.0f} GB accelerator)",
     ]
+    if report.get("init"):
+        lines += ["pretrained initialisation:", *(f"  {line}" for line in report["init"].splitlines()),
+                  f"  per device: {gib(report['loaded_bytes_per_device'])} of the params are read from these"]
     return "\n".join(lines)

@@ -7,6 +7,8 @@ only (``loss_mask``), the prompt being context.
 """
 from __future__ import annotations
 
+import dataclasses
+import logging
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -19,13 +21,16 @@ from urbanvla_jax import evaluate
 from urbanvla_jax.data import pipeline
 from urbanvla_jax.models import heads, presets
 from urbanvla_jax.models.urbanvla import INPUT_KEYS, UrbanVLA, UrbanVLAConfig, init_params, navigation_keys
-from urbanvla_jax.policy.checkpoint import PolicyRecord
+from urbanvla_jax.policy.checkpoint import PolicyRecord, abstract_params
 from urbanvla_jax.policy.transforms import ROADBOOK_HORIZON_M, ROADBOOK_STEP_M, InputSpec
 from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import render as render_lib
-from urbanvla_jax.text.tokenizer import Tokenizer
-from urbanvla_jax.train import datasets, loop, optim
+from urbanvla_jax.text import chat
+from urbanvla_jax.text.tokenizer import IM_END_TOKEN, IM_START_TOKEN, Tokenizer
+from urbanvla_jax.train import datasets, loop, optim, pretrained
 from urbanvla_jax.train.state import TrainState
+
+log = logging.getLogger(__name__)
 
 
 def model_inputs(batch: dict, keys=INPUT_KEYS) -> dict:
@@ -117,20 +122,54 @@ def make_sft_step(
 # ----------------------------------------------------------------------------- the SFT job
 
 
-def model_config(config) -> UrbanVLAConfig:
-    """The model of a run ``config`` (``presets.from_config`` of its ``model`` section)."""
-    return presets.from_config(config.model)
+def init_paths(config) -> dict[str, str]:
+    """The ``init`` section of a run config (``train.pretrained``): key -> directory, "" = unused."""
+    init = config.get("init")                      # absent in older runs' configs
+    return {k: str(v) for k, v in (init.to_dict() if init is not None else {}).items()}
+
+
+def text_setup(config) -> tuple[Tokenizer, str]:
+    """(tokenizer, chat format name) of a run: the tokenizer follows the LLM (``init.llm``'s
+    ``tokenizer.json``), else the run of ``init.urbanvla``, else the bundled one. ``model.chat_format``
+    "" picks ChatML for an LLM whose tokenizer defines its tokens, the run's format for
+    ``init.urbanvla``, and no format for the bundled tokenizer."""
+    init = init_paths(config)
+    if init.get("llm"):
+        tokenizer = pretrained.llm_tokenizer(init["llm"])
+        chatml = tokenizer.defines(IM_START_TOKEN) and tokenizer.defines(IM_END_TOKEN)
+        default = "chatml" if chatml else None
+    elif init.get("urbanvla"):
+        record = pretrained.run_record(init["urbanvla"])
+        tokenizer, default = record.tokenizer(), record.inputs.chat_format
+    else:
+        tokenizer, default = Tokenizer.default(), "none"
+    name = config.model.get("chat_format", "")       # absent in older runs' configs
+    if not name:
+        if default is None:
+            raise ValueError(f"model.chat_format: the tokenizer of init.llm ({init['llm']}) has no {IM_START_TOKEN} / "
+                             f"{IM_END_TOKEN} tokens, so its chat format is not known; set one of {sorted(chat.CHAT_FORMATS)}")
+        name = default
+    return tokenizer, chat.get(name).name
+
+
+def model_config(config, text: tuple[Tokenizer, str] | None = None) -> UrbanVLAConfig:
+    """The model of a run ``config``: ``presets.from_config`` of its ``model`` section, with the
+    chat format's prefix (``text_setup``, or ``text`` when given) as its text prefix."""
+    model = presets.from_config(config.model)
+    tokenizer, chat_format = text or text_setup(config)
+    prefix = chat.get(chat_format).prefix
+    return dataclasses.replace(model, text_prefix=tuple(tokenizer.encode(prefix)) if prefix else ())
 
 
 def tokens_per_sample(model: UrbanVLAConfig, max_tokens: int) -> int:
     """Decoder sequence length of a navigation sample with all frames and cameras.
 
-    History frames give ``1 + coarse_grid²`` tokens per camera, the newest frame
-    ``1 + fine_grid²`` (one indicator token each), then the instruction and the action token.
+    The text prefix, then history frames give ``1 + coarse_grid²`` tokens per camera, the newest
+    frame ``1 + fine_grid²`` (one indicator token each), then the instruction and the action token.
     """
     v = model.vision
     visual = model.num_cameras * ((model.max_frames - 1) * (1 + v.coarse_grid**2) + 1 + v.fine_grid**2)
-    return visual + max_tokens + 1
+    return len(model.text_prefix) + visual + max_tokens + 1
 
 
 def split_batch(config) -> tuple[int, int]:
@@ -142,7 +181,7 @@ def split_batch(config) -> tuple[int, int]:
     return config.batch_size - videoqa, videoqa
 
 
-def input_spec(config, model: UrbanVLAConfig) -> InputSpec:
+def input_spec(config, model: UrbanVLAConfig, chat_format: str = "none") -> InputSpec:
     """How the run's policy builds its inputs: the model's frames, cameras, image size and
     waypoints, ``data.frame_stride`` and ``data.max_tokens``, the paper's roadbook, and the
     simulator's camera rig and decision rate (where its data and evaluation come from)."""
@@ -152,18 +191,22 @@ def input_spec(config, model: UrbanVLAConfig) -> InputSpec:
         azimuths=render_lib.CameraConfig().azimuths, num_cameras=model.num_cameras,
         max_tokens=config.data.max_tokens, roadbook_horizon_m=ROADBOOK_HORIZON_M, roadbook_step_m=ROADBOOK_STEP_M,
         roadbook_token=bool(model.roadbook_waypoints), num_waypoints=model.num_waypoints,
-        trajectory_scale=tuple(model.trajectory_scale),
+        trajectory_scale=tuple(model.trajectory_scale), chat_format=chat_format,
     )
 
 
-def policy_record(config, model: UrbanVLAConfig) -> PolicyRecord:
-    """The policy a run of ``config`` saves with its checkpoints (model, inputs, tokenizer)."""
-    return PolicyRecord.create(model, input_spec(config, model), Tokenizer.default())
+def policy_record(config, model: UrbanVLAConfig, text: tuple[Tokenizer, str] | None = None) -> PolicyRecord:
+    """The policy a run of ``config`` saves with its checkpoints (model, inputs, tokenizer);
+    ``text``: its ``text_setup`` when already known."""
+    tokenizer, chat_format = text or text_setup(config)
+    return PolicyRecord.create(model, input_spec(config, model, chat_format), tokenizer)
 
 
-def pipeline_config(config, spec: InputSpec, navigation_datasets, videoqa_datasets=()) -> pipeline.PipelineConfig:
+def pipeline_config(config, spec: InputSpec, navigation_datasets, videoqa_datasets=(), *,
+                    tokenizer_json: str = "") -> pipeline.PipelineConfig:
     """The grain ``PipelineConfig`` of an SFT run on the given dataset directories, its samples
-    built as the policy's inputs (``spec``)."""
+    built as the policy's inputs (``spec``) with the run's tokenizer (``tokenizer.json`` text,
+    "" = the bundled one)."""
     navigation, videoqa = split_batch(config)
     if not videoqa_datasets:
         navigation, videoqa = config.batch_size, 0
@@ -186,6 +229,8 @@ def pipeline_config(config, spec: InputSpec, navigation_datasets, videoqa_datase
         roadbook_shift_m=d.get("roadbook_shift_m", 0.0),   # absent in older runs' configs
         roadbook_horizon_m=spec.roadbook_horizon_m,
         roadbook_step_m=spec.roadbook_step_m,
+        tokenizer_json=tokenizer_json,
+        chat_format=spec.chat_format,
         seed=config.seed,
         shuffle=d.shuffle,
         read_threads=d.read_threads,
@@ -204,15 +249,18 @@ def make_task(config, make_data: Callable[[], Any] | None = None) -> loop.Task:
     ``make_data`` replaces the default data (simulator datasets collected or reused from
     ``config.data.cache_dir``) with any iterator factory of SFT batches.
     """
-    model_cfg = model_config(config)
+    text = text_setup(config)
+    model_cfg = model_config(config, text)
     model = UrbanVLA(model_cfg)
-    record = policy_record(config, model_cfg)
+    record = policy_record(config, model_cfg, text)
+    init = init_plan(config, model)
     schedule = optim.learning_rate(config.optimizer, config.steps)
     tx = optim.make_optimizer(config.optimizer, config.steps)
     if make_data is None:
         def make_data():
             navigation, videoqa = datasets.ensure_sft_datasets(config, model_cfg)
-            return iter(as_sft_batches(pipeline.make_pipeline(pipeline_config(config, record.inputs, navigation, videoqa))))
+            pipe = pipeline_config(config, record.inputs, navigation, videoqa, tokenizer_json=record.tokenizer_json)
+            return iter(as_sft_batches(pipeline.make_pipeline(pipe)))
 
     return loop.Task(
         init_params=lambda rng: init_params(model, rng),
@@ -221,8 +269,31 @@ def make_task(config, make_data: Callable[[], Any] | None = None) -> loop.Task:
         make_data=make_data,
         freeze=tuple(config.optimizer.freeze),
         tokens_per_sample=tokens_per_sample(model_cfg, config.data.max_tokens),
+        warm_start=None if init is None else warm_start(init),
+        init_report=None if init is None else init.report(pretrained.describe_paths(abstract_params(model_cfg))),
+        init_paths=() if init is None else tuple(init.assignment),
         policy=record.to_json(),
     )
+
+
+def init_plan(config, model: UrbanVLA) -> pretrained.InitPlan | None:
+    """The ``train.pretrained`` plan of the run's ``init`` keys (None when all are empty): configs,
+    headers and metadata are read and checked against the model now, before any compute."""
+    init = init_paths(config)
+    if not any(init.values()):
+        return None
+    return pretrained.plan(model.config, init, pretrained.describe_paths(abstract_params(model.config)))
+
+
+def warm_start(init: pretrained.InitPlan):
+    """``(params, mesh) -> params`` of a new run: ``init`` applied, its report logged."""
+    def start(params, mesh):
+        del mesh                       # the loaded arrays take the shardings of ``params``
+        log.warning("initialising from pretrained checkpoints:\n%s",
+                    init.report(pretrained.describe_paths(params)))
+        return init.apply(params)
+
+    return start
 
 
 def make_evaluation(config) -> Callable[[Any], dict]:
