@@ -68,7 +68,9 @@ def _data(size: str) -> ml_collections.ConfigDict:
             # Pipeline (data.pipeline.PipelineConfig); frames, cameras, image size and
             # trajectory scales come from the model preset.
             "frame_stride": 1,                  # policy steps (0.5 s at 2 Hz) between frames
-            "max_tokens": 160,                  # roadbook instruction tokens (~110-130 used)
+            # Roadbook instruction tokens: ~120 (up to ~210) with the bundled tokenizer; Qwen2's
+            # splits numbers into digits: up to ~240 with the chat format's suffix.
+            "max_tokens": 256 if size == "navfom7b" else 160,
             "videoqa_max_tokens": 48,
             "htl_probability": 0.5,             # HTL-lifted route vs the nav-app route
             # Random world-frame translation (metres, uniform in a disc) of each sample's

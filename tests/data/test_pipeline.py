@@ -309,6 +309,29 @@ def test_sft_pipeline_with_videoqa(hand_dataset, tmp_path):
         assert tok.decode(prompt) == "Question: Is the agent on a crosswalk?\nAnswer:"
 
 
+def test_chatml_wraps_instructions_and_videoqa_turns_with_the_runs_tokenizer(hand_dataset, tmp_path):
+    import os
+
+    path = os.path.join(os.path.dirname(__file__), os.pardir, "fixtures", "pretrained_tiny", "qwen2", "tokenizer.json")
+    tok = Tokenizer.from_file(path)
+    frames = np.full((3, 8, 8, 3), 9, np.uint8)
+    examples = [videoqa.VideoQAExample(frames, np.linspace(-1, 0, 3).astype(np.float32), "Is a car ahead?", a, "c",
+                                       str(i)) for i, a in enumerate(["yes", "no"] * 2)]
+    videoqa.write_videoqa(str(tmp_path / "qa"), examples, source="sim")
+    config = _config([hand_dataset], videoqa_datasets=((str(tmp_path / "qa"), 1.0),), videoqa_batch_size=2,
+                     videoqa_max_tokens=32, max_tokens=256, chat_format="chatml", tokenizer_json=tok.to_json())
+    batch = next(iter(P.make_pipeline(config)))
+    nav = batch["navigation"]
+    text = tok.decode(nav["tokens"][0][nav["token_mask"][0]].tolist(), skip_special_tokens=False)
+    assert text.startswith("Route: (") and text.endswith(" meters ahead.<|im_end|>\n<|im_start|>assistant\n")
+    qa = batch["videoqa"]
+    for row in range(2):
+        prompt = qa["tokens"][row][qa["token_mask"][row] & ~qa["loss_mask"][row]].tolist()
+        assert tok.decode(prompt, skip_special_tokens=False) == "Is a car ahead?<|im_end|>\n<|im_start|>assistant\n"
+        answer = qa["tokens"][row][qa["loss_mask"][row]].tolist()
+        assert tok.decode(answer, skip_special_tokens=False) in ("yes<|im_end|>", "no<|im_end|>")
+
+
 def test_batches_fit_the_small_model(hand_dataset, tmp_path):
     from urbanvla_jax.models import presets, urbanvla
 

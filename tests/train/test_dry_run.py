@@ -47,8 +47,8 @@ def test_state_fits_80gb_on_8_fsdp_devices(report):
 
 
 def test_tokens_per_sample(report):
-    # 8 frames x 4 cameras: 7 history frames of 1 + 2x2 tokens, the newest of 1 + 8x8; 160 text; 1 action.
-    assert report["tokens_per_sample"] == 4 * (7 * 5 + 65) + 160 + 1
+    # 8 frames x 4 cameras: 7 history frames of 1 + 2x2 tokens, the newest of 1 + 8x8; 256 text; 1 action.
+    assert report["tokens_per_sample"] == 4 * (7 * 5 + 65) + 256 + 1
 
 
 def test_formatted_report_says_it_fits(report):

@@ -230,3 +230,131 @@ def test_a_converted_checkpoint_initialises_like_its_hf_directory(tmp_path, init
     for got, want in ((params["llm"], warm["llm"]), (params["visual"]["encoder"]["siglip"],
                                                      warm["visual"]["encoder"]["siglip"])):
         assert jax.tree.all(jax.tree.map(np.array_equal, got, want))
+
+
+# ----------------------------------------------------------------------------- the 7B dry run
+
+
+def write_abstract_checkpoint(root, config_json: dict, tensors: dict) -> None:
+    """config.json and a sparse model.safetensors: a real header (bfloat16 tensors of the given
+    shapes), the data region left as a hole, so the file has its full size but no content."""
+    root.mkdir()
+    (root / "config.json").write_text(json.dumps(config_json))
+    header, offset = {}, 0
+    for name, shape in tensors.items():
+        size = 2 * math.prod(shape)
+        header[name] = {"dtype": "BF16", "shape": list(shape), "data_offsets": [offset, offset + size]}
+        offset += size
+    blob = json.dumps(header).encode()
+    blob += b" " * (-len(blob) % 8)
+    with open(root / "model.safetensors", "wb") as f:
+        f.write(len(blob).to_bytes(8, "little") + blob)
+        f.truncate(8 + len(blob) + offset)
+
+
+def qwen2_7b_tensors() -> dict:
+    v, d, f, kv = 152064, 3584, 18944, 4 * 128
+    tensors = {"model.embed_tokens.weight": (v, d)}
+    for i in range(28):
+        p = f"model.layers.{i}."
+        tensors.update({p + "input_layernorm.weight": (d,), p + "post_attention_layernorm.weight": (d,),
+                        p + "self_attn.q_proj.weight": (d, d), p + "self_attn.q_proj.bias": (d,),
+                        p + "self_attn.k_proj.weight": (kv, d), p + "self_attn.k_proj.bias": (kv,),
+                        p + "self_attn.v_proj.weight": (kv, d), p + "self_attn.v_proj.bias": (kv,),
+                        p + "self_attn.o_proj.weight": (d, d), p + "mlp.gate_proj.weight": (f, d),
+                        p + "mlp.up_proj.weight": (f, d), p + "mlp.down_proj.weight": (d, f)})
+    tensors.update({"model.norm.weight": (d,), "lm_head.weight": (v, d)})
+    return tensors
+
+
+def dinov2_large_tensors() -> dict:
+    d = 1024
+    tensors = {"embeddings.cls_token": (1, 1, d), "embeddings.mask_token": (1, d),
+               "embeddings.position_embeddings": (1, 1 + 37 * 37, d),
+               "embeddings.patch_embeddings.projection.weight": (d, 3, 14, 14),
+               "embeddings.patch_embeddings.projection.bias": (d,)}
+    for i in range(24):
+        p = f"encoder.layer.{i}."
+        for name in ("norm1", "norm2"):
+            tensors.update({p + name + ".weight": (d,), p + name + ".bias": (d,)})
+        for name in ("attention.attention.query", "attention.attention.key", "attention.attention.value",
+                     "attention.output.dense"):
+            tensors.update({p + name + ".weight": (d, d), p + name + ".bias": (d,)})
+        tensors.update({p + "layer_scale1.lambda1": (d,), p + "layer_scale2.lambda1": (d,),
+                        p + "mlp.fc1.weight": (4 * d, d), p + "mlp.fc1.bias": (4 * d,),
+                        p + "mlp.fc2.weight": (d, 4 * d), p + "mlp.fc2.bias": (d,)})
+    tensors.update({"layernorm.weight": (d,), "layernorm.bias": (d,)})
+    return tensors
+
+
+def siglip_so400m_tensors() -> dict:
+    d, f, p0 = 1152, 4304, "vision_model."
+    tensors = {p0 + "embeddings.patch_embedding.weight": (d, 3, 14, 14), p0 + "embeddings.patch_embedding.bias": (d,),
+               p0 + "embeddings.position_embedding.weight": (27 * 27, d)}
+    for i in range(27):
+        p = f"{p0}encoder.layers.{i}."
+        for name in ("layer_norm1", "layer_norm2"):
+            tensors.update({p + name + ".weight": (d,), p + name + ".bias": (d,)})
+        for name in ("q_proj", "k_proj", "v_proj", "out_proj"):
+            tensors.update({p + f"self_attn.{name}.weight": (d, d), p + f"self_attn.{name}.bias": (d,)})
+        tensors.update({p + "mlp.fc1.weight": (f, d), p + "mlp.fc1.bias": (f,), p + "mlp.fc2.weight": (d, f),
+                        p + "mlp.fc2.bias": (d,)})
+    tensors.update({p0 + "post_layernorm.weight": (d,), p0 + "post_layernorm.bias": (d,)})
+    head = {"head.probe": (1, 1, d), "head.attention.in_proj_weight": (3 * d, d), "head.attention.in_proj_bias": (3 * d,),
+            "head.attention.out_proj.weight": (d, d), "head.attention.out_proj.bias": (d,),
+            "head.layernorm.weight": (d,), "head.layernorm.bias": (d,), "head.mlp.fc1.weight": (f, d),
+            "head.mlp.fc1.bias": (f,), "head.mlp.fc2.weight": (d, f), "head.mlp.fc2.bias": (d,)}
+    tensors.update({p0 + k: v for k, v in head.items()})
+    return tensors
+
+
+QWEN2_7B = {"architectures": ["Qwen2ForCausalLM"], "model_type": "qwen2", "vocab_size": 152064, "hidden_size": 3584,
+            "intermediate_size": 18944, "num_hidden_layers": 28, "num_attention_heads": 28, "num_key_value_heads": 4,
+            "rope_theta": 1000000.0, "rms_norm_eps": 1e-6, "tie_word_embeddings": False,
+            "max_position_embeddings": 131072, "hidden_act": "silu"}
+DINOV2_LARGE = {"architectures": ["Dinov2Model"], "model_type": "dinov2", "hidden_size": 1024, "num_hidden_layers": 24,
+                "num_attention_heads": 16, "mlp_ratio": 4, "patch_size": 14, "image_size": 518, "hidden_act": "gelu",
+                "layerscale_value": 1.0, "layer_norm_eps": 1e-6}
+SIGLIP_SO400M = {"architectures": ["SiglipVisionModel"], "model_type": "siglip_vision_model", "hidden_size": 1152,
+                 "image_size": 384, "intermediate_size": 4304, "num_attention_heads": 16, "num_hidden_layers": 27,
+                 "patch_size": 14}
+
+
+def test_navfom7b_dry_run_reports_what_would_be_loaded(tmp_path, capsys):
+    from urbanvla_jax.train import __main__ as train_main
+
+    parts = {"llm": (QWEN2_7B, qwen2_7b_tensors()), "dinov2": (DINOV2_LARGE, dinov2_large_tensors()),
+             "siglip": (SIGLIP_SO400M, siglip_so400m_tensors())}
+    for key, (config_json, tensors) in parts.items():
+        write_abstract_checkpoint(tmp_path / key, config_json, tensors)
+    shutil.copyfile(os.path.join(fixture("qwen2"), "tokenizer.json"), tmp_path / "llm" / "tokenizer.json")
+    assert os.stat(tmp_path / "llm" / "model.safetensors").st_blocks * 512 < 1e6    # 15 GB, all hole
+
+    args = [f"--config.init.{key}={tmp_path / key}" for key in parts]
+    assert train_main.main(["--config", "configs/sft.py:navfom7b", "--dry-run", "--devices", "8", *args]) == 0
+    out = capsys.readouterr().out
+    # hand count of what is read: every tensor but DINOv2's mask token and SigLIP's MAP head; 15 params of
+    # Qwen2 (embedding, head, final norm, 12 stacked layer leaves), 24 of DINOv2 (4 embedding, 18 layer, 2 norm)
+    values = {key: sum(math.prod(s) for name, s in tensors.items()
+                       if name != "embeddings.mask_token" and ".head." not in name)
+              for key, (_, tensors) in parts.items()}
+    assert f"init.llm = {tmp_path / 'llm'} (Hugging Face Qwen2ForCausalLM): 15 params, {values['llm']:,} values" in out
+    assert f"init.dinov2 = {tmp_path / 'dinov2'} (Hugging Face ViT): 24 params, {values['dinov2']:,} values" in out
+    assert "not used (no place in the model): head (SigLIP's MAP pooling head)" in out
+    # float32 params on 8-way fsdp
+    assert f"per device: {4 * sum(values.values()) / 8 / 2**30:.2f} GiB of the params are read from these" in out
+    assert "fits an 80 GB accelerator" in out
+
+
+def test_a_resume_whose_tokenizer_file_changed_is_refused(tmp_path, save_run):
+    import tokenizers
+
+    llm = _copy(tmp_path, "qwen2")
+    config = tiny_config(llm=llm)
+    save_run(tmp_path / "run", config, sft.make_task(config, make_data=lambda: None), rng_seed=0)
+    changed = tokenizers.Tokenizer.from_file(os.path.join(llm, "tokenizer.json"))
+    changed.add_tokens(["sidewalk"])
+    changed.save(os.path.join(llm, "tokenizer.json"))
+    refused = r"checkpoint 2 trained another policy \(different: tokenizer\); a file the run read"
+    with pytest.raises(ValueError, match=refused):
+        loop.train(config, tmp_path / "run", sft.make_task(config, make_data=lambda: None), progress=False)

@@ -261,15 +261,20 @@ def rft_datasets(config, model_config) -> list:
     return roots
 
 
-def warm_start_from(init_from: str, model_config):
+def warm_start_from(init_from: str, record: policy_checkpoint.PolicyRecord):
     """``(params, mesh) -> params``: the SFT run's newest policy params (+ target Q copy), read
-    alone (no optimizer state) onto the same shardings."""
+    alone (no optimizer state) onto the same shardings. The SFT run must have trained this run's
+    policy ``record``: its model, tokenizer and chat format."""
 
     def warm_start(params, mesh):
-        record, sft_params, _ = policy_checkpoint.restore(init_from, mesh, field="init_from")
-        if record.model != model_config:
+        sft_record, sft_params, _ = policy_checkpoint.restore(init_from, mesh, field="init_from")
+        if sft_record.model != record.model:
             raise ValueError(f"init_from: {init_from} trained a model of another shape than this run's "
-                             f"({record.model!r} vs {model_config!r})")
+                             f"({sft_record.model!r} vs {record.model!r})")
+        if (sft_record.tokenizer_json, sft_record.inputs.chat_format) != (record.tokenizer_json,
+                                                                         record.inputs.chat_format):
+            raise ValueError(f"init_from: {init_from} was trained with another tokenizer or chat format than "
+                             "this run's; set init.llm and model.chat_format as in that SFT run")
         return with_target_q(sft_params)
 
     return warm_start
@@ -281,9 +286,14 @@ def make_task(config, make_data=None):
     ``make_data`` replaces the default offline data (``rft_datasets``) with any iterator
     factory of IQL batches.
     """
-    model_cfg = sft.model_config(config)
+    init = sft.init_paths(config)
+    if init.get("urbanvla") or init.get("dinov2") or init.get("siglip"):
+        raise ValueError("init: RFT starts from its SFT run (init_from); only init.llm may be set, to name "
+                         f"the SFT run's tokenizer; got {init}")
+    text = sft.text_setup(config)
+    model_cfg = sft.model_config(config, text)
     model = UrbanVLA(model_cfg)
-    record = sft.policy_record(config, model_cfg)
+    record = sft.policy_record(config, model_cfg, text)
     iql_cfg = IQLConfig(**config.iql.to_dict())
     schedule = optim.learning_rate(config.optimizer, config.steps)
     tx = optim.make_optimizer(config.optimizer, config.steps)
@@ -302,7 +312,7 @@ def make_task(config, make_data=None):
         make_data=make_data,
         freeze=tuple(config.optimizer.freeze),
         tokens_per_sample=sft.tokens_per_sample(model_cfg, config.data.max_tokens),
-        warm_start=warm_start_from(config.init_from, model_cfg) if config.init_from else None,
+        warm_start=warm_start_from(config.init_from, record) if config.init_from else None,
         policy=record.to_json(),
         policy_params=policy_params,
     )

@@ -274,7 +274,7 @@ def _check_policy_unchanged(checkpointer: Checkpointer, task: Task, workdir: Pat
     if stored != json.loads(json.dumps(task.policy)):
         checkpointer.close()
         keys = sorted(k for k in stored if stored.get(k) != json.loads(json.dumps(task.policy)).get(k))
-        raise ValueError(f"workdir {workdir}: checkpoint {step} trained another policy ({', '.join(keys)} differ); "
+        raise ValueError(f"workdir {workdir}: checkpoint {step} trained another policy (different: {', '.join(keys)}); "
                          "a file the run read at its start (a tokenizer, an init checkpoint) has changed: "
                          "restore it, or start a new --workdir")
 

@@ -68,14 +68,16 @@ class Source:
 
 @dataclasses.dataclass(frozen=True)
 class InitPlan:
-    """Which param comes from which checkpoint (``assignment``: param path -> source key)."""
+    """Which param comes from which checkpoint (``assignment``: param path -> source key) for a
+    model whose params have the shapes ``target`` (path -> shape)."""
 
     sources: tuple[Source, ...]
     assignment: dict[str, str]
+    target: dict[str, tuple[int, ...]]
 
-    def report(self, target: Mapping[str, tuple[int, ...]]) -> str:
-        """Lines saying, per source, what it fills and what stays fresh (``target``: path -> shape)."""
-        lines = []
+    def report(self) -> str:
+        """Lines saying, per source, what it fills, and what stays fresh."""
+        target, lines = self.target, []
         for source in self.sources:
             paths = [p for p, key in self.assignment.items() if key == source.key]
             count = sum(math.prod(target[p]) for p in paths)
@@ -266,12 +268,7 @@ def plan(model: UrbanVLAConfig, init: Mapping[str, str], target: Mapping[str, tu
             _check_part_config(f"init.{key}", key, config, model)
         sources.append(source)
         assignment.update({p: source.key for p in source.leaves})
-    return InitPlan(tuple(sources), assignment)
-
-
-def loaded_bytes(plan_: InitPlan, target: Mapping[str, tuple[int, ...]], itemsize: int = 4) -> int:
-    """Bytes of the params the plan reads (float32)."""
-    return sum(math.prod(target[p]) for p in plan_.assignment) * itemsize
+    return InitPlan(tuple(sources), assignment, dict(target))
 
 
 # ----------------------------------------------------------------------------- tokenizer

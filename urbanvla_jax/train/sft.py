@@ -253,7 +253,7 @@ def make_task(config, make_data: Callable[[], Any] | None = None) -> loop.Task:
     model_cfg = model_config(config, text)
     model = UrbanVLA(model_cfg)
     record = policy_record(config, model_cfg, text)
-    init = init_plan(config, model)
+    init = init_plan(config, model_cfg)
     schedule = optim.learning_rate(config.optimizer, config.steps)
     tx = optim.make_optimizer(config.optimizer, config.steps)
     if make_data is None:
@@ -270,27 +270,27 @@ def make_task(config, make_data: Callable[[], Any] | None = None) -> loop.Task:
         freeze=tuple(config.optimizer.freeze),
         tokens_per_sample=tokens_per_sample(model_cfg, config.data.max_tokens),
         warm_start=None if init is None else warm_start(init),
-        init_report=None if init is None else init.report(pretrained.describe_paths(abstract_params(model_cfg))),
+        init_report=None if init is None else init.report(),
         init_paths=() if init is None else tuple(init.assignment),
         policy=record.to_json(),
     )
 
 
-def init_plan(config, model: UrbanVLA) -> pretrained.InitPlan | None:
+def init_plan(config, model: UrbanVLAConfig) -> pretrained.InitPlan | None:
     """The ``train.pretrained`` plan of the run's ``init`` keys (None when all are empty): configs,
-    headers and metadata are read and checked against the model now, before any compute."""
+    headers and metadata are read and checked against the model's param shapes now, before any
+    compute."""
     init = init_paths(config)
     if not any(init.values()):
         return None
-    return pretrained.plan(model.config, init, pretrained.describe_paths(abstract_params(model.config)))
+    return pretrained.plan(model, init, pretrained.describe_paths(abstract_params(model)))
 
 
 def warm_start(init: pretrained.InitPlan):
     """``(params, mesh) -> params`` of a new run: ``init`` applied, its report logged."""
     def start(params, mesh):
         del mesh                       # the loaded arrays take the shardings of ``params``
-        log.warning("initialising from pretrained checkpoints:\n%s",
-                    init.report(pretrained.describe_paths(params)))
+        log.warning("initialising from pretrained checkpoints:\n%s", init.report())
         return init.apply(params)
 
     return start
