@@ -3,6 +3,8 @@ import json
 import shutil
 from pathlib import Path
 
+import jax
+import numpy as np
 import pytest
 
 from urbanvla_jax.models import hf
@@ -46,7 +48,6 @@ def test_a_truncated_safetensors_file_names_it(checkpoint):
 def test_loading_peaks_near_the_weights_not_twice_them(tmp_path):
     import tracemalloc
 
-    import numpy as np
     from safetensors.numpy import save_file
 
     d, f, layers, heads, kv, vocab = 256, 1024, 8, 4, 2, 512
@@ -81,3 +82,17 @@ def test_loading_peaks_near_the_weights_not_twice_them(tmp_path):
     tracemalloc.stop()
     assert sum(np.asarray(x).nbytes for x in __import__("jax").tree.leaves(params)) == weights
     assert peak < 1.5 * weights, (peak, weights)
+
+
+def test_reading_a_checkpoint_touches_no_tensor_data_until_materialized(monkeypatch):
+    reads = []
+    original = hf.ShardedTensors.__getitem__
+    monkeypatch.setattr(hf.ShardedTensors, "__getitem__", lambda self, name: reads.append(name) or original(self, name))
+    module, lazy = hf.read_pretrained(str(FIXTURE))
+    assert reads == []                                  # names and shapes come from the headers
+    leaves = jax.tree.leaves(lazy, is_leaf=hf.is_lazy)
+    assert all(isinstance(x, hf.LazyTensor) for x in leaves)
+    params = hf.materialize(lazy)
+    assert len(reads) == len(set(reads)) == len(hf.read_safetensors(str(FIXTURE)))   # each tensor read once
+    _, eager = hf.load_pretrained(str(FIXTURE))
+    assert jax.tree.all(jax.tree.map(np.array_equal, params, eager))

@@ -358,3 +358,63 @@ def test_a_resume_whose_tokenizer_file_changed_is_refused(tmp_path, save_run):
     refused = r"checkpoint 2 trained another policy \(different: tokenizer\); a file the run read"
     with pytest.raises(ValueError, match=refused):
         loop.train(config, tmp_path / "run", sft.make_task(config, make_data=lambda: None), progress=False)
+
+
+def test_loading_places_each_param_onto_its_shards_holding_one_param_on_the_host(tmp_path):
+    import tracemalloc
+
+    import flax.linen as nn
+
+    from urbanvla_jax.models.urbanvla import UrbanVLA, init_params
+    from urbanvla_jax.train import pretrained
+
+    if jax.device_count() < 8:
+        pytest.skip("needs the 8 host devices of tests/conftest.py")
+    # an HF Qwen2 of the small preset's LLM: width 256, MLP 768, 4 layers, 4 / 2 heads, vocab 2048, tied
+    d, f, layers, kv, vocab = 256, 768, 4, 128, 2048
+    rng = np.random.default_rng(0)
+    tensors = {"model.embed_tokens.weight": rng.standard_normal((vocab, d), np.float32),
+               "model.norm.weight": rng.standard_normal(d, np.float32)}
+    for i in range(layers):
+        p = f"model.layers.{i}."
+        for name, rows in (("q_proj", d), ("k_proj", kv), ("v_proj", kv)):
+            tensors[f"{p}self_attn.{name}.weight"] = rng.standard_normal((rows, d), np.float32)
+            tensors[f"{p}self_attn.{name}.bias"] = rng.standard_normal(rows, np.float32)
+        tensors[f"{p}self_attn.o_proj.weight"] = rng.standard_normal((d, d), np.float32)
+        for name, shape in (("gate_proj", (f, d)), ("up_proj", (f, d)), ("down_proj", (d, f))):
+            tensors[f"{p}mlp.{name}.weight"] = rng.standard_normal(shape, np.float32)
+        for name in ("input_layernorm", "post_attention_layernorm"):
+            tensors[f"{p}{name}.weight"] = rng.standard_normal(d, np.float32)
+    with open(os.path.join(fixture("qwen2"), "config.json")) as file:
+        config = json.load(file)
+    config.update(hidden_size=d, intermediate_size=f, num_hidden_layers=layers, layer_types=["full_attention"] * layers)
+    (tmp_path / "llm").mkdir()
+    (tmp_path / "llm" / "config.json").write_text(json.dumps(config))
+    save_file(tensors, str(tmp_path / "llm" / "model.safetensors"))
+    weights = sum(t.nbytes for t in tensors.values())
+    largest = 4 * layers * d * f                       # a stacked MLP kernel
+
+    model = presets.small()
+    boxed = jax.eval_shape(lambda k: init_params(UrbanVLA(model), k), jax.random.key(0))
+    mesh = mesh_lib.make_mesh({"data": 1, "fsdp": 8, "tensor": 1})
+    shardings = nn.unbox(mesh_lib.tree_shardings(mesh, boxed))
+    fresh = jax.tree.map(lambda a, s: jax.device_put(np.zeros(a.shape, a.dtype), s), nn.unbox(boxed), shardings)
+    plan = pretrained.plan(model, {"llm": str(tmp_path / "llm")}, pretrained.describe_paths(fresh))
+    tracemalloc.start()
+    params = plan.apply(fresh)
+    host_peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+
+    llm = params["llm"]
+    # one copy on the devices: the kernels and the embedding split over the 8 fsdp shards (only
+    # the norm scales and biases, 4,352 values, are replicated by their sharding rules)
+    device_bytes = sum(s.data.nbytes for x in jax.tree.leaves(llm) for s in x.addressable_shards)
+    assert device_bytes == weights + 7 * 4 * (d + 2 * layers * d + layers * (d + 2 * kv))
+    assert jax.tree.all(jax.tree.map(lambda x, s: x.sharding == s, llm, shardings["llm"]))
+    assert llm["layers"]["mlp"]["up_proj"]["kernel"].addressable_shards[0].data.shape == (layers, d // 8, f)
+    np.testing.assert_array_equal(np.asarray(llm["embed_tokens"]["embedding"]), tensors["model.embed_tokens.weight"])
+    np.testing.assert_array_equal(np.asarray(llm["layers"]["mlp"]["down_proj"]["kernel"][2]),
+                                  tensors["model.layers.2.mlp.down_proj.weight"].T)
+    # the host holds one param at a time (here also its shards, CPU devices being host memory),
+    # never the whole model: measured 1.73x the largest param, 0.37x the weights
+    assert host_peak < 2 * largest < 0.5 * weights, (host_peak, largest, weights)

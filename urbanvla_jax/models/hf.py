@@ -66,6 +66,9 @@ class ShardedTensors(Mapping):
         except Exception as e:  # noqa: BLE001 -- safetensors raises its own error types on bad files
             raise ValueError(f"{path}: tensor {name!r} does not read ({type(e).__name__}: {e})") from None
 
+    def __contains__(self, name) -> bool:        # Mapping's default would read the tensor
+        return name in self._file_of
+
     def shape(self, name: str) -> tuple[int, ...]:
         return tuple(self._handle(self._file_of[name]).get_slice(name).get_shape())
 

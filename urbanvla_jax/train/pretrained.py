@@ -121,15 +121,18 @@ def _flat_leaves(tree, prefix: str) -> dict[str, Any]:
             for path, leaf in pytree.flatten_dict(tree).items()}
 
 
+def _place(host: np.ndarray, target: jax.ShapeDtypeStruct) -> jax.Array:
+    """``host`` as a global array on ``target.sharding``: each addressable device receives its own
+    slice, copied out and sent one at a time."""
+    devices = target.sharding.addressable_devices_indices_map(target.shape)
+    shards = [jax.device_put(np.array(host[index], target.dtype), device) for device, index in devices.items()]
+    return jax.make_array_from_single_device_arrays(target.shape, target.sharding, shards)
+
+
 def _hf_loader(lazy: dict[str, hf.LazyTensor]):
+    """Reads the HF tensors of each target param (its layers stacked) and places it, one at a time."""
     def load(targets):
-        out = {}
-        for path, target in targets.items():
-            host = lazy[path].read()
-            out[path] = jax.make_array_from_callback(target.shape, target.sharding,
-                                                     lambda index, host=host: np.asarray(host[index], target.dtype))
-            del host
-        return out
+        return {path: _place(lazy[path].read(), target) for path, target in targets.items()}
 
     return load
 
