@@ -418,3 +418,22 @@ def test_loading_places_each_param_onto_its_shards_holding_one_param_on_the_host
     # the host holds one param at a time (here also its shards, CPU devices being host memory),
     # never the whole model: measured 1.73x the largest param, 0.37x the weights
     assert host_peak < 2 * largest < 0.5 * weights, (host_peak, largest, weights)
+
+
+def test_init_urbanvla_takes_all_params_and_the_tokenizer_of_another_run(tmp_path, save_run, initialised):
+    source_config = tiny_config(llm=fixture("qwen2"))
+    saved = save_run(tmp_path / "a", source_config, sft.make_task(source_config, make_data=lambda: None), rng_seed=7)
+    config = tiny_config(urbanvla=str(tmp_path / "a"))
+    assert sft.text_setup(config)[1] == "chatml"
+    assert sft.policy_record(config, sft.model_config(config)) == read_record(tmp_path / "a")[0]
+    task = sft.make_task(config, make_data=lambda: None)
+    mesh = mesh_lib.make_mesh({"data": 1}, jax.devices()[:1])
+    init, _, _ = loop.create_state(task, mesh, jax.random.key(0))
+    warm = task.warm_start(init(jax.random.key(config.seed)).params, mesh)
+    assert jax.tree.all(jax.tree.map(np.array_equal, jax.tree.map(np.asarray, warm),
+                                     jax.tree.map(np.asarray, saved.params)))
+    # another preset's run does not fit: the first tensor that differs is named with both shapes
+    small = config_lib.load_config("configs/sft.py:small")
+    config_lib.apply_overrides(small, [("init.urbanvla", str(tmp_path / "a"))])
+    with pytest.raises(ValueError, match=r"init.urbanvla: tensor params/\S+ -> param \S+: the checkpoint's shape is "):
+        sft.make_task(small)

@@ -137,14 +137,17 @@ def _hf_loader(lazy: dict[str, hf.LazyTensor]):
     return load
 
 
-def _orbax_loader(abstract: dict[str, jax.ShapeDtypeStruct], restore: Callable[[Any], Any]):
-    """Reads a whole orbax params item onto the targets' shardings (leaves not wanted go to the
-    first device and are dropped)."""
+def _orbax_loader(abstract: dict[str, jax.ShapeDtypeStruct], restore: Callable[[Any], Any], theirs: dict[str, str]):
+    """Reads an orbax params item (``abstract``: its leaves by its own paths; ``theirs``: our path ->
+    its path) with each wanted leaf on its target's sharding; the others go to the first device
+    and are dropped."""
     def load(targets):
         spare = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-        full = {p: targets.get(p) or jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=spare) for p, a in abstract.items()}
-        restored = pytree.flatten_dict(restore(pytree.unflatten_dict(full)))
-        return {p: restored[p] for p in targets}
+        wanted = {theirs[p]: t for p, t in targets.items()}
+        tree = {p: wanted[p] if p in wanted else jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=spare)
+                for p, a in abstract.items()}
+        restored = pytree.flatten_dict(restore(pytree.unflatten_dict(tree)))
+        return {p: restored[theirs[p]] for p in targets}
 
     return load
 
@@ -174,18 +177,10 @@ def _part_source(key: str, part: str, path: str) -> tuple[Source, Any]:
         module, abstract = converted.read(path)
         _part_module(key, part, module)
         leaves, dropped = _part_leaves(part, abstract)
-        full = _flat_leaves(abstract, "")
         prefix = "model/" if part == "llm" else ""
-        ours_to_theirs = {ours: prefix + ours[len(PARTS[part]) + 1:] for ours in leaves}
-
-        def load(targets):
-            spare = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-            wanted = {ours_to_theirs[p]: t for p, t in targets.items()}
-            tree = {p: wanted.get(p) or jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=spare) for p, a in full.items()}
-            restored = pytree.flatten_dict(converted.restore(path, pytree.unflatten_dict(tree)))
-            return {p: restored[ours_to_theirs[p]] for p in targets}
-
-        described = {p: (tuple(a.shape), f"params/{ours_to_theirs[p]}") for p, a in leaves.items()}
+        theirs = {ours: prefix + ours[len(PARTS[part]) + 1:] for ours in leaves}
+        load = _orbax_loader(_flat_leaves(abstract, ""), lambda target: converted.restore(path, target), theirs)
+        described = {p: (tuple(a.shape), f"params/{theirs[p]}") for p, a in leaves.items()}
         return Source(f"init.{part}", path, f"converted {type(module).__name__}", described, dropped, load), module.config
     module, lazy = hf.read_pretrained(path)
     _part_module(key, part, module)
@@ -209,7 +204,7 @@ def _run_source(path: str) -> tuple[Source, UrbanVLAConfig]:
 
     described = {p: (tuple(a.shape), f"params/{p}") for p, a in abstract.items()}
     return Source("init.urbanvla", path, f"UrbanVLA run, step {step}", described, (),
-                  _orbax_loader(abstract, restore)), record.model
+                  _orbax_loader(abstract, restore, {p: p for p in abstract})), record.model
 
 
 # ----------------------------------------------------------------------------- fit checks
