@@ -29,6 +29,7 @@ import grain
 import jax
 import orbax.checkpoint as ocp
 
+from urbanvla_jax.parallel import distributed
 from urbanvla_jax.pytree import path_to_str
 
 log = logging.getLogger(__name__)
@@ -42,6 +43,13 @@ def _leaf_shapes(tree) -> dict[str, tuple[int, ...]]:
 
 DIGESTS = "checkpoint_digests"
 DAMAGED = "checkpoints_damaged"
+
+
+def _rescaled_index(value: int, written_by: int, read_by: int, folder: Path) -> int:
+    total = int(value) * written_by
+    if total % read_by:
+        raise ValueError(f"{folder}: {total} samples read so far do not split over {read_by} processes")
+    return total // read_by
 
 
 def step_digest(step_dir: Path) -> dict[str, str]:
@@ -142,7 +150,8 @@ class Checkpointer:
         if policy is not None:
             items["policy"] = ocp.args.JsonSave(policy)
         self.manager.wait_until_finished()          # the previous save is whole: digest it
-        self.write_digests()
+        if distributed.is_primary():
+            self.write_digests()
         return self.manager.save(step, args=ocp.args.Composite(**items), force=force)
 
     def _digest_path(self, step: int) -> Path:
@@ -178,7 +187,7 @@ class Checkpointer:
     def quarantine(self, step: int, error: Exception) -> None:
         """Moves checkpoint ``step`` (and its digest) aside to ``checkpoints_damaged/`` and forgets it;
         in a read-only checkpointer only warns."""
-        if self.read_only:
+        if self.read_only or not distributed.is_primary():
             self._warn_unreadable(step, error)
             return
         target = self.workdir / DAMAGED / f"{step}-{time.strftime('%Y%m%dT%H%M%S')}"
@@ -214,13 +223,18 @@ class Checkpointer:
         damaged = []
         for step in reversed(self.steps()):
             items: dict[str, Any] = {"state": ocp.args.StandardRestore(abstract_state)}
+            rescaled = None
             if data_iterator is not None:
-                items["data"] = grain.checkpoint.CheckpointRestore(data_iterator)
+                rescaled = self._data_state_of_other_process_count(step)
+                if rescaled is None:
+                    items["data"] = grain.checkpoint.CheckpointRestore(data_iterator)
             try:
                 self.verify(step)
                 saved = self._saved_shapes(step)
                 _check_shapes(self.workdir, step, saved, wanted)
                 restored = self.manager.restore(step, args=ocp.args.Composite(**items))
+                if rescaled is not None:
+                    data_iterator.set_state(rescaled)
             except ModelShapeError:
                 raise
             except Exception as e:  # noqa: BLE001 -- any read failure means "unusable checkpoint"
@@ -235,6 +249,36 @@ class Checkpointer:
                 "--workdir, or move them back"
             )
         return None
+
+    def _data_state_of_other_process_count(self, step: int) -> dict | None:
+        """The data position of checkpoint ``step`` for this process when it was written by another
+        number of processes (None when written by as many as now).
+
+        The pipeline (``data.pipeline``) gives process ``p`` of ``n`` every ``n``-th sample of one
+        global stream, so each process's ``next_index`` is (global samples so far) / ``n``: written
+        by ``m`` processes, it is rescaled by ``m / n``.
+        """
+        index, count = jax.process_index(), jax.process_count()
+        folder = self.directory / str(step) / "data"
+        if not folder.is_dir() or (folder / f"process_{index}-of-{count}.json").exists():
+            return None
+        written = sorted(folder.glob("process_0-of-*.json"))
+        if not written:
+            raise FileNotFoundError(f"{folder}: no data position for process {index} of {count}")
+        saved = int(written[0].stem.rsplit("-", 1)[1])
+        state = json.loads(written[0].read_text())
+
+        def rescale(node):
+            if isinstance(node, dict):
+                return {k: _rescaled_index(v, saved, count, folder) if k == "next_index" else rescale(v)
+                        for k, v in node.items()}
+            if isinstance(node, list):
+                return [rescale(v) for v in node]
+            return node
+
+        log.warning("checkpoint %s was written by %d processes, resumed by %d: data positions rescaled",
+                    self.directory / str(step), saved, count)
+        return rescale(state)
 
     def _warn_unreadable(self, step: int, error: Exception) -> None:
         log.warning(

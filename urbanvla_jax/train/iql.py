@@ -25,6 +25,7 @@ import jax.numpy as jnp
 
 from urbanvla_jax.data import collect, pipeline
 from urbanvla_jax.models.urbanvla import UrbanVLA, init_params, navigation_keys
+from urbanvla_jax.parallel import distributed
 from urbanvla_jax.policy import checkpoint as policy_checkpoint
 from urbanvla_jax.train import loop, optim, sft
 from urbanvla_jax.train.datasets import collect_config
@@ -301,7 +302,7 @@ def make_task(config, make_data=None):
         raise ValueError(f"optimizer.freeze: must freeze {TARGET_Q!r} (Polyak-updated only), got {config.optimizer.freeze}")
     if make_data is None:
         def make_data():
-            datasets = rft_datasets(config, model_cfg)
+            datasets = distributed.primary_first(lambda: rft_datasets(config, model_cfg))
             pipe = dataclasses.replace(sft.pipeline_config(config, record.inputs, datasets), mode="iql")
             return iter(pipeline.make_pipeline(pipe))
 

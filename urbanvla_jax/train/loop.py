@@ -16,11 +16,14 @@ pure step and its data. The loop owns everything around them:
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import importlib
 import json
 import logging
 import math
+import subprocess
+import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -33,6 +36,7 @@ from jax.sharding import AbstractMesh, AxisType, NamedSharding, PartitionSpec
 
 from urbanvla_jax import pytree, rundir
 from urbanvla_jax.checkpoint import Checkpointer, StopRequest
+from urbanvla_jax.parallel import distributed
 from urbanvla_jax.parallel import mesh as mesh_lib
 from urbanvla_jax.pytree import path_to_str
 from urbanvla_jax.train import config as config_lib
@@ -174,10 +178,14 @@ def global_batch(batch: Batch, mesh) -> Batch:
 
 
 class MetricsWriter:
-    """``metrics.jsonl`` rows and TensorBoard scalars under the workdir."""
+    """``metrics.jsonl`` rows and TensorBoard scalars under the workdir, written by process 0 only
+    (the metrics are global: every process computes the same values)."""
 
     def __init__(self, workdir: Path, resume_step: int):
         self.path = workdir / "metrics.jsonl"
+        self._file = self._tb = None
+        if not distributed.is_primary():
+            return
         if self.path.exists():
             # A resumed run redoes the steps after its checkpoint: drop their old rows.
             kept = [
@@ -186,13 +194,13 @@ class MetricsWriter:
             ]
             self.path.write_text("".join(line + "\n" for line in kept))
         self._file = self.path.open("a")
-        self._tb = None
-        if jax.process_index() == 0:
-            from tensorboardX import SummaryWriter
+        from tensorboardX import SummaryWriter
 
-            self._tb = SummaryWriter(str(workdir / "tensorboard"))
+        self._tb = SummaryWriter(str(workdir / "tensorboard"))
 
     def write(self, step: int, metrics: dict[str, float]) -> None:
+        if self._file is None:
+            return
         row = {"step": step, **{k: float(v) for k, v in metrics.items()}}
         self._file.write(json.dumps(row) + "\n")
         self._file.flush()
@@ -201,8 +209,8 @@ class MetricsWriter:
                 self._tb.add_scalar(f"train/{key}", float(value), step)
 
     def close(self) -> None:
-        self._file.close()
-        if self._tb is not None:
+        if self._file is not None:
+            self._file.close()
             self._tb.close()
 
 
@@ -297,16 +305,43 @@ def train(
     result is also written to ``<workdir>/evaluation.json``. The workdir must be new, empty or
     a run of this project (``rundir``); it is locked while training; a resume refuses config
     changes beyond ``rundir.RESUMABLE``.
+
+    With several JAX processes (``parallel.distributed``) every process calls this: process 0
+    alone checks, locks and marks the workdir, writes the logs, plots and the evaluation; the
+    checkpoints are written by all together. After the last step the processes disconnect and
+    process 0 runs the evaluation in a child process of its own (a single-process JAX program).
     """
     workdir = Path(workdir).expanduser().resolve()
     config_lib.validate(config)
-    rundir.check_workdir(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
-    with rundir.RunLock(workdir):
-        return _train(config, workdir, task, evaluate=evaluate, progress=progress, devices=devices)
+    primary = distributed.is_primary()
+    if primary:
+        rundir.check_workdir(workdir)
+        workdir.mkdir(parents=True, exist_ok=True)
+    distributed.barrier("workdir")
+    with rundir.RunLock(workdir) if primary else contextlib.nullcontext():
+        result = _train(config, workdir, task, progress=progress and primary, devices=devices)
+    if jax.process_count() > 1:
+        jax.distributed.shutdown()
+        evaluate = _child_evaluation if evaluate is not None else None
+    if primary and read_metrics(workdir):
+        plot_curves(workdir)
+    if primary and result["stopped_by"] is None and evaluate is not None and config.eval.at_end:
+        result["evaluation"] = evaluate(workdir)
+        (workdir / "evaluation.json").write_text(json.dumps(result["evaluation"], indent=2))
+    return result
 
 
-def _train(config, workdir: Path, task: Task, *, evaluate, progress: bool, devices) -> dict:
+def _child_evaluation(workdir: Path) -> dict:
+    """The task's final evaluation of ``workdir`` in a single-process child program."""
+    out = workdir / "evaluation.json"
+    run = subprocess.run([sys.executable, "-m", "urbanvla_jax.train.evaluation", str(workdir)],
+                         env=distributed.single_process_env(), check=False)
+    if run.returncode != 0 or not out.exists():
+        raise RuntimeError(f"the final evaluation of {workdir} failed (exit code {run.returncode})")
+    return json.loads(out.read_text())
+
+
+def _train(config, workdir: Path, task: Task, *, progress: bool, devices) -> dict:
     from tqdm import tqdm
 
     config_json = config_lib.to_json(config)
@@ -321,8 +356,9 @@ def _train(config, workdir: Path, task: Task, *, evaluate, progress: bool, devic
                 f"workdir {workdir}: resuming checkpoint {step} with another config ({'; '.join(changes)}); only "
                 f"{', '.join(rundir.RESUMABLE)} may change on resume: use a new --workdir for a new run")
         _check_policy_unchanged(checkpointer, task, workdir)
-    rundir.mark(workdir)
-    checkpointer.write_config(config_json)
+    if distributed.is_primary():
+        rundir.mark(workdir)
+        checkpointer.write_config(config_json)
     total = int(config.steps)
     with mesh_lib.use_mesh(mesh):
         init, shardings, abstract = create_state(task, mesh, jax.random.key(config.seed))
@@ -369,13 +405,7 @@ def _train(config, workdir: Path, task: Task, *, evaluate, progress: bool, devic
             writer.close()
             checkpointer.close()
         final_step = int(jax.device_get(state.step))
-    result = {"step": final_step, "last_metrics": last, "stopped_by": stopped_by, "evaluation": None}
-    if read_metrics(workdir):
-        plot_curves(workdir)
-    if stopped_by is None and evaluate is not None and config.eval.at_end:
-        result["evaluation"] = evaluate(workdir)
-        (workdir / "evaluation.json").write_text(json.dumps(result["evaluation"], indent=2))
-    return result
+    return {"step": final_step, "last_metrics": last, "stopped_by": stopped_by, "evaluation": None}
 
 
 # ----------------------------------------------------------------------------- dry run

@@ -21,6 +21,7 @@ from urbanvla_jax import evaluate
 from urbanvla_jax.data import pipeline
 from urbanvla_jax.models import heads, presets
 from urbanvla_jax.models.urbanvla import INPUT_KEYS, UrbanVLA, UrbanVLAConfig, init_params, navigation_keys
+from urbanvla_jax.parallel import distributed
 from urbanvla_jax.policy.checkpoint import PolicyRecord, abstract_params
 from urbanvla_jax.policy.transforms import ROADBOOK_HORIZON_M, ROADBOOK_STEP_M, InputSpec
 from urbanvla_jax.sim import env as env_lib
@@ -258,7 +259,7 @@ def make_task(config, make_data: Callable[[], Any] | None = None) -> loop.Task:
     tx = optim.make_optimizer(config.optimizer, config.steps)
     if make_data is None:
         def make_data():
-            navigation, videoqa = datasets.ensure_sft_datasets(config, model_cfg)
+            navigation, videoqa = distributed.primary_first(lambda: datasets.ensure_sft_datasets(config, model_cfg))
             pipe = pipeline_config(config, record.inputs, navigation, videoqa, tokenizer_json=record.tokenizer_json)
             return iter(as_sft_batches(pipeline.make_pipeline(pipe)))
 
