@@ -29,9 +29,10 @@ stop_all() {
 }
 trap 'stop_all; exit 130' INT TERM
 
+# Any device count already in XLA_FLAGS is replaced by ours.
+xla_flags="$(sed -E 's/--xla_force_host_platform_device_count=[0-9]+//g' <<< "${XLA_FLAGS:-}") --xla_force_host_platform_device_count=$devices"
 for ((i = 0; i < num_processes; i++)); do
-  JAX_PLATFORMS=cpu \
-  XLA_FLAGS="${XLA_FLAGS:-} --xla_force_host_platform_device_count=$devices" \
+  JAX_PLATFORMS=cpu XLA_FLAGS="$xla_flags" \
   JAX_COORDINATOR_ADDRESS="127.0.0.1:$port" JAX_NUM_PROCESSES="$num_processes" JAX_PROCESS_ID="$i" \
     "$python" -m urbanvla_jax.train "$@" > "$log_dir/process_$i.log" 2>&1 &
   pids+=($!)

@@ -41,6 +41,14 @@ def _leaf_shapes(tree) -> dict[str, tuple[int, ...]]:
     return {path_to_str(p): tuple(getattr(x, "shape", ())) for p, x in flat}
 
 
+# Orbax writes a replicated array in slices, one per replica, cut out by a jitted slice per array
+# and replica: on a mesh of small arrays that is hundreds of compilations per save (7 s for the
+# tiny model on 8 CPU devices). Below this size one replica writes the whole array instead.
+REPLICA_PARALLEL_MIN_BYTES = 64 << 20
+ocp.type_handlers.register_type_handler(
+    jax.Array, ocp.type_handlers.ArrayHandler(min_slice_bytes_for_replica_parallel=REPLICA_PARALLEL_MIN_BYTES),
+    override=True)
+
 DIGESTS = "checkpoint_digests"
 DAMAGED = "checkpoints_damaged"
 

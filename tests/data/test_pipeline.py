@@ -227,13 +227,17 @@ def test_sft_videoqa_pipeline_restores_through_orbax(hand_dataset, tmp_path):
 def test_process_shards_partition_the_stream(hand_dataset):
     config = _config([hand_dataset], htl_probability=0.5)
     whole = P.navigation_dataset(config, shard=(0, 1))
-    shards = [P.navigation_dataset(config, shard=(i, 2)) for i in range(2)]
-    for i in range(6):                       # global sample i lives in shard i % 2 at position i // 2
-        got, want = shards[i % 2][i // 2], whole[i]
+    shards = [P.navigation_dataset(config, shard=(i, 2), block=2) for i in range(2)]
+    # blocks of 2: global samples 0 1 | 2 3 | 4 5 | 6 7 ... go to shards 0 | 1 | 0 | 1 ...
+    for i in range(8):
+        got, want = shards[(i // 2) % 2][(i // 4) * 2 + i % 2], whole[i]
         for key in want:
             np.testing.assert_array_equal(got[key], want[key], err_msg=key)
-    batch = next(iter(P.make_pipeline(config, shard=(1, 2))))
-    assert batch["images"].shape[0] == 2      # half of the global batch of 4
+    batches = [next(iter(P.make_pipeline(config, shard=(p, 2)))) for p in range(2)]
+    one = next(iter(P.make_pipeline(config, shard=(0, 1))))
+    assert batches[1]["images"].shape[0] == 2      # half of the global batch of 4
+    for key in one:                                # side by side: the one-process batch, row for row
+        np.testing.assert_array_equal(np.concatenate([b[key] for b in batches]), one[key], err_msg=key)
     with pytest.raises(ValueError, match="batch_size: global batch 4 is not divisible by 3"):
         P.make_pipeline(config, shard=(0, 3))
 

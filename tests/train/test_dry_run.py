@@ -54,3 +54,33 @@ def test_tokens_per_sample(report):
 def test_formatted_report_says_it_fits(report):
     text = loop.format_description(report)
     assert "fits an 80 GB accelerator" in text and "trainable params" in text
+
+
+def test_pod_shapes_report_flops_throughput_and_memory_with_activations(capsys):
+    from urbanvla_jax.train import __main__ as train_main
+
+    argv = ["--config", "configs/sft.py:navfom7b", "--dry-run", "--devices", "64", "--config.mesh.fsdp=64",
+            "--accelerator", "v5p"]
+    assert train_main.main(argv) == 0
+    out = capsys.readouterr().out
+    flops = float(out.split("model FLOPs per step: ")[1].split()[0])
+    # Published sizes: Qwen2-7B has 6.53 B non-embedding params (8 FLOPs per param and token with
+    # full remat: forward, backward, forward again), DINOv2-L 304 M and SigLIP-so400m 413 M (forward
+    # only: frozen) over 577 / 576 patches of 32 images; attention adds a few per cent.
+    hand = 256 * (8 * 6.53e9 * 657 + 32 * 2 * (304e6 * 577 + 413e6 * 576))
+    assert 1.0 < flops / hand < 1.06, (flops, hand)
+    step_s = float(out.split("at MFU 0.40: ")[1].split(" s per step")[0])
+    assert step_s == pytest.approx(flops / (0.4 * 459e12 * 64), rel=0.01)        # v5p: 459 TFLOP/s bf16
+    assert "per device with activations: +" in out and "fits an 95 GB accelerator" in out
+    assert train_main.main([*argv[:-2], "--accelerator", "h100", "--mfu", "0.5"]) == 0
+    assert "on 64 x h100 at MFU 0.50" in capsys.readouterr().out
+
+
+def test_a_mesh_that_does_not_divide_the_model_is_named(capsys):
+    from urbanvla_jax.train import __main__ as train_main
+
+    with pytest.raises(SystemExit):
+        train_main.main(["--config", "configs/sft.py:navfom7b", "--dry-run", "--devices", "256",
+                         "--config.mesh.fsdp=256"])
+    assert "param visual/encoder/siglip/embeddings/position_embeddings of shape (729, 1152) does not split" in \
+        capsys.readouterr().err

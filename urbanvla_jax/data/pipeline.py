@@ -326,10 +326,40 @@ def _shard() -> tuple[int, int]:
     return jax.process_index(), jax.process_count()
 
 
+class ProcessBlocks(grain.MapDataset):
+    """Process ``index`` of ``count``'s share of a global sample stream, in blocks of ``block``:
+    of every ``count * block`` consecutive samples it gets the ``index``-th ``block``.
+
+    With ``block`` = the per-process batch size, the processes' batches laid side by side (as
+    ``jax.make_array_from_process_local_data`` does) are exactly the global batch one process would
+    read, row for row, so a run computes the same on any number of processes.
+    """
+
+    def __init__(self, parent: grain.MapDataset, index: int, count: int, block: int):
+        super().__init__(parent)
+        self._index, self._count, self._block = index, count, block
+
+    def __len__(self) -> int:
+        return len(self._parent) // self._count
+
+    def global_index(self, index: int) -> int:
+        group, offset = divmod(index, self._block)
+        return (group * self._count + self._index) * self._block + offset
+
+    def __getitem__(self, index):
+        if isinstance(index, slice):
+            return self.slice(index)
+        return self._parent[self.global_index(index)]
+
+    def __str__(self) -> str:
+        return f"ProcessBlocks(index={self._index}, count={self._count}, block={self._block})"
+
+
 def _mixed(sources: Sequence[tuple[int, grain.transforms.RandomMap]], weights: Sequence[float],
-           config: PipelineConfig, salt: int, shard: tuple[int, int]) -> grain.MapDataset:
+           config: PipelineConfig, salt: int, shard: tuple[int, int], block: int) -> grain.MapDataset:
     """(length, sample transform) per dataset -> indices shuffled per epoch, repeated, mapped (the
-    map after the repeat, so each epoch draws fresh randomness: HTL routes), mixed, sharded."""
+    map after the repeat, so each epoch draws fresh randomness: HTL routes), mixed, then this
+    process's ``ProcessBlocks`` of ``block`` samples."""
     parts = []
     for i, (length, transform) in enumerate(sources):
         ds = grain.MapDataset.range(length)
@@ -338,8 +368,7 @@ def _mixed(sources: Sequence[tuple[int, grain.transforms.RandomMap]], weights: S
         ds = ds.repeat(config.num_epochs or None)
         parts.append(ds.random_map(transform, seed=config.seed * 1000 + salt * 100 + i + 50))
     mixed = parts[0] if len(parts) == 1 else grain.MapDataset.mix(parts, weights=list(weights))
-    index, count = shard
-    return mixed[index::count]
+    return mixed if shard[1] == 1 else ProcessBlocks(mixed, *shard, block)
 
 
 def _per_process(batch_size: int, name: str, count: int) -> int:
@@ -348,27 +377,28 @@ def _per_process(batch_size: int, name: str, count: int) -> int:
     return batch_size // count
 
 
-def navigation_dataset(config: PipelineConfig, *, salt: int = 0, shard: tuple[int, int] | None = None
-                       ) -> grain.MapDataset:
+def navigation_dataset(config: PipelineConfig, *, salt: int = 0, shard: tuple[int, int] | None = None,
+                       block: int = 1) -> grain.MapDataset:
     """Per-sample MapDataset (mixture of the navigation datasets); shard = (index, count) of this
-    JAX process (default: jax.process_index(), jax.process_count())."""
+    JAX process (default: jax.process_index(), jax.process_count()), in blocks of ``block``
+    samples (``ProcessBlocks``)."""
     tokenizer, scale = _tokenizer(config), resolve_trajectory_scale(config)
     sources = []
     for i, (path, _) in enumerate(config.datasets):
         sampler = NavigationSampler(E.open_dataset(path), config, scale, tokenizer)
         sources.append((len(sampler), _Sample(sampler)))
-    return _mixed(sources, [w for _, w in config.datasets], config, salt, shard or _shard())
+    return _mixed(sources, [w for _, w in config.datasets], config, salt, shard or _shard(), block)
 
 
-def videoqa_dataset(config: PipelineConfig, *, salt: int = 1, shard: tuple[int, int] | None = None
-                    ) -> grain.MapDataset:
+def videoqa_dataset(config: PipelineConfig, *, salt: int = 1, shard: tuple[int, int] | None = None,
+                    block: int = 1) -> grain.MapDataset:
     """Per-sample MapDataset over the VideoQA datasets (mixture, this process's shard)."""
     tokenizer = _tokenizer(config)
     sources = []
     for i, (path, _) in enumerate(config.videoqa_datasets):
         ds = vqa.VideoQADataset(path)
         sources.append((len(ds), _VideoQASample(ds, config, tokenizer)))
-    return _mixed(sources, [w for _, w in config.videoqa_datasets], config, salt, shard or _shard())
+    return _mixed(sources, [w for _, w in config.videoqa_datasets], config, salt, shard or _shard(), block)
 
 
 def _batched(ds: grain.MapDataset, batch_size: int, config: PipelineConfig) -> grain.IterDataset:
@@ -381,18 +411,18 @@ def make_pipeline(config: PipelineConfig, *, shard: tuple[int, int] | None = Non
 
     With navigation datasets only: navigation (or IQL) batches. With VideoQA only: VideoQA batches.
     With both and videoqa_batch_size > 0: {"navigation": batch, "videoqa": batch} per step.
-    shard: (process index, process count); default this JAX process's. Each process gets every
-    count-th sample of the global stream and batch_size / count of each global batch.
+    shard: (process index, process count); default this JAX process's. Each process gets its
+    batch_size / count rows of each global batch (``ProcessBlocks``): side by side, the processes'
+    batches are the global batch of one process.
     """
     shard = shard or _shard()
     streams = {}
     if config.datasets:
-        streams["navigation"] = _batched(navigation_dataset(config, shard=shard),
-                                         _per_process(config.batch_size, "batch_size", shard[1]), config)
+        rows = _per_process(config.batch_size, "batch_size", shard[1])
+        streams["navigation"] = _batched(navigation_dataset(config, shard=shard, block=rows), rows, config)
     if config.videoqa_datasets and (config.videoqa_batch_size or not config.datasets):
-        size = config.videoqa_batch_size or config.batch_size
-        streams["videoqa"] = _batched(videoqa_dataset(config, shard=shard),
-                                      _per_process(size, "videoqa_batch_size", shard[1]), config)
+        rows = _per_process(config.videoqa_batch_size or config.batch_size, "videoqa_batch_size", shard[1])
+        streams["videoqa"] = _batched(videoqa_dataset(config, shard=shard, block=rows), rows, config)
     if len(streams) == 1:
         return next(iter(streams.values()))
     zipped = grain.experimental.ZipIterDataset(list(streams.values()))

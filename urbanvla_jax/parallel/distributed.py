@@ -5,7 +5,8 @@ process runs the same program; ``maybe_initialize`` connects them before any JAX
 
 * ``JAX_COORDINATOR_ADDRESS`` (host:port of process 0), ``JAX_NUM_PROCESSES``, ``JAX_PROCESS_ID``:
   set by ``launch/local_multiprocess.sh`` and ``launch/slurm_gpu.sbatch``;
-* otherwise a SLURM job or a TPU VM slice is detected by JAX itself.
+* otherwise a SLURM job, or (with ``URBANVLA_DISTRIBUTED=1``, set by ``launch/tpu_pod.sh``) a
+  TPU VM slice, is detected by JAX itself.
 
 On CPU the processes' collectives go over gloo. ``URBANVLA_HEARTBEAT_S`` (default 30) bounds how
 long the others wait for a process that died: past it, the coordination service fails them, so a
@@ -18,7 +19,7 @@ import os
 import jax
 from jax.experimental import multihost_utils
 
-_CLUSTER_VARS = ("JAX_COORDINATOR_ADDRESS", "SLURM_JOB_ID", "TPU_WORKER_HOSTNAMES")
+_CLUSTER_VARS = ("JAX_COORDINATOR_ADDRESS", "SLURM_JOB_ID", "TPU_WORKER_HOSTNAMES", "URBANVLA_DISTRIBUTED")
 HEARTBEAT_ENV = "URBANVLA_HEARTBEAT_S"
 DEFAULT_HEARTBEAT_S = 30
 

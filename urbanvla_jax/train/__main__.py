@@ -35,6 +35,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--workdir", default=None, help="run directory (default runs/<config.name>)")
     parser.add_argument("--dry-run", action="store_true", help="abstract build only: sizes and per-device memory")
     parser.add_argument("--devices", type=int, default=None, help="device count assumed by --dry-run (default: available)")
+    parser.add_argument("--accelerator", default=None, help="with --dry-run: estimate the step on --devices chips of "
+                        "this kind (v4, v5e, v5p, v6e, a100, h100, h200)")
+    parser.add_argument("--mfu", type=float, default=0.4, help="with --accelerator: model FLOP utilisation assumed")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     return parser
 
@@ -66,8 +69,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(e))
     task = module.make_task(config)
     if args.dry_run:
-        report = loop.describe(task, config, args.devices or jax.device_count())
-        print(loop.format_description(report))
+        try:
+            report = loop.describe(task, config, args.devices or jax.device_count())
+            print(loop.format_description(report, accelerator=args.accelerator, mfu=args.mfu))
+        except ValueError as e:
+            parser.error(str(e))
         return 0
     workdir = Path(args.workdir or Path("runs") / config.name)
     result = loop.train(

@@ -40,7 +40,7 @@ from urbanvla_jax.parallel import distributed
 from urbanvla_jax.parallel import mesh as mesh_lib
 from urbanvla_jax.pytree import path_to_str
 from urbanvla_jax.train import config as config_lib
-from urbanvla_jax.train import optim
+from urbanvla_jax.train import flops, optim
 from urbanvla_jax.train.state import TrainState
 
 log = logging.getLogger(__name__)
@@ -81,6 +81,10 @@ class Task:
         with it, every checkpoint also holds ``policy_params(params)`` as its own ``params`` item,
         so that driving reads the policy's params alone.
       policy_params: the policy's params of the job's params (default: all of them).
+      flops_per_sample: model FLOPs of one sample's training step (``train.flops``), for the
+        dry run's throughput estimate.
+      activation_bytes: ``local batch -> bytes`` of one device's activations in the step (with
+        the model's remat), for the dry run's memory report.
       init_report: what ``warm_start`` reads from which checkpoint, for the dry run.
       init_paths: the param paths ``warm_start`` replaces, for the dry run's memory report.
     """
@@ -94,6 +98,8 @@ class Task:
     warm_start: Callable[[Any, Any], Any] | None = None
     policy: dict | None = None
     policy_params: Callable[[Any], Any] = lambda params: params
+    flops_per_sample: float | None = None
+    activation_bytes: Callable[[int], int] | None = None
     init_report: str | None = None
     init_paths: tuple[str, ...] = ()
 
@@ -436,10 +442,21 @@ def describe(task: Task, config, num_devices: int, rng_seed: int = 0) -> dict:
         for key in {parts[0], "/".join(parts[:2])} if len(parts) > 2 else {parts[0]}:
             per_module[key] = per_module.get(key, 0) + count
 
+    def shard_shape(sharding, shape, path) -> tuple[int, ...]:
+        try:
+            return sharding.shard_shape(tuple(shape))
+        except ValueError as e:                # jax's IndivisibleError
+            raise ValueError(f"mesh {dict(zip(mesh_lib.MESH_AXES, shape_of_mesh))}: param {path} of shape "
+                             f"{tuple(shape)} does not split over it ({sharding.spec}); choose axis sizes "
+                             "that divide the model's widths") from e
+
+    shape_of_mesh = shape
+
     def bytes_per_device(tree, tree_shardings) -> int:
+        leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
         return sum(
-            math.prod(s.shard_shape(tuple(a.shape))) * np.dtype(a.dtype).itemsize
-            for a, s in zip(jax.tree.leaves(tree), jax.tree.leaves(tree_shardings))
+            math.prod(shard_shape(s, a.shape, path_to_str(p))) * np.dtype(a.dtype).itemsize
+            for (p, a), s in zip(leaves, jax.tree.leaves(tree_shardings))
         )
 
     param_bytes = bytes_per_device(abstract.params, shardings.params)
@@ -459,11 +476,23 @@ def describe(task: Task, config, num_devices: int, rng_seed: int = 0) -> dict:
         "state_bytes_per_device": param_bytes + opt_bytes,
         "loaded_bytes_per_device": loaded_bytes,
         "init": task.init_report,
+        "flops_per_step": None if task.flops_per_sample is None else task.flops_per_sample * config.batch_size,
+        "activation_bytes_per_device": None if task.activation_bytes is None else
+        task.activation_bytes(-(-int(config.batch_size) // (shape[0] * shape[1]))),
+        "batch_size": int(config.batch_size),
+        "devices": num_devices,
     }
 
 
-def format_description(report: dict, accelerator_bytes: float = 80e9) -> str:
-    """Human-readable dry-run report."""
+def format_description(report: dict, accelerator_bytes: float = 80e9, accelerator: str | None = None,
+                       mfu: float = 0.4) -> str:
+    """Human-readable dry-run report; with ``accelerator`` (``train.flops.ACCELERATORS``), also the
+    step time and throughput on ``report["devices"]`` of its chips at model FLOP utilisation ``mfu``,
+    and memory measured against its chips'."""
+    if accelerator is not None:
+        if accelerator not in flops.ACCELERATORS:
+            raise ValueError(f"accelerator: expected one of {sorted(flops.ACCELERATORS)}, got {accelerator!r}")
+        accelerator_bytes = flops.ACCELERATORS[accelerator][1]
     gib = lambda b: f"{b / 2**30:.2f} GiB"  # noqa: E731
     lines = [f"mesh: {report['mesh']}", "parameters per module:"]
     lines += [f"  {name:40s} {count:>15,d}" for name, count in report["params_per_module"].items()]
@@ -477,6 +506,17 @@ def format_description(report: dict, accelerator_bytes: float = 80e9) -> str:
         f"({'fits' if report['state_bytes_per_device'] < accelerator_bytes else 'does NOT fit'} "
         f"an {accelerator_bytes / 1e9:.0f} GB accelerator)",
     ]
+    if report.get("activation_bytes_per_device") is not None:
+        total = report["state_bytes_per_device"] + report["activation_bytes_per_device"]
+        lines.append(f"per device with activations: + {gib(report['activation_bytes_per_device'])} = {gib(total)} "
+                     f"({'fits' if total < accelerator_bytes else 'does NOT fit'} "
+                     f"an {accelerator_bytes / 1e9:.0f} GB accelerator)")
+    if accelerator is not None and report.get("flops_per_step"):
+        batch, tokens = report["batch_size"], report["tokens_per_sample"]
+        est = flops.step_estimate(report["flops_per_step"] / batch, batch, tokens, report["devices"], accelerator, mfu)
+        lines += [f"model FLOPs per step: {report['flops_per_step']:.3e} ({batch} samples of {tokens} tokens)",
+                  f"on {report['devices']} x {accelerator} at MFU {mfu:.2f}: {est['step_s']:.2f} s per step, "
+                  f"{est['samples_per_s']:.1f} samples/s, {est['tokens_per_s']:,.0f} tokens/s"]
     if report.get("init"):
         lines += ["pretrained initialisation:", *(f"  {line}" for line in report["init"].splitlines()),
                   f"  per device: {gib(report['loaded_bytes_per_device'])} of the params are read from these"]

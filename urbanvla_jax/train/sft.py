@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import re
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -28,7 +29,7 @@ from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import render as render_lib
 from urbanvla_jax.text import chat
 from urbanvla_jax.text.tokenizer import IM_END_TOKEN, IM_START_TOKEN, Tokenizer
-from urbanvla_jax.train import datasets, loop, optim, pretrained
+from urbanvla_jax.train import datasets, flops, loop, optim, pretrained
 from urbanvla_jax.train.state import TrainState
 
 log = logging.getLogger(__name__)
@@ -270,11 +271,22 @@ def make_task(config, make_data: Callable[[], Any] | None = None) -> loop.Task:
         make_data=make_data,
         freeze=tuple(config.optimizer.freeze),
         tokens_per_sample=tokens_per_sample(model_cfg, config.data.max_tokens),
+        flops_per_sample=flops.train_flops_per_sample(
+            model_cfg, tokens_per_sample(model_cfg, config.data.max_tokens),
+            vision_frozen=vision_frozen(config)),
+        activation_bytes=lambda batch: flops.decoder_activation_bytes(
+            model_cfg.llm, tokens_per_sample(model_cfg, config.data.max_tokens), batch),
         warm_start=None if init is None else warm_start(init),
         init_report=None if init is None else init.report(),
         init_paths=() if init is None else tuple(init.assignment),
         policy=record.to_json(),
     )
+
+
+def vision_frozen(config) -> bool:
+    """Whether ``optimizer.freeze`` freezes the vision encoders (the dry run's FLOP count)."""
+    probe = "visual/encoder/dinov2/embeddings/projection/kernel"
+    return any(re.search(pattern, probe) for pattern in config.optimizer.freeze)
 
 
 def init_plan(config, model: UrbanVLAConfig) -> pretrained.InitPlan | None:
