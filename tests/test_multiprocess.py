@@ -157,7 +157,11 @@ def test_a_dead_process_stops_the_other_and_the_run_resumes(runs, tmp_path):
             p.kill()
     last = max(int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit())
     run = two_processes(workdir, cache, tmp_path / "logs", "--config.steps=5000", "--config.checkpoint_every=20",
-                        "--config.steps=" + str(last + 3))
+                        "--config.steps=" + str(last + 3), "--config.eval.at_end=True")
     assert f"resuming from {workdir / 'checkpoints' / str(last)} at step {last}" in run.stderr + \
         (tmp_path / "logs" / "process_0.log").read_text()
     assert len(losses(workdir)) == last + 3
+    # the final evaluation ran once, in process 0's single-process child
+    evaluation = json.loads((workdir / "evaluation.json").read_text())
+    assert list(evaluation) == ["sft/pointnav/test/app"] and evaluation["sft/pointnav/test/app"]["episodes"] == 1
+    assert "sft/pointnav/test/app" not in (tmp_path / "logs" / "process_1.log").read_text()

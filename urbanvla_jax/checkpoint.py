@@ -158,8 +158,7 @@ class Checkpointer:
         if policy is not None:
             items["policy"] = ocp.args.JsonSave(policy)
         self.manager.wait_until_finished()          # the previous save is whole: digest it
-        if distributed.is_primary():
-            self.write_digests()
+        self.write_digests()
         return self.manager.save(step, args=ocp.args.Composite(**items), force=force)
 
     def _digest_path(self, step: int) -> Path:
@@ -167,6 +166,8 @@ class Checkpointer:
 
     def write_digests(self) -> None:
         """Digests of the finished checkpoints that have none; drops those of removed steps."""
+        if not distributed.is_primary():
+            return                               # one writer: process 0
         steps = set(self.steps())
         folder = self.workdir / DIGESTS
         folder.mkdir(exist_ok=True)
