@@ -18,7 +18,6 @@ import time
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import numpy as np
 from train_step import _eval_unrolled, matmul_peak, step_flops, synthetic_batch
 
 from urbanvla_jax.models import presets, qwen2

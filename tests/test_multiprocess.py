@@ -20,9 +20,10 @@ from urbanvla_jax.train import datasets, sft
 ROOT = Path(__file__).resolve().parents[1]
 LAUNCH = ROOT / "launch" / "local_multiprocess.sh"
 # tiny on a (data 2, fsdp 2, tensor 2) mesh: 8 devices, as one process of 8 or two of 4; one
-# PointNav episode and one VideoQA episode keep the collection short.
+# PointNav episode and no VideoQA keep the collection and the compilation short (the VideoQA
+# stream is sharded the same way: tests/data/test_pipeline.py).
 OVERRIDES = ["--config.mesh.data=2", "--config.mesh.fsdp=2", "--config.mesh.tensor=2", "--config.batch_size=16",
-             "--config.eval.at_end=False", "--config.data.episodes.socialnav=0",
+             "--config.eval.at_end=False", "--config.data.episodes.socialnav=0", "--config.loss.videoqa_ratio=0",
              "--config.data.noisy_episodes.pointnav=0", "--config.data.noisy_episodes.socialnav=0"]
 
 
@@ -90,14 +91,16 @@ def test_the_two_processes_read_disjoint_halves_of_each_global_batch(runs):
 
     def rows(shard, batches=2):
         it = iter(pipeline.make_pipeline(pipe, shard=shard))
-        return [[hash((b["navigation"]["images"][i].tobytes(), b["navigation"]["tokens"][i].tobytes()))
-                 for i in range(len(b["navigation"]["images"]))] for b in (next(it) for _ in range(batches))]
+        return [[hash((b["images"][i].tobytes(), b["tokens"][i].tobytes())) for i in range(len(b["images"]))]
+                for b in (next(it) for _ in range(batches))]
 
     first, second, whole = rows((0, 2)), rows((1, 2)), rows((0, 1))
+    assert len(whole[0]) == 16
     for a, b, w in zip(first, second, whole):
-        assert len(a) == len(b) == len(w) // 2
-        assert not set(a) & set(b)                           # disjoint
-        assert sorted(a + b) == sorted(w)                    # together: the one-process global batch
+        # process 0 reads rows 0-7 of each global batch, process 1 rows 8-15: side by side, the
+        # one-process batch row for row, so no stream position is read twice or skipped (the
+        # samples themselves may repeat: one 12-step episode feeds batches of 16)
+        assert len(a) == len(b) == len(w) // 2 and a + b == w
 
 
 def _resume_from_3(source, target):
@@ -110,8 +113,18 @@ def _data_positions(workdir, step) -> dict[str, list]:
     """Global samples read per stream (each process's ``next_index`` x the process count)."""
     files = sorted((Path(workdir) / "checkpoints" / str(step) / "data").glob("process_*-of-*.json"))
     count = int(files[0].stem.rsplit("-", 1)[1])
-    return {f.name.split("-")[0]: [p["next_index"] * count for p in json.loads(f.read_text())["parents"]]
-            for f in files}
+
+    def indices(node) -> list[int]:
+        if isinstance(node, dict):
+            found = []
+            for key, value in node.items():
+                found += [count * value] if key == "next_index" else indices(value)
+            return found
+        if isinstance(node, list):
+            return [i for value in node for i in indices(value)]
+        return []
+
+    return {f.name.split("-")[0]: indices(json.loads(f.read_text())) for f in files}
 
 
 @pytest.mark.slow

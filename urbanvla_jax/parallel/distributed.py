@@ -40,7 +40,9 @@ def maybe_initialize() -> bool:
     Returns True when it initialised a multi-process run, False for a single process (nothing to
     do). Call once at program start, before any JAX computation.
     """
-    if not any(os.environ.get(v) for v in _CLUSTER_VARS) or _int_env("JAX_NUM_PROCESSES") == 1:
+    if not any(os.environ.get(v) for v in _CLUSTER_VARS):
+        return False
+    if _int_env("JAX_NUM_PROCESSES") == 1 and not os.environ.get("JAX_COORDINATOR_ADDRESS"):
         return False
     heartbeat = _int_env(HEARTBEAT_ENV) or DEFAULT_HEARTBEAT_S
     if os.environ.get("JAX_PLATFORMS", "") == "cpu":
