@@ -209,6 +209,10 @@ def test_vision_mismatches_name_the_tensor(tmp_path):
     os.remove(os.path.join(without_tokenizer, "tokenizer.json"))
     with pytest.raises(ValueError, match="init.llm: no tokenizer.json"):
         sft.make_task(tiny_config(llm=without_tokenizer))
+    with pytest.raises(ValueError, match="init.llm: '/nonexistent/qwen2' is not a directory"):
+        sft.make_task(tiny_config(llm="/nonexistent/qwen2"))
+    with pytest.raises(ValueError, match="init.dinov2: '/nonexistent/dinov2' is not a directory"):
+        sft.make_task(tiny_config(dinov2="/nonexistent/dinov2"))
 
 
 def test_a_converted_checkpoint_initialises_like_its_hf_directory(tmp_path, initialised):

@@ -274,6 +274,8 @@ def plan(model: UrbanVLAConfig, init: Mapping[str, str], target: Mapping[str, tu
 
 def llm_tokenizer(path: str) -> Tokenizer:
     """The tokenizer of ``init.llm``: its directory's ``tokenizer.json`` (``convert.py`` copies it)."""
+    if not Path(path).expanduser().is_dir():
+        raise ValueError(f"init.llm: {path!r} is not a directory")
     file = Path(path).expanduser() / TOKENIZER_FILE
     if not file.is_file():
         raise ValueError(f"init.llm: no {TOKENIZER_FILE} in {str(Path(path).expanduser())!r}; the run's tokenizer "
