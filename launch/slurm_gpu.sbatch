@@ -23,7 +23,9 @@ set -euo pipefail
 config=${CONFIG:-configs/sft.py:navfom7b}
 python=${PYTHON:-python}
 port=${PORT:-29500}
-coordinator=$(scontrol show hostnames "$SLURM_JOB_NODELIST" | head -n 1)
+# (all of the list is read: `| head -n 1` would end scontrol with SIGPIPE, failing under pipefail)
+mapfile -t hosts < <(scontrol show hostnames "$SLURM_JOB_NODELIST")
+coordinator=${hosts[0]:?no hosts in SLURM_JOB_NODELIST=$SLURM_JOB_NODELIST}
 
 # Each task learns its process id from SLURM; a task that fails ends the job (--kill-on-bad-exit).
 # shellcheck disable=SC2016  # $SLURM_* are expanded by each task, not here
