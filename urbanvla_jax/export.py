@@ -52,7 +52,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     if args.dry_run:
         if args.config:
             config = config_lib.load_config(args.config)
-            record = sft.policy_record(config, sft.model_config(config))
+            record = sft.run_record(config)
         else:
             record, _ = checkpoint.read_record(args.workdir)
         report = export.dry_run(record, batch=args.batch, dtype=args.dtype, platforms=platforms)

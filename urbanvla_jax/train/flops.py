@@ -46,16 +46,21 @@ def train_flops_per_sample(model: UrbanVLAConfig, tokens: int, vision_frozen: bo
     return decoder + encoders * (1 if vision_frozen else 3)
 
 
-def step_estimate(flops_per_sample: float, batch: int, tokens: int, devices: int, accelerator: str,
+def accelerator(name: str) -> tuple[float, float]:
+    """(peak bfloat16 FLOP/s, memory bytes) of one chip of ``name``; ``ValueError`` listing the known ones."""
+    if name not in ACCELERATORS:
+        raise ValueError(f"accelerator: expected one of {sorted(ACCELERATORS)}, got {name!r}")
+    return ACCELERATORS[name]
+
+
+def step_estimate(flops_per_step: float, batch: int, tokens: int, devices: int, accelerator_name: str,
                   mfu: float) -> dict:
-    """Step time (s), samples/s and decoder tokens/s of ``batch`` samples on ``devices`` chips of
-    ``accelerator`` running at model FLOP utilisation ``mfu``."""
-    if accelerator not in ACCELERATORS:
-        raise ValueError(f"accelerator: expected one of {sorted(ACCELERATORS)}, got {accelerator!r}")
+    """Step time (s), samples/s and decoder tokens/s of a step of ``batch`` samples on ``devices``
+    chips of ``accelerator_name`` running at model FLOP utilisation ``mfu``."""
     if not 0 < mfu <= 1:
         raise ValueError(f"mfu: expected in (0, 1], got {mfu}")
-    step_s = flops_per_sample * batch / (mfu * ACCELERATORS[accelerator][0] * devices)
-    return {"accelerator": accelerator, "mfu": mfu, "step_s": step_s, "samples_per_s": batch / step_s,
+    step_s = flops_per_step / (mfu * accelerator(accelerator_name)[0] * devices)
+    return {"accelerator": accelerator_name, "mfu": mfu, "step_s": step_s, "samples_per_s": batch / step_s,
             "tokens_per_s": batch * tokens / step_s}
 
 

@@ -291,10 +291,9 @@ def make_task(config, make_data=None):
     if init.get("urbanvla") or init.get("dinov2") or init.get("siglip"):
         raise ValueError("init: RFT starts from its SFT run (init_from); only init.llm may be set, to name "
                          f"the SFT run's tokenizer; got {init}")
-    text = sft.text_setup(config)
-    model_cfg = sft.model_config(config, text)
+    record = sft.run_record(config)
+    model_cfg = record.model
     model = UrbanVLA(model_cfg)
-    record = sft.policy_record(config, model_cfg, text)
     iql_cfg = IQLConfig(**config.iql.to_dict())
     schedule = optim.learning_rate(config.optimizer, config.steps)
     tx = optim.make_optimizer(config.optimizer, config.steps)

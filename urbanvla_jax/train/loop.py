@@ -285,9 +285,10 @@ def _check_policy_unchanged(checkpointer: Checkpointer, task: Task, workdir: Pat
         stored, step = checkpointer.latest_json("policy")
     except ValueError:
         return                                   # a run from before policies were saved
-    if stored != json.loads(json.dumps(task.policy)):
+    now = json.loads(json.dumps(task.policy))          # as it reads back from the checkpoint
+    if stored != now:
         checkpointer.close()
-        keys = sorted(k for k in stored if stored.get(k) != json.loads(json.dumps(task.policy)).get(k))
+        keys = sorted(k for k in stored if stored.get(k) != now.get(k))
         raise ValueError(f"workdir {workdir}: checkpoint {step} trained another policy (different: {', '.join(keys)}); "
                          "a file the run read at its start (a tokenizer, an init checkpoint) has changed: "
                          "restore it, or start a new --workdir")
@@ -442,15 +443,13 @@ def describe(task: Task, config, num_devices: int, rng_seed: int = 0) -> dict:
         for key in {parts[0], "/".join(parts[:2])} if len(parts) > 2 else {parts[0]}:
             per_module[key] = per_module.get(key, 0) + count
 
-    def shard_shape(sharding, shape, path) -> tuple[int, ...]:
+    def shard_shape(sharding, array_shape, path) -> tuple[int, ...]:
         try:
-            return sharding.shard_shape(tuple(shape))
+            return sharding.shard_shape(tuple(array_shape))
         except ValueError as e:                # jax's IndivisibleError
-            raise ValueError(f"mesh {dict(zip(mesh_lib.MESH_AXES, shape_of_mesh))}: param {path} of shape "
-                             f"{tuple(shape)} does not split over it ({sharding.spec}); choose axis sizes "
+            raise ValueError(f"mesh {dict(zip(mesh_lib.MESH_AXES, shape))}: param {path} of shape "
+                             f"{tuple(array_shape)} does not split over it ({sharding.spec}); choose axis sizes "
                              "that divide the model's widths") from e
-
-    shape_of_mesh = shape
 
     def bytes_per_device(tree, tree_shardings) -> int:
         leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
@@ -490,9 +489,7 @@ def format_description(report: dict, accelerator_bytes: float = 80e9, accelerato
     step time and throughput on ``report["devices"]`` of its chips at model FLOP utilisation ``mfu``,
     and memory measured against its chips'."""
     if accelerator is not None:
-        if accelerator not in flops.ACCELERATORS:
-            raise ValueError(f"accelerator: expected one of {sorted(flops.ACCELERATORS)}, got {accelerator!r}")
-        accelerator_bytes = flops.ACCELERATORS[accelerator][1]
+        accelerator_bytes = flops.accelerator(accelerator)[1]
     gib = lambda b: f"{b / 2**30:.2f} GiB"  # noqa: E731
     lines = [f"mesh: {report['mesh']}", "parameters per module:"]
     lines += [f"  {name:40s} {count:>15,d}" for name, count in report["params_per_module"].items()]
@@ -513,7 +510,7 @@ def format_description(report: dict, accelerator_bytes: float = 80e9, accelerato
                      f"an {accelerator_bytes / 1e9:.0f} GB accelerator)")
     if accelerator is not None and report.get("flops_per_step"):
         batch, tokens = report["batch_size"], report["tokens_per_sample"]
-        est = flops.step_estimate(report["flops_per_step"] / batch, batch, tokens, report["devices"], accelerator, mfu)
+        est = flops.step_estimate(report["flops_per_step"], batch, tokens, report["devices"], accelerator, mfu)
         lines += [f"model FLOPs per step: {report['flops_per_step']:.3e} ({batch} samples of {tokens} tokens)",
                   f"on {report['devices']} x {accelerator} at MFU {mfu:.2f}: {est['step_s']:.2f} s per step, "
                   f"{est['samples_per_s']:.1f} samples/s, {est['tokens_per_s']:,.0f} tokens/s"]

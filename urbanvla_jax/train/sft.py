@@ -204,6 +204,12 @@ def policy_record(config, model: UrbanVLAConfig, text: tuple[Tokenizer, str] | N
     return PolicyRecord.create(model, input_spec(config, model, chat_format), tokenizer)
 
 
+def run_record(config) -> PolicyRecord:
+    """The policy record of a run ``config`` (``record.model`` is its model), from one ``text_setup``."""
+    text = text_setup(config)
+    return policy_record(config, model_config(config, text), text)
+
+
 def pipeline_config(config, spec: InputSpec, navigation_datasets, videoqa_datasets=(), *,
                     tokenizer_json: str = "") -> pipeline.PipelineConfig:
     """The grain ``PipelineConfig`` of an SFT run on the given dataset directories, its samples
@@ -251,10 +257,10 @@ def make_task(config, make_data: Callable[[], Any] | None = None) -> loop.Task:
     ``make_data`` replaces the default data (simulator datasets collected or reused from
     ``config.data.cache_dir``) with any iterator factory of SFT batches.
     """
-    text = text_setup(config)
-    model_cfg = model_config(config, text)
+    record = run_record(config)
+    model_cfg = record.model
     model = UrbanVLA(model_cfg)
-    record = policy_record(config, model_cfg, text)
+    tokens = tokens_per_sample(model_cfg, config.data.max_tokens)
     init = init_plan(config, model_cfg)
     schedule = optim.learning_rate(config.optimizer, config.steps)
     tx = optim.make_optimizer(config.optimizer, config.steps)
@@ -270,12 +276,9 @@ def make_task(config, make_data: Callable[[], Any] | None = None) -> loop.Task:
         step=make_sft_step(model, tx, beta=config.loss.beta, schedule=schedule),
         make_data=make_data,
         freeze=tuple(config.optimizer.freeze),
-        tokens_per_sample=tokens_per_sample(model_cfg, config.data.max_tokens),
-        flops_per_sample=flops.train_flops_per_sample(
-            model_cfg, tokens_per_sample(model_cfg, config.data.max_tokens),
-            vision_frozen=vision_frozen(config)),
-        activation_bytes=lambda batch: flops.decoder_activation_bytes(
-            model_cfg.llm, tokens_per_sample(model_cfg, config.data.max_tokens), batch),
+        tokens_per_sample=tokens,
+        flops_per_sample=flops.train_flops_per_sample(model_cfg, tokens, vision_frozen=vision_frozen(config)),
+        activation_bytes=lambda batch: flops.decoder_activation_bytes(model_cfg.llm, tokens, batch),
         warm_start=None if init is None else warm_start(init),
         init_report=None if init is None else init.report(),
         init_paths=() if init is None else tuple(init.assignment),
@@ -318,7 +321,7 @@ def make_evaluation(config) -> Callable[[Any], dict]:
     ``{"<policy>[-<ablation>]/<task>/<split>/<noise>": result}`` (without per-episode lists).
     """
     e = config.eval
-    size = model_config(config).image_size[0]
+    size = presets.from_config(config.model).image_size[0]      # no tokenizer needed for it
     ablations = tuple(e.get("ablations", ()))          # absent in older runs' configs
     unknown = [a for a in ablations if a not in evaluate.ABLATIONS[1:]]
     if unknown:
