@@ -1,11 +1,13 @@
 """SFT train-step throughput and model FLOP utilisation for a preset on this machine.
 
-    python bench/train_step.py [--preset small] [--batch 16] [--steps 10]
+    python bench/train_step.py [--preset small] [--batch 16] [--steps 10] [--compare REV]
 
 Prints steps/s and samples/s of the jitted, donated SFT step (synthetic batches of the
 preset's shapes: 3/4 navigation, 1/4 VideoQA), the FLOPs of one step from XLA's cost
 analysis, and the model FLOP utilisation: achieved FLOP/s over the peak FLOP/s of a large
-float32 matmul measured in the same process (the baseline).
+float32 matmul measured in the same process (the baseline). ``--compare REV`` times git
+revision REV (checked out in a temporary worktree) and this checkout alternately, each run in
+its own process on the same machine, and prints both and the speed-up.
 
 XLA's cost analysis counts a while-loop body once, and the decoder and ViT layers are an
 ``nn.scan``; the FLOPs are therefore read from the step's jaxpr re-traced with every scan
@@ -15,6 +17,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import pathlib
+import subprocess
+import sys
+import tempfile
 import time
 
 import jax
@@ -107,7 +114,7 @@ def step_flops(fn, *args) -> float:
     return float(unrolled.lower(*flat_args).cost_analysis()["flops"])
 
 
-def matmul_peak(n: int = 2048, repeats: int = 10) -> float:
+def matmul_peak(n: int = 2048, repeats: int = 20) -> float:
     """Best float32 FLOP/s of an n x n matmul (the machine's practical peak)."""
     a = jnp.asarray(np.random.default_rng(0).normal(size=(n, n)), jnp.float32)
     f = jax.jit(lambda x, y: x @ y)
@@ -120,23 +127,22 @@ def matmul_peak(n: int = 2048, repeats: int = 10) -> float:
     return 2 * n**3 / best
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--preset", default="small", choices=sorted(presets.PRESETS))
-    parser.add_argument("--batch", type=int, default=16)
-    parser.add_argument("--steps", type=int, default=10)
-    parser.add_argument("--tokens", type=int, default=160, help="instruction / prompt tokens L")
-    args = parser.parse_args()
+def measure(preset: str, batch_size: int, steps: int, tokens: int) -> dict:
+    """Times ``steps`` jitted SFT steps after one compiling step; MFU against the matmul peak.
 
-    config = config_lib.load_config(f"sft.py:{args.preset}")
-    config_lib.apply_overrides(config, [("batch_size", str(args.batch)), ("data.max_tokens", str(args.tokens))])
+    The peak is measured before and after the steps and the better one is kept, so a burst
+    of load from elsewhere during one of them does not inflate the utilisation.
+    """
+    config = config_lib.load_config(f"sft.py:{preset}")
+    config_lib.apply_overrides(config, [("batch_size", str(batch_size)), ("data.max_tokens", str(tokens))])
     navigation, videoqa = sft.split_batch(config)
     model = sft.model_config(config)
     task = sft.make_task(config, make_data=lambda: None)
     mesh = mesh_lib.make_mesh({"data": 1}, jax.devices()[:1])
-    init, shardings, _ = loop.create_state(task, mesh, jax.random.key(0))
+    init, _, _ = loop.create_state(task, mesh, jax.random.key(0))
     state = init(jax.random.key(0))
-    batch = jax.device_put(synthetic_batch(model, navigation, videoqa, args.tokens))
+    batch = jax.device_put(synthetic_batch(model, navigation, videoqa, tokens))
+    peak = matmul_peak()
     with mesh_lib.use_mesh(mesh):
         step = jax.jit(task.step, donate_argnums=0)
         start = time.perf_counter()
@@ -145,22 +151,76 @@ def main() -> None:
         compile_s = time.perf_counter() - start
         flops = step_flops(task.step, state, batch)
         times = []
-        for _ in range(args.steps):
+        for _ in range(steps):
             start = time.perf_counter()
             state, metrics = step(state, batch)
             jax.block_until_ready(metrics)
             times.append(time.perf_counter() - start)
-    peak = matmul_peak()
+    peak = max(peak, matmul_peak())
     step_s = float(np.median(times))
-    result = {
-        "preset": args.preset, "batch": args.batch, "navigation": navigation, "videoqa": videoqa,
-        "tokens_per_sample": sft.tokens_per_sample(model, args.tokens), "devices": jax.device_count(),
+    return {
+        "preset": preset, "batch": batch_size, "navigation": navigation, "videoqa": videoqa,
+        "tokens_per_sample": sft.tokens_per_sample(model, tokens), "devices": jax.device_count(),
         "compile_plus_first_step_s": round(compile_s, 2), "step_s_median": round(step_s, 4),
-        "steps_per_s": round(1 / step_s, 3), "samples_per_s": round(args.batch / step_s, 2),
+        "steps_per_s": round(1 / step_s, 3), "samples_per_s": round(batch_size / step_s, 2),
         "flops_per_step": flops, "achieved_gflops": round(flops / step_s / 1e9, 2),
         "matmul_peak_gflops": round(peak / 1e9, 2), "mfu_vs_matmul_peak": round(flops / step_s / peak, 3),
     }
-    print(json.dumps(result, indent=1))
+
+
+def _measure_in(root: pathlib.Path, args) -> dict:
+    """``measure`` in a child process that imports the package (and configs) from ``root``."""
+    command = [sys.executable, __file__, "--preset", args.preset, "--batch", str(args.batch),
+               "--steps", str(args.steps), "--tokens", str(args.tokens)]
+    env = dict(os.environ, PYTHONPATH=str(root))
+    out = subprocess.run(command, cwd=root, env=env, check=True, capture_output=True, text=True)
+    return json.loads(out.stdout)
+
+
+def compare(revision: str, args) -> dict:
+    """Old (``revision``, from a temporary git worktree) versus new (this checkout) step time.
+
+    The two alternate for ``args.rounds`` rounds, each in a fresh process, so slow drifts of
+    the machine's speed hit both; each side reports its median step over the rounds, and
+    ``speedup`` is old step time over new.
+    """
+    repo = pathlib.Path(__file__).resolve().parent.parent
+    results = {"old": [], "new": []}
+    with tempfile.TemporaryDirectory() as scratch:
+        worktree = pathlib.Path(scratch) / "old"
+        subprocess.run(["git", "-C", str(repo), "worktree", "add", "--detach", "--quiet", str(worktree),
+                        revision], check=True)
+        try:
+            for _ in range(args.rounds):
+                for side, root in (("old", worktree), ("new", repo)):
+                    results[side].append(_measure_in(root, args))
+        finally:
+            subprocess.run(["git", "-C", str(repo), "worktree", "remove", "--force", str(worktree)], check=True)
+    summary = {"revision": revision, "rounds": args.rounds}
+    for side, runs in results.items():
+        summary[side] = {
+            key: round(float(np.median([run[key] for run in runs])), 4)
+            for key in ("step_s_median", "samples_per_s", "flops_per_step", "matmul_peak_gflops",
+                        "mfu_vs_matmul_peak")
+        }
+    summary["speedup"] = round(summary["old"]["step_s_median"] / summary["new"]["step_s_median"], 3)
+    return summary
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--preset", default="small", choices=sorted(presets.PRESETS))
+    parser.add_argument("--batch", type=int, default=16)
+    parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--tokens", type=int, default=160, help="instruction / prompt tokens L")
+    parser.add_argument("--compare", metavar="REV", default="",
+                        help="also time git revision REV, alternating with this checkout")
+    parser.add_argument("--rounds", type=int, default=2, help="alternations with --compare")
+    args = parser.parse_args()
+    if args.compare:
+        print(json.dumps(compare(args.compare, args), indent=1))
+    else:
+        print(json.dumps(measure(args.preset, args.batch, args.steps, args.tokens), indent=1))
 
 
 if __name__ == "__main__":

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from urbanvla_jax.models import hf
+from urbanvla_jax.models import hf, ops
 
 _DTYPES = ("float32", "bfloat16", "float16")
 _REMAT_POLICIES = {
@@ -311,23 +311,27 @@ class Attention(nn.Module):
         keys = nn.with_logical_constraint(keys, ("batch", "kv_length", "kv_heads", "head_dim"))
         values = nn.with_logical_constraint(values, ("batch", "kv_length", "kv_heads", "head_dim"))
 
-        batch, length = q.shape[:2]
-        groups = heads // kv_heads
-        q = q.reshape(batch, length, kv_heads, groups, head_dim)
-        scores = jnp.einsum("blkgd,bskd->bkgls", q, keys.astype(dtype),
-                            preferred_element_type=jnp.float32) * (head_dim ** -0.5)
-        # A finite fill keeps fully-masked rows (queries at pad positions) NaN-free.
-        scores = jnp.where(mask, scores, jnp.finfo(jnp.float32).min)
-        probs = jax.nn.softmax(scores, axis=-1).astype(dtype)
-        out = jnp.einsum("bkgls,bskd->blkgd", probs, values.astype(dtype))
-        out = out.reshape(batch, length, heads, head_dim)
+        out = ops.attention(q, keys, values, mask)
         out = nn.with_logical_constraint(out, ("batch", "length", "heads", "head_dim"))
         out = Projection((cfg.hidden_size,), ("heads", "head_dim", "embed"), None, dtype, name="o_proj")(out)
         return out, kv_cache
 
 
+class Kernel(nn.Module):
+    """A float32 kernel param of the given shape and logical names, cast to ``dtype``."""
+
+    shape: tuple[int, ...]
+    names: tuple[str, ...]
+    dtype: jnp.dtype
+
+    @nn.compact
+    def __call__(self) -> jax.Array:
+        init = nn.with_logical_partitioning(nn.initializers.normal(_INIT_STD), self.names)
+        return self.param("kernel", init, self.shape, jnp.float32).astype(self.dtype)
+
+
 class MLP(nn.Module):
-    """SwiGLU feed-forward: down(silu(gate(x)) * up(x))."""
+    """SwiGLU feed-forward: down(silu(gate(x)) * up(x)), with the hand-written VJP of ``ops.swiglu``."""
 
     config: Qwen2Config
 
@@ -335,11 +339,11 @@ class MLP(nn.Module):
     def __call__(self, x):
         cfg = self.config
         dtype = cfg.compute_dtype
-        width = (cfg.intermediate_size,)
-        gate = Projection(width, ("embed", "mlp"), None, dtype, name="gate_proj")(x)
-        up = Projection(width, ("embed", "mlp"), None, dtype, name="up_proj")(x)
-        hidden = nn.with_logical_constraint(nn.silu(gate) * up, ("batch", "length", "mlp"))
-        return Projection((cfg.hidden_size,), ("mlp", "embed"), None, dtype, name="down_proj")(hidden)
+        d, f = cfg.hidden_size, cfg.intermediate_size
+        w_gate = Kernel((d, f), ("embed", "mlp"), dtype, name="gate_proj")()
+        w_up = Kernel((d, f), ("embed", "mlp"), dtype, name="up_proj")()
+        w_down = Kernel((f, d), ("mlp", "embed"), dtype, name="down_proj")()
+        return ops.swiglu(x.astype(dtype), w_gate, w_up, w_down)
 
 
 class DecoderLayer(nn.Module):
