@@ -23,6 +23,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from urbanvla_jax.models import ops
+
 _KERNEL_INIT = nn.initializers.lecun_normal()
 _BIAS_INIT = nn.initializers.zeros_init()
 
@@ -90,9 +92,9 @@ class _MLPTail(nn.Module):
 
     @nn.compact
     def __call__(self, h: jax.Array) -> jax.Array:
-        h = nn.with_logical_constraint(nn.gelu(h, approximate=False), ("batch", "mlp"))
+        h = nn.with_logical_constraint(ops.gelu(h), ("batch", "mlp"))
         h = _dense(self.hidden, ("mlp", None), "dense_1")(h)
-        h = nn.gelu(h, approximate=False)
+        h = ops.gelu(h)
         return _dense(self.out_features, ("mlp", self.out_axis), "dense_2")(h)
 
 

@@ -1,4 +1,4 @@
-"""Transformer compute written for the layout XLA runs fastest: attention and the SwiGLU MLP.
+"""Transformer compute written for the layout XLA runs fastest: attention, GELU, the SwiGLU MLP.
 
 Both are functions of arrays (the modules own the params; the activations carry logical
 sharding names) and compute exactly the
@@ -17,6 +17,8 @@ Shapes: B batch, L query tokens, S key tokens, H query heads, K key/value heads 
 G = H // K, Dh head width, D model width, F MLP width.
 """
 from __future__ import annotations
+
+import math
 
 import flax.linen as nn
 import jax
@@ -46,6 +48,17 @@ def attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None) 
     probs = jax.nn.softmax(scores, axis=-1).astype(q.dtype)
     out = jnp.einsum("bkgls,bksd->bkgld", probs, values)
     return out.transpose(0, 3, 1, 2, 4).reshape(batch, length, heads, head_dim)
+
+
+def gelu(x: jax.Array, approximate: bool = False) -> jax.Array:
+    """GELU; exact as torch writes it, x/2 (1 + erf(x/√2)), or the tanh approximation.
+
+    The erf form is half the cost of ``jax.nn.gelu``'s exact form (``erfc``) on XLA:CPU and is
+    the formula of the PyTorch reference models.
+    """
+    if approximate:
+        return jax.nn.gelu(x, approximate=True)
+    return 0.5 * x * (1 + jax.lax.erf(x * (1 / math.sqrt(2))))
 
 
 @jax.custom_vjp

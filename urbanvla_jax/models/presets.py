@@ -34,7 +34,7 @@ def _toy_vision(width: int, layers: int, heads: int, mlp: int, image: int, patch
                 fine: int, coarse: int, llm_width: int) -> VisionConfig:
     """Small DINOv2-style + SigLIP-style pair of the same shape on ``image``-sized inputs."""
     vit = dict(hidden_size=width, num_layers=layers, num_heads=heads, mlp_dim=mlp,
-               patch_size=patch, image_size=image)
+               patch_size=patch, image_size=image, unroll_layers=True)
     return VisionConfig(
         dinov2=ViTConfig(variant="dinov2", **vit),
         siglip=ViTConfig(variant="siglip", **vit),
@@ -55,7 +55,7 @@ def tiny() -> UrbanVLAConfig:
                            fine=2, coarse=1, llm_width=64),
         llm=Qwen2Config(vocab_size=2048, hidden_size=64, intermediate_size=128, num_layers=2,
                         num_heads=4, num_kv_heads=2, tie_word_embeddings=True,
-                        max_position_embeddings=4096),
+                        max_position_embeddings=4096, unroll_layers=True),
         image_size=(64, 64),
         num_waypoints=8,
         max_frames=2,
@@ -75,7 +75,7 @@ def small() -> UrbanVLAConfig:
                            fine=4, coarse=2, llm_width=256),
         llm=Qwen2Config(vocab_size=2048, hidden_size=256, intermediate_size=768, num_layers=4,
                         num_heads=4, num_kv_heads=2, tie_word_embeddings=True,
-                        max_position_embeddings=4096),
+                        max_position_embeddings=4096, unroll_layers=True),
         image_size=(64, 64),
         num_waypoints=8,
         max_frames=4,

@@ -44,6 +44,9 @@ class Qwen2Config:
     ``dtype`` is the compute dtype of activations. ``remat`` picks the
     rematerialisation policy of each scanned layer: ``"none"``, ``"full"`` (save
     nothing but layer inputs) or ``"dots"`` (also keep matmul outputs).
+    ``unroll_layers`` lays the layer scan out as straight-line code (same params, same
+    numerics): no loop and no stacked per-layer buffers, faster for a few small layers
+    (the CPU presets), at a compile time that grows with depth (keep it off at 7B).
     """
 
     vocab_size: int
@@ -58,6 +61,7 @@ class Qwen2Config:
     max_position_embeddings: int = 32768
     dtype: str = "float32"
     remat: str = "none"
+    unroll_layers: bool = False
 
     def __post_init__(self):
         for name in ("vocab_size", "hidden_size", "intermediate_size", "num_layers", "num_heads",
@@ -386,6 +390,7 @@ def _layer_stack(config: Qwen2Config) -> type[nn.Module]:
         split_rngs={"params": True},
         in_axes=(0, nn.broadcast, nn.broadcast, nn.broadcast, nn.broadcast, nn.broadcast),
         length=config.num_layers,
+        unroll=config.num_layers if config.unroll_layers else 1,
         metadata_params={nn.PARTITION_NAME: "layers"},
     )
 

@@ -19,6 +19,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from urbanvla_jax.models import ops
+
 _KERNEL_INIT = nn.initializers.lecun_normal()
 _BIAS_INIT = nn.initializers.zeros_init()
 
@@ -43,7 +45,7 @@ class RoadbookToken(nn.Module):
         h = nn.Dense(self.hidden, dtype=jnp.float32, name="dense_0",
                      kernel_init=nn.with_logical_partitioning(_KERNEL_INIT, (None, "mlp")),
                      bias_init=nn.with_logical_partitioning(_BIAS_INIT, ("mlp",)))(x)
-        h = nn.gelu(h, approximate=False)
+        h = ops.gelu(h)
         out = nn.Dense(self.width, dtype=jnp.float32, name="dense_1",
                        kernel_init=nn.with_logical_partitioning(_KERNEL_INIT, ("mlp", "embed")),
                        bias_init=nn.with_logical_partitioning(_BIAS_INIT, ("embed",)))(h)

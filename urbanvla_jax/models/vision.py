@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from urbanvla_jax.models import ops
 from urbanvla_jax.models.vit import ViT, ViTConfig
 
 # Normalisation of each encoder's HF image processor, per RGB channel, on [0, 1] pixels.
@@ -206,7 +207,7 @@ class Projector(nn.Module):
             bias_init=nn.with_logical_partitioning(nn.initializers.zeros_init(), ("mlp",)),
             name="fc1",
         )(features)
-        h = nn.gelu(h, approximate=False)
+        h = ops.gelu(h)
         return nn.Dense(
             cfg.llm_width,
             dtype=cfg.dtype,
@@ -233,7 +234,7 @@ class _MLP(nn.Module):
             bias_init=nn.with_logical_partitioning(nn.initializers.zeros_init(), (axes[1],)),
             name=name,
         )
-        return dense("fc2", ("mlp", "embed"))(nn.gelu(dense("fc1", ("channels", "mlp"))(x), approximate=False))
+        return dense("fc2", ("mlp", "embed"))(ops.gelu(dense("fc1", ("channels", "mlp"))(x)))
 
 
 class IndicatorTokens(nn.Module):

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from urbanvla_jax.models import hf
+from urbanvla_jax.models import hf, ops
 
 VARIANTS = ("dinov2", "siglip")
 NUM_CHANNELS = 3
@@ -52,6 +52,7 @@ class ViTConfig:
     layerscale_init: float = 1.0  # dinov2 only
     use_head: bool = False  # siglip MAP pooling head (HF vision_use_head)
     dtype: str = "float32"
+    unroll_layers: bool = False  # the layer scan as straight-line code (as Qwen2Config's)
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
@@ -253,6 +254,27 @@ def _layer_norm(config: ViTConfig, name: str) -> nn.LayerNorm:
     )
 
 
+class PatchProjection(nn.Module):
+    """Linear map of (p, q, c)-ordered patches; the kernel's rows are in torch's (c, p, q) order.
+
+    The kernel (3 p², D) is a flattened torch Conv2d weight (D, 3, p, p), transposed; its rows
+    are permuted to the patches' order at compute time.
+    """
+
+    config: ViTConfig
+
+    @nn.compact
+    def __call__(self, patches: jax.Array) -> jax.Array:
+        """(B, N, p² 3) -> (B, N, D)."""
+        cfg = self.config
+        p = cfg.patch_size
+        kernel = self.param("kernel", _dense_init(("channels", "embed")), (NUM_CHANNELS * p * p, cfg.hidden_size),
+                            jnp.float32)
+        bias = self.param("bias", _zeros(("embed",)), (cfg.hidden_size,), jnp.float32)
+        kernel = einops.rearrange(kernel, "(c p q) d -> (p q c) d", p=p, q=p)
+        return jnp.einsum("bnk,kd->bnd", patches, kernel.astype(cfg.dtype)) + bias.astype(cfg.dtype)
+
+
 class PatchEmbedding(nn.Module):
     """Patchify + linear projection, cls token and (interpolated) position embeddings."""
 
@@ -264,16 +286,10 @@ class PatchEmbedding(nn.Module):
         cfg = self.config
         p = cfg.patch_size
         grid_h, grid_w = pixel_values.shape[2] // p, pixel_values.shape[3] // p
-        # (c, p, q) order matches a flattened torch Conv2d weight (D, 3, p, p).
-        patches = einops.rearrange(pixel_values, "b c (h p) (w q) -> b (h w) (c p q)", p=p, q=p)
-        x = nn.Dense(
-            cfg.hidden_size,
-            dtype=cfg.dtype,
-            param_dtype=jnp.float32,
-            kernel_init=_dense_init(("channels", "embed")),
-            bias_init=_zeros(("embed",)),
-            name="projection",
-        )(patches.astype(cfg.dtype))
+        # Patches are cut channels-last, (p, q, c): from the channels-last camera images the
+        # cut then reads runs of q * 3 contiguous values.
+        patches = einops.rearrange(pixel_values, "b c (h p) (w q) -> b (h w) (p q c)", p=p, q=p)
+        x = PatchProjection(cfg, name="projection")(patches.astype(cfg.dtype))
         num_positions = cfg.num_prefix_tokens + cfg.position_grid**2
         positions = self.param(
             "position_embeddings",
@@ -336,9 +352,7 @@ class Attention(nn.Module):
         q = nn.with_logical_constraint(HeadProjection(cfg, True, name="query")(inputs_q), heads)
         k = nn.with_logical_constraint(HeadProjection(cfg, True, name="key")(inputs_kv), heads)
         v = nn.with_logical_constraint(HeadProjection(cfg, True, name="value")(inputs_kv), heads)
-        scores = jnp.einsum("bqhd,bkhd->bhqk", q, k).astype(jnp.float32) * cfg.head_dim**-0.5
-        probs = jax.nn.softmax(scores, axis=-1).astype(cfg.dtype)
-        out = nn.with_logical_constraint(jnp.einsum("bhqk,bkhd->bqhd", probs, v), heads)
+        out = nn.with_logical_constraint(ops.attention(q, k, v, None), heads)
         return HeadProjection(cfg, False, name="out")(out)
 
 
@@ -353,7 +367,7 @@ class MLP(nn.Module):
         dense = functools.partial(nn.Dense, dtype=cfg.dtype, param_dtype=jnp.float32)
         h = dense(cfg.mlp_dim, kernel_init=_dense_init(("embed", "mlp")), bias_init=_zeros(("mlp",)), name="fc1")(x)
         h = nn.with_logical_constraint(h, ("batch", "patches", "mlp"))
-        h = nn.gelu(h, approximate=cfg.variant == "siglip")
+        h = ops.gelu(h, approximate=cfg.variant == "siglip")
         return dense(
             cfg.hidden_size, kernel_init=_dense_init(("mlp", "embed")), bias_init=_zeros(("embed",)), name="fc2"
         )(h)
@@ -407,6 +421,7 @@ class Encoder(nn.Module):
             split_rngs={"params": True},
             in_axes=0,
             length=cfg.num_layers,
+            unroll=cfg.num_layers if cfg.unroll_layers else 1,
             metadata_params={nn.PARTITION_NAME: "layers"},
         )(cfg, collect=collect, select_layer=select_layer, name="layers")
         (x, selected), stacked = layers((x, x), jnp.arange(cfg.num_layers))
