@@ -80,12 +80,12 @@ def _cached_logits(model, ids, mask, cache):
     return model.logits(out.last_hidden_state), out.cache
 
 
-@pytest.mark.parametrize("remat", ["none", "full"])
-def test_kv_cache_prefill_then_extend_equals_full_forward(remat):
+@pytest.mark.parametrize("remat,unroll", [("none", False), ("full", False), ("none", True)])
+def test_kv_cache_prefill_then_extend_equals_full_forward(remat, unroll):
     name = "gqa_untied"
     module, params = load(name)
     ref = reference(name)
-    cfg = dataclasses.replace(module.config, remat=remat)
+    cfg = dataclasses.replace(module.config, remat=remat, unroll_layers=unroll)
     model = qwen2.Qwen2Model(cfg)
     variables = {"params": params["model"]}
     ids, mask = ref["input_ids"], ref["attention_mask"]
@@ -106,6 +106,24 @@ def test_kv_cache_prefill_then_extend_equals_full_forward(remat):
     assert int(cache.index) == ids.shape[1]
     np.testing.assert_array_equal(np.asarray(cache.mask)[:, :ids.shape[1]], mask)
     np.testing.assert_allclose(decoded[mask], np.asarray(full)[mask], atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("name", ["gqa_untied", "mha"])
+def test_unrolled_layers_match_hf_and_the_scan(name):
+    """``unroll_layers`` changes the program's layout only: HF's logits and the scan's gradients."""
+    module, params = load(name)
+    ref = reference(name)
+    unrolled = qwen2.Qwen2ForCausalLM(dataclasses.replace(module.config, unroll_layers=True))
+    ids, mask = ref["input_ids"], ref["attention_mask"]
+    logits = unrolled.apply({"params": params}, ids, mask)
+    np.testing.assert_allclose(np.asarray(logits)[mask], ref["logits"][mask], atol=1e-4, rtol=0)
+
+    def loss(m):
+        return lambda p: jnp.sum(jnp.where(mask[..., None], m.apply({"params": p}, ids, mask), 0.0) ** 2)
+
+    for got, want in zip(jax.tree.leaves(jax.grad(loss(unrolled))(params)),
+                         jax.tree.leaves(jax.grad(loss(module))(params))):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("remat", ["none", "full"])

@@ -4,6 +4,7 @@ Reference outputs come from transformers + torch (``tests/fixtures/make_vision_f
 on small random models; here the checkpoints are loaded with ``hf.load_pretrained``
 (no torch) and compared at <= 1e-4.
 """
+import dataclasses
 import functools
 import json
 import os
@@ -326,3 +327,21 @@ def test_a_converted_checkpoint_naming_another_class_is_refused(tmp_path):
     description = {"module": "urbanvla_jax.models.vit.ViT", "config_class": "subprocess.Popen", "config": {}}
     with pytest.raises(ValueError, match="'subprocess.Popen' is not a class"):
         converted.module_from_description(description)
+
+
+@pytest.mark.parametrize("name,tag", [CASES[0], CASES[2]])
+def test_unrolled_layers_match_reference_and_the_scan(name, tag):
+    """``unroll_layers`` changes the program's layout only: HF's outputs and the scan's gradients."""
+    module, params = loaded(name)
+    pixels = reference(name)[f"{tag}/pixel_values"]
+    unrolled = ViT(dataclasses.replace(module.config, unroll_layers=True))
+    last, hidden_states = unrolled.apply({"params": params}, pixels, return_hidden_states=True)
+    np.testing.assert_allclose(last, reference(name)[f"{tag}/last_hidden_state"], atol=TOLERANCE, rtol=0)
+    assert len(hidden_states) == module.config.num_layers + 1
+
+    def loss(m):
+        return lambda p: jax.numpy.sum(m.apply({"params": p}, pixels) ** 2)
+
+    for got, want in zip(jax.tree.leaves(jax.grad(loss(unrolled))(params)),
+                         jax.tree.leaves(jax.grad(loss(module))(params))):
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)

@@ -254,27 +254,6 @@ def _layer_norm(config: ViTConfig, name: str) -> nn.LayerNorm:
     )
 
 
-class PatchProjection(nn.Module):
-    """Linear map of (p, q, c)-ordered patches; the kernel's rows are in torch's (c, p, q) order.
-
-    The kernel (3 p², D) is a flattened torch Conv2d weight (D, 3, p, p), transposed; its rows
-    are permuted to the patches' order at compute time.
-    """
-
-    config: ViTConfig
-
-    @nn.compact
-    def __call__(self, patches: jax.Array) -> jax.Array:
-        """(B, N, p² 3) -> (B, N, D)."""
-        cfg = self.config
-        p = cfg.patch_size
-        kernel = self.param("kernel", _dense_init(("channels", "embed")), (NUM_CHANNELS * p * p, cfg.hidden_size),
-                            jnp.float32)
-        bias = self.param("bias", _zeros(("embed",)), (cfg.hidden_size,), jnp.float32)
-        kernel = einops.rearrange(kernel, "(c p q) d -> (p q c) d", p=p, q=p)
-        return jnp.einsum("bnk,kd->bnd", patches, kernel.astype(cfg.dtype)) + bias.astype(cfg.dtype)
-
-
 class PatchEmbedding(nn.Module):
     """Patchify + linear projection, cls token and (interpolated) position embeddings."""
 
@@ -286,10 +265,16 @@ class PatchEmbedding(nn.Module):
         cfg = self.config
         p = cfg.patch_size
         grid_h, grid_w = pixel_values.shape[2] // p, pixel_values.shape[3] // p
-        # Patches are cut channels-last, (p, q, c): from the channels-last camera images the
-        # cut then reads runs of q * 3 contiguous values.
-        patches = einops.rearrange(pixel_values, "b c (h p) (w q) -> b (h w) (p q c)", p=p, q=p)
-        x = PatchProjection(cfg, name="projection")(patches.astype(cfg.dtype))
+        # (c, p, q) order matches a flattened torch Conv2d weight (D, 3, p, p).
+        patches = einops.rearrange(pixel_values, "b c (h p) (w q) -> b (h w) (c p q)", p=p, q=p)
+        x = nn.Dense(
+            cfg.hidden_size,
+            dtype=cfg.dtype,
+            param_dtype=jnp.float32,
+            kernel_init=_dense_init(("channels", "embed")),
+            bias_init=_zeros(("embed",)),
+            name="projection",
+        )(patches.astype(cfg.dtype))
         num_positions = cfg.num_prefix_tokens + cfg.position_grid**2
         positions = self.param(
             "position_embeddings",
