@@ -1,6 +1,8 @@
 """SFT train-step throughput and model FLOP utilisation for a preset on this machine.
 
     python bench/train_step.py [--preset small] [--batch 16] [--steps 10] [--compare REV]
+    python bench/train_step.py --preset navfom7b --llm-layers 4 --vision-layers 4 --dtype bfloat16 \
+        --batch 8 --steps 5      # on one accelerator: the 7B's layers at reduced depth
 
 Prints steps/s and samples/s of the jitted, donated SFT step (synthetic batches of the
 preset's shapes: 3/4 navigation, 1/4 VideoQA), the FLOPs of one step from XLA's cost
@@ -32,7 +34,7 @@ from jax.extend import core as jex_core
 from urbanvla_jax.models import presets
 from urbanvla_jax.parallel import mesh as mesh_lib
 from urbanvla_jax.train import config as config_lib
-from urbanvla_jax.train import loop, sft
+from urbanvla_jax.train import flops, loop, sft
 
 
 def synthetic_batch(model, navigation: int, videoqa: int, num_tokens: int, seed: int = 0) -> dict:
@@ -114,9 +116,9 @@ def step_flops(fn, *args) -> float:
     return float(unrolled.lower(*flat_args).cost_analysis()["flops"])
 
 
-def matmul_peak(n: int = 2048, repeats: int = 20) -> float:
-    """Best float32 FLOP/s of an n x n matmul (the machine's practical peak)."""
-    a = jnp.asarray(np.random.default_rng(0).normal(size=(n, n)), jnp.float32)
+def matmul_peak(n: int = 2048, repeats: int = 20, dtype: str = "float32") -> float:
+    """Best FLOP/s of an n x n matmul in ``dtype`` (the machine's practical peak)."""
+    a = jnp.asarray(np.random.default_rng(0).normal(size=(n, n)), dtype)
     f = jax.jit(lambda x, y: x @ y)
     f(a, a).block_until_ready()
     best = float("inf")
@@ -127,14 +129,29 @@ def matmul_peak(n: int = 2048, repeats: int = 20) -> float:
     return 2 * n**3 / best
 
 
-def measure(preset: str, batch_size: int, steps: int, tokens: int) -> dict:
+def card_peak() -> tuple[str, float] | None:
+    """(name, dense bfloat16 peak FLOP/s) of the first device when it is a known accelerator."""
+    device = jax.devices()[0]
+    if device.platform == "cpu":
+        return None
+    kind = device.device_kind.lower().replace(" ", "")
+    for name in sorted(flops.ACCELERATORS, key=len, reverse=True):
+        if name in kind:
+            return device.device_kind, flops.accelerator(name)[0]
+    return None
+
+
+def measure(preset: str, batch_size: int, steps: int, tokens: int, model_overrides=()) -> dict:
     """Times ``steps`` jitted SFT steps after one compiling step; MFU against the matmul peak.
 
-    The peak is measured before and after the steps and the better one is kept, so a burst
-    of load from elsewhere during one of them does not inflate the utilisation.
+    The peak (a matmul in the step's compute dtype; 2048² on a CPU, 8192² on an accelerator) is
+    measured before and after the steps and the better one is kept, so a burst of load from
+    elsewhere during one of them does not inflate the utilisation. On a known accelerator the
+    MFU against the card's dense bfloat16 peak is reported as well.
     """
     config = config_lib.load_config(f"sft.py:{preset}")
-    config_lib.apply_overrides(config, [("batch_size", str(batch_size)), ("data.max_tokens", str(tokens))])
+    config_lib.apply_overrides(config, [("batch_size", str(batch_size)), ("data.max_tokens", str(tokens)),
+                                        *model_overrides])
     navigation, videoqa = sft.split_batch(config)
     model = sft.model_config(config)
     task = sft.make_task(config, make_data=lambda: None)
@@ -142,7 +159,9 @@ def measure(preset: str, batch_size: int, steps: int, tokens: int) -> dict:
     init, _, _ = loop.create_state(task, mesh, jax.random.key(0))
     state = init(jax.random.key(0))
     batch = jax.device_put(synthetic_batch(model, navigation, videoqa, tokens))
-    peak = matmul_peak()
+    card = card_peak()
+    peak_args = dict(n=2048 if card is None else 8192, dtype=model.llm.dtype)
+    peak = matmul_peak(**peak_args)
     with mesh_lib.use_mesh(mesh):
         step = jax.jit(task.step, donate_argnums=0)
         start = time.perf_counter()
@@ -156,22 +175,36 @@ def measure(preset: str, batch_size: int, steps: int, tokens: int) -> dict:
             state, metrics = step(state, batch)
             jax.block_until_ready(metrics)
             times.append(time.perf_counter() - start)
-    peak = max(peak, matmul_peak())
+    peak = max(peak, matmul_peak(**peak_args))
     step_s = float(np.median(times))
-    return {
+    result = {
         "preset": preset, "batch": batch_size, "navigation": navigation, "videoqa": videoqa,
         "tokens_per_sample": sft.tokens_per_sample(model, tokens), "devices": jax.device_count(),
         "compile_plus_first_step_s": round(compile_s, 2), "step_s_median": round(step_s, 4),
         "steps_per_s": round(1 / step_s, 3), "samples_per_s": round(batch_size / step_s, 2),
         "flops_per_step": flops, "achieved_gflops": round(flops / step_s / 1e9, 2),
         "matmul_peak_gflops": round(peak / 1e9, 2), "mfu_vs_matmul_peak": round(flops / step_s / peak, 3),
+        "llm_layers": model.llm.num_layers, "vision_layers": model.vision.dinov2.num_layers,
+        "dtype": model.llm.dtype, "device": jax.devices()[0].device_kind,
     }
+    if card is not None:
+        result["mfu_vs_card_bf16_peak"] = round(flops / step_s / card[1], 3)
+    return result
+
+
+def model_overrides(args) -> list[tuple[str, str]]:
+    """Config overrides of the depth and dtype arguments (only those given, so that ``--compare``
+    also works against revisions older than these config keys)."""
+    overrides = [("model.llm_layers", str(args.llm_layers))] if args.llm_layers else []
+    overrides += [("model.vision_layers", str(args.vision_layers))] if args.vision_layers else []
+    return overrides + ([("model.dtype", args.dtype)] if args.dtype else [])
 
 
 def _measure_in(root: pathlib.Path, args) -> dict:
     """``measure`` in a child process that imports the package (and configs) from ``root``."""
     command = [sys.executable, __file__, "--preset", args.preset, "--batch", str(args.batch),
-               "--steps", str(args.steps), "--tokens", str(args.tokens)]
+               "--steps", str(args.steps), "--tokens", str(args.tokens), "--llm-layers", str(args.llm_layers),
+               "--vision-layers", str(args.vision_layers), "--dtype", args.dtype]
     env = dict(os.environ, PYTHONPATH=str(root))
     out = subprocess.run(command, cwd=root, env=env, check=True, capture_output=True, text=True)
     return json.loads(out.stdout)
@@ -213,6 +246,9 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--tokens", type=int, default=160, help="instruction / prompt tokens L")
+    parser.add_argument("--llm-layers", type=int, default=0, help="decoder depth (0: the preset's)")
+    parser.add_argument("--vision-layers", type=int, default=0, help="depth of each ViT (0: the preset's)")
+    parser.add_argument("--dtype", default="", help="compute dtype (empty: the preset's), e.g. bfloat16")
     parser.add_argument("--compare", metavar="REV", default="",
                         help="also time git revision REV, alternating with this checkout")
     parser.add_argument("--rounds", type=int, default=2, help="alternations with --compare")
@@ -220,7 +256,7 @@ def main() -> None:
     if args.compare:
         print(json.dumps(compare(args.compare, args), indent=1))
     else:
-        print(json.dumps(measure(args.preset, args.batch, args.steps, args.tokens), indent=1))
+        print(json.dumps(measure(args.preset, args.batch, args.steps, args.tokens, model_overrides(args)), indent=1))
 
 
 if __name__ == "__main__":

@@ -4,8 +4,8 @@
 
 Each part is jitted alone on the preset's shapes (synthetic batch as in ``train_step.py``):
 one decoder MLP projection as a plain matmul, the SFT loss forward and forward + backward,
-the decoder alone (scanned layers, and the same computation with the scan unrolled), and the
-vision encoders on the navigation images. FLOPs come from XLA's cost analysis with scans
+the decoder alone (with the preset's layer layout, and with the layers as a loop:
+``unroll_layers=False``), and the vision encoders on the navigation images. FLOPs come from XLA's cost analysis with scans
 unrolled (``train_step.step_flops``); the baseline is ``train_step.matmul_peak``. ``--trace``
 also writes a ``jax.profiler`` trace of two full train steps (view it with xprof / TensorBoard;
 set ``XLA_FLAGS=--xla_cpu_enable_xprof_traceme=true`` on CPU for per-op events).
@@ -13,12 +13,13 @@ set ``XLA_FLAGS=--xla_cpu_enable_xprof_traceme=true`` on CPU for per-op events).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-from train_step import _eval_unrolled, matmul_peak, step_flops, synthetic_batch
+from train_step import matmul_peak, step_flops, synthetic_batch
 
 from urbanvla_jax.models import presets, qwen2
 from urbanvla_jax.models.urbanvla import UrbanVLA, init_params
@@ -73,10 +74,12 @@ def main() -> None:
                                 method=lambda m, *a: m.visual(*a))
         return jnp.sum(visual ** 2)
 
+    looped = qwen2.Qwen2Model(dataclasses.replace(model_cfg.llm, unroll_layers=False))
+
+    def decoder_looped(p, x):
+        return jnp.sum(looped.apply({"params": p}, x, mask).last_hidden_state ** 2)
+
     decoder_grad = jax.grad(decoder, argnums=(0, 1))
-    unrolled_jaxpr = jax.make_jaxpr(decoder_grad)(llm_params, embeds)
-    unrolled = (lambda *flat: _eval_unrolled(unrolled_jaxpr.jaxpr, unrolled_jaxpr.consts, *flat),
-                jax.tree.leaves((llm_params, embeds)))
     ones = (jnp.ones((tokens, width)), jnp.ones((width, mlp)))
     parts = [
         (f"matmul {tokens}x{width} @ {width}x{mlp} (one MLP projection)", lambda a, b: a @ b, ones),
@@ -84,7 +87,8 @@ def main() -> None:
         ("SFT loss, forward + backward", jax.grad(loss), (params, batch)),
         (f"decoder ({config.batch_size} x {length} tokens), forward", decoder, (llm_params, embeds)),
         ("decoder, forward + backward", decoder_grad, (llm_params, embeds)),
-        ("decoder, forward + backward, scan unrolled", unrolled[0], tuple(unrolled[1])),
+        ("decoder, forward + backward, layers as a loop", jax.grad(decoder_looped, argnums=(0, 1)),
+         (llm_params, embeds)),
         (f"vision encoders ({navigation} navigation samples), forward + backward", jax.grad(vision), (params, batch)),
     ]
     peak = matmul_peak()

@@ -98,6 +98,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
                 "preset": size,
                 # Compute dtype; params stay float32. Empty = the preset's own.
                 "dtype": "",
+                # Depths (0 = the preset's): decoder layers and layers of each ViT, widths kept;
+                # a reduced-depth navfom7b is how bench/train_step.py times its layers on one chip.
+                "llm_layers": 0,
+                "vision_layers": 0,
                 # (x m, y m, yaw rad) divisors of the trajectory targets; () = the preset's.
                 # For the simulator: the 99th percentiles of the expert's 8-waypoint plans
                 # (data.collect statistics, max over PointNav/SocialNav), so that lateral and

@@ -37,17 +37,18 @@ def _env(**extra):
     return {**env, "JAX_PLATFORMS": "cpu", **extra}
 
 
-def one_process(workdir, cache, *extra, timeout=400):
-    env = _env(XLA_FLAGS="--xla_force_host_platform_device_count=8")
+def one_process(workdir, cache, *extra, timeout=400, devices=8):
+    env = _env(XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
     run = subprocess.run([sys.executable, "-m", "urbanvla_jax.train", *_args(workdir, cache, *extra)], cwd=ROOT,
                          env=env, capture_output=True, text=True, timeout=timeout)
     assert run.returncode == 0, run.stderr[-3000:]
     return run
 
 
-def two_processes(workdir, cache, logs, *extra, timeout=400):
+def two_processes(workdir, cache, logs, *extra, timeout=400, devices_per_process=4):
     run = subprocess.run(["bash", str(LAUNCH), "2", *_args(workdir, cache, *extra)], cwd=ROOT,
-                         env=_env(LOG_DIR=str(logs)), capture_output=True, text=True, timeout=timeout)
+                         env=_env(LOG_DIR=str(logs), DEVICES_PER_PROCESS=str(devices_per_process)),
+                         capture_output=True, text=True, timeout=timeout)
     assert run.returncode == 0, (run.stderr[-3000:], [(logs / f"process_{i}.log").read_text()[-2000:] for i in (0, 1)])
     return run
 
@@ -140,9 +141,30 @@ def test_checkpoints_resume_onto_another_process_count(runs):
         # The same samples, row for row: the data positions at the end are the uninterrupted run's.
         assert _data_positions(root / resumed, 6)["process_0"] == _data_positions(root / writer, 6)["process_0"]
         assert losses(root / resumed)[:3] == losses(root / writer)[:3]
-        # Steps 4-6 ran in the other layout: its all-reduce sums in another order (gloo across
-        # processes, XLA's within one), so they agree to float32 rounding, not bit for bit.
+        # Steps 4-6 ran in the other layout: its all-reduces of 4 terms sum in another order (gloo
+        # across processes, XLA's within one), so they agree to float32 rounding, not bit for bit
+        # (2-term sums do: test_two_device_data_parallel_resumes_across_process_counts_bit_for_bit).
         np.testing.assert_allclose(losses(root / resumed)[3:], losses(root / writer)[3:], rtol=1e-7, atol=1e-6)
+
+
+# Data parallelism over 2 devices: every cross-device sum has two terms, and a + b == b + a
+# exactly, so the layout (gloo across 2 processes or XLA within 1) cannot change a bit.
+DATA_PARALLEL = ("--config.mesh.data=2", "--config.mesh.fsdp=1", "--config.mesh.tensor=1")
+
+
+@pytest.mark.slow
+def test_two_device_data_parallel_resumes_across_process_counts_bit_for_bit(runs, tmp_path):
+    _, cache = runs
+    two_processes(tmp_path / "two", cache, tmp_path / "logs", *DATA_PARALLEL, devices_per_process=1)
+    one_process(tmp_path / "one", cache, *DATA_PARALLEL, devices=2)
+    assert losses(tmp_path / "two") == losses(tmp_path / "one")
+    _resume_from_3(tmp_path / "two", tmp_path / "two_then_one")
+    assert "written by 2 processes, resumed by 1" in one_process(
+        tmp_path / "two_then_one", cache, *DATA_PARALLEL, devices=2).stderr
+    _resume_from_3(tmp_path / "one", tmp_path / "one_then_two")
+    two_processes(tmp_path / "one_then_two", cache, tmp_path / "logs_resumed", *DATA_PARALLEL, devices_per_process=1)
+    for resumed, writer in (("two_then_one", "two"), ("one_then_two", "one")):
+        assert losses(tmp_path / resumed) == losses(tmp_path / writer)
 
 
 @pytest.mark.slow

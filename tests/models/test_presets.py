@@ -99,3 +99,22 @@ def test_config_rejects_inconsistent_values():
         dataclasses.replace(cfg, value_layer=cfg.llm.num_layers + 1)
     with pytest.raises(ValueError, match="trajectory_scale"):
         dataclasses.replace(cfg, trajectory_scale=(1.0, 0.0, 1.0))
+
+
+def test_reduced_depth_navfom7b_keeps_widths_and_a_valid_value_layer(navfom7b_params):
+    full = presets.navfom7b()
+    model = presets.from_config({"preset": "navfom7b", "llm_layers": 4, "vision_layers": 2, "dtype": "bfloat16"})
+    assert (model.llm.num_layers, model.vision.dinov2.num_layers, model.vision.siglip.num_layers) == (4, 2, 2)
+    assert model.value_layer == 4 and full.value_layer == 17
+    assert model.llm.hidden_size == full.llm.hidden_size and model.vision.siglip.hidden_size == 1152
+    assert model.llm.dtype == "bfloat16" and model.llm.remat == full.llm.remat
+    # Per Qwen2-7B layer (width d, MLP f, 4 key/value heads of 128: kv = 512): q and o d², k and v
+    # d·kv, gate/up/down 3 d f, the q/k/v biases d + 2 kv and the two norms 2 d.
+    params = _abstract_params(model)
+    d, f, kv = 3584, 18944, 512
+    per_layer = 2 * d * d + 2 * d * kv + 3 * d * f + (d + 2 * kv) + 2 * d
+    assert _count(navfom7b_params["llm"]["layers"]) == 28 * per_layer
+    assert _count(params["llm"]["layers"]) == 4 * per_layer
+    assert presets.from_config({"preset": "small"}) == presets.small()
+    with pytest.raises(ValueError, match="model.llm_layers: expected an int >= 0"):
+        presets.from_config({"preset": "small", "llm_layers": -1})

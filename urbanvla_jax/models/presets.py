@@ -142,11 +142,31 @@ def with_dtype(model: UrbanVLAConfig, dtype: str) -> UrbanVLAConfig:
     return dataclasses.replace(model, vision=vision, llm=dataclasses.replace(model.llm, dtype=dtype))
 
 
+def with_depth(model: UrbanVLAConfig, llm_layers: int, vision_layers: int) -> UrbanVLAConfig:
+    """``model`` with ``llm_layers`` decoder layers and ``vision_layers`` layers in each ViT
+    (0 keeps a part's own), widths unchanged; the value layer is kept inside the decoder."""
+    for name, value in (("llm_layers", llm_layers), ("vision_layers", vision_layers)):
+        if not isinstance(value, int) or value < 0:
+            raise ValueError(f"model.{name}: expected an int >= 0 (0 = the preset's), got {value!r}")
+    if llm_layers:
+        model = dataclasses.replace(model, llm=dataclasses.replace(model.llm, num_layers=llm_layers),
+                                    value_layer=min(model.value_layer, llm_layers))
+    if vision_layers:
+        vision = dataclasses.replace(
+            model.vision,
+            dinov2=dataclasses.replace(model.vision.dinov2, num_layers=vision_layers),
+            siglip=dataclasses.replace(model.vision.siglip, num_layers=vision_layers),
+        )
+        model = dataclasses.replace(model, vision=vision)
+    return model
+
+
 def from_config(model: Mapping[str, Any]) -> UrbanVLAConfig:
     """The model of a run config's ``model`` section: the named ``preset``, with ``dtype`` (when
-    not empty) overriding compute dtypes, ``trajectory_scale`` (when not empty) the target scales
-    and ``roadbook_waypoints`` (when >= 0) the roadbook token's size."""
-    config = get(model["preset"])
+    not empty) overriding compute dtypes, ``trajectory_scale`` (when not empty) the target scales,
+    ``roadbook_waypoints`` (when >= 0) the roadbook token's size and ``llm_layers`` /
+    ``vision_layers`` (when > 0) the depths (``with_depth``: e.g. a reduced-depth 7B to time)."""
+    config = with_depth(get(model["preset"]), model.get("llm_layers", 0), model.get("vision_layers", 0))
     roadbook_waypoints = model.get("roadbook_waypoints", -1)   # absent in older runs' configs
     if roadbook_waypoints >= 0:
         config = dataclasses.replace(config, roadbook_waypoints=int(roadbook_waypoints))
