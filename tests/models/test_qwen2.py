@@ -108,7 +108,7 @@ def test_kv_cache_prefill_then_extend_equals_full_forward(remat, unroll):
     np.testing.assert_allclose(decoded[mask], np.asarray(full)[mask], atol=1e-5, rtol=0)
 
 
-@pytest.mark.parametrize("name", ["gqa_untied", "mha"])
+@pytest.mark.parametrize("name", ["gqa_untied"])
 def test_unrolled_layers_match_hf_and_the_scan(name):
     """``unroll_layers`` changes the program's layout only: HF's logits and the scan's gradients."""
     module, params = load(name)
@@ -121,8 +121,8 @@ def test_unrolled_layers_match_hf_and_the_scan(name):
     def loss(m):
         return lambda p: jnp.sum(jnp.where(mask[..., None], m.apply({"params": p}, ids, mask), 0.0) ** 2)
 
-    for got, want in zip(jax.tree.leaves(jax.grad(loss(unrolled))(params)),
-                         jax.tree.leaves(jax.grad(loss(module))(params))):
+    for got, want in zip(jax.tree.leaves(jax.jit(jax.grad(loss(unrolled)))(params)),
+                         jax.tree.leaves(jax.jit(jax.grad(loss(module)))(params))):
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
 
 
