@@ -218,6 +218,12 @@ def compare(revision: str, args) -> dict:
     ``speedup`` is old step time over new.
     """
     repo = pathlib.Path(__file__).resolve().parent.parent
+    if args.rounds < 1:
+        raise SystemExit(f"--rounds: expected >= 1, got {args.rounds}")
+    known = subprocess.run(["git", "-C", str(repo), "rev-parse", "--verify", "--quiet", f"{revision}^{{commit}}"],
+                           capture_output=True, text=True)
+    if known.returncode != 0:
+        raise SystemExit(f"--compare: {revision!r} is not a commit of the repository at {repo}")
     results = {"old": [], "new": []}
     with tempfile.TemporaryDirectory() as scratch:
         worktree = pathlib.Path(scratch) / "old"
