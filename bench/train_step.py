@@ -129,15 +129,15 @@ def matmul_peak(n: int = 2048, repeats: int = 20, dtype: str = "float32") -> flo
     return 2 * n**3 / best
 
 
-def card_peak() -> tuple[str, float] | None:
-    """(name, dense bfloat16 peak FLOP/s) of the first device when it is a known accelerator."""
+def card_peak() -> float | None:
+    """Dense bfloat16 peak FLOP/s of the first device when it is a known accelerator, else None."""
     device = jax.devices()[0]
     if device.platform == "cpu":
         return None
     kind = device.device_kind.lower().replace(" ", "")
     for name in sorted(flops.ACCELERATORS, key=len, reverse=True):
         if name in kind:
-            return device.device_kind, flops.accelerator(name)[0]
+            return flops.accelerator(name)[0]
     return None
 
 
@@ -168,7 +168,7 @@ def measure(preset: str, batch_size: int, steps: int, tokens: int, model_overrid
         state, metrics = step(state, batch)
         jax.block_until_ready(metrics)
         compile_s = time.perf_counter() - start
-        flops = step_flops(task.step, state, batch)
+        flops_per_step = step_flops(task.step, state, batch)
         times = []
         for _ in range(steps):
             start = time.perf_counter()
@@ -182,13 +182,13 @@ def measure(preset: str, batch_size: int, steps: int, tokens: int, model_overrid
         "tokens_per_sample": sft.tokens_per_sample(model, tokens), "devices": jax.device_count(),
         "compile_plus_first_step_s": round(compile_s, 2), "step_s_median": round(step_s, 4),
         "steps_per_s": round(1 / step_s, 3), "samples_per_s": round(batch_size / step_s, 2),
-        "flops_per_step": flops, "achieved_gflops": round(flops / step_s / 1e9, 2),
-        "matmul_peak_gflops": round(peak / 1e9, 2), "mfu_vs_matmul_peak": round(flops / step_s / peak, 3),
+        "flops_per_step": flops_per_step, "achieved_gflops": round(flops_per_step / step_s / 1e9, 2),
+        "matmul_peak_gflops": round(peak / 1e9, 2), "mfu_vs_matmul_peak": round(flops_per_step / step_s / peak, 3),
         "llm_layers": model.llm.num_layers, "vision_layers": model.vision.dinov2.num_layers,
         "dtype": model.llm.dtype, "device": jax.devices()[0].device_kind,
     }
     if card is not None:
-        result["mfu_vs_card_bf16_peak"] = round(flops / step_s / card[1], 3)
+        result["mfu_vs_card_bf16_peak"] = round(flops_per_step / step_s / card, 3)
     return result
 
 

@@ -1,13 +1,13 @@
 """Transformer compute written for the layout XLA runs fastest: attention, GELU, the SwiGLU MLP.
 
-Both are functions of arrays (the modules own the params; the activations carry logical
-sharding names) and compute exactly the
-textbook formulas; what they choose is the shape of the matmuls XLA sees:
+All are functions of arrays (the modules own the params; the activations carry logical
+sharding names) that compute the textbook formulas; what they choose is the form XLA sees:
 
 * ``attention`` runs heads-major: queries (B, K, G, L, Dh) against keys (B, K, S, Dh), so
   both products are batched matmuls over (B, K) with the contraction on the last axis. The
   token-major form (B, L, K, G, Dh) makes XLA transpose every operand of the backward pass
   (measured 3x slower forward on a CPU at the ``small`` preset's shapes).
+* ``gelu`` writes the exact GELU with ``erf``, as torch does: half the cost of ``erfc`` on XLA:CPU.
 * ``swiglu`` has a hand-written VJP: the backward pass reuses the forward's gate and up
   activations and produces each gradient with one matmul in the operand layouts the forward
   used, instead of the autodiff graph in which XLA materialises the activation gradient

@@ -248,6 +248,12 @@ def apply_rope(x: jax.Array, cos: jax.Array, sin: jax.Array) -> jax.Array:
     return (x32 * cos + rotated * sin).astype(x.dtype)
 
 
+def _kernel_param(module: nn.Module, names: tuple[str, ...], shape: tuple[int, ...]) -> jax.Array:
+    """``module``'s float32 "kernel" param: HF's normal(0.02) init, logical axis ``names``."""
+    init = nn.with_logical_partitioning(nn.initializers.normal(_INIT_STD), names)
+    return module.param("kernel", init, shape, jnp.float32)
+
+
 class Projection(nn.Module):
     """Linear map contracting x's last ``len(kernel_names) - len(features)`` axes into ``features``.
 
@@ -263,10 +269,7 @@ class Projection(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         contracted = len(self.kernel_names) - len(self.features)
-        kernel = self.param(
-            "kernel", nn.with_logical_partitioning(nn.initializers.normal(_INIT_STD), self.kernel_names),
-            x.shape[x.ndim - contracted:] + tuple(self.features), jnp.float32,
-        )
+        kernel = _kernel_param(self, self.kernel_names, x.shape[x.ndim - contracted:] + tuple(self.features))
         y = jnp.tensordot(x.astype(self.dtype), kernel.astype(self.dtype), axes=contracted)
         if self.bias_names is not None:
             bias = self.param("bias", nn.with_logical_partitioning(nn.initializers.zeros, self.bias_names),
@@ -330,8 +333,7 @@ class Kernel(nn.Module):
 
     @nn.compact
     def __call__(self) -> jax.Array:
-        init = nn.with_logical_partitioning(nn.initializers.normal(_INIT_STD), self.names)
-        return self.param("kernel", init, self.shape, jnp.float32).astype(self.dtype)
+        return _kernel_param(self, self.names, self.shape).astype(self.dtype)
 
 
 class MLP(nn.Module):
