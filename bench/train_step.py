@@ -3,6 +3,7 @@
     python bench/train_step.py [--preset small] [--batch 16] [--steps 10] [--compare REV]
     python bench/train_step.py --preset navfom7b --llm-layers 4 --vision-layers 4 --dtype bfloat16 \
         --batch 8 --steps 5      # on one accelerator: the 7B's layers at reduced depth
+    python bench/train_step.py --freeze '^visual/encoder/' --compare REV   # frozen ViTs
 
 Prints steps/s and samples/s of the jitted, donated SFT step (synthetic batches of the
 preset's shapes: 3/4 navigation, 1/4 VideoQA), the FLOPs of one step from XLA's cost
@@ -141,17 +142,19 @@ def card_peak() -> float | None:
     return None
 
 
-def measure(preset: str, batch_size: int, steps: int, tokens: int, model_overrides=()) -> dict:
+def measure(preset: str, batch_size: int, steps: int, tokens: int, model_overrides=(), freeze=()) -> dict:
     """Times ``steps`` jitted SFT steps after one compiling step; MFU against the matmul peak.
 
     The peak (a matmul in the step's compute dtype; 2048² on a CPU, 8192² on an accelerator) is
     measured before and after the steps and the better one is kept, so a burst of load from
     elsewhere during one of them does not inflate the utilisation. On a known accelerator the
-    MFU against the card's dense bfloat16 peak is reported as well.
+    MFU against the card's dense bfloat16 peak is reported as well. ``freeze``: regexes of params
+    frozen on top of the preset's ``optimizer.freeze``.
     """
     config = config_lib.load_config(f"sft.py:{preset}")
+    frozen = (*config.optimizer.freeze, *freeze)
     config_lib.apply_overrides(config, [("batch_size", str(batch_size)), ("data.max_tokens", str(tokens)),
-                                        *model_overrides])
+                                        ("optimizer.freeze", repr(frozen)), *model_overrides])
     navigation, videoqa = sft.split_batch(config)
     model = sft.model_config(config)
     task = sft.make_task(config, make_data=lambda: None)
@@ -185,7 +188,7 @@ def measure(preset: str, batch_size: int, steps: int, tokens: int, model_overrid
         "flops_per_step": flops_per_step, "achieved_gflops": round(flops_per_step / step_s / 1e9, 2),
         "matmul_peak_gflops": round(peak / 1e9, 2), "mfu_vs_matmul_peak": round(flops_per_step / step_s / peak, 3),
         "llm_layers": model.llm.num_layers, "vision_layers": model.vision.dinov2.num_layers,
-        "dtype": model.llm.dtype, "device": jax.devices()[0].device_kind,
+        "dtype": model.llm.dtype, "frozen": list(frozen), "device": jax.devices()[0].device_kind,
     }
     if card is not None:
         result["mfu_vs_card_bf16_peak"] = round(flops_per_step / step_s / card, 3)
@@ -205,6 +208,7 @@ def _measure_in(root: pathlib.Path, args) -> dict:
     command = [sys.executable, __file__, "--preset", args.preset, "--batch", str(args.batch),
                "--steps", str(args.steps), "--tokens", str(args.tokens), "--llm-layers", str(args.llm_layers),
                "--vision-layers", str(args.vision_layers), "--dtype", args.dtype]
+    command += [f"--freeze={pattern}" for pattern in args.freeze]
     env = dict(os.environ, PYTHONPATH=str(root))
     out = subprocess.run(command, cwd=root, env=env, check=True, capture_output=True, text=True)
     return json.loads(out.stdout)
@@ -255,6 +259,8 @@ def main() -> None:
     parser.add_argument("--llm-layers", type=int, default=0, help="decoder depth (0: the preset's)")
     parser.add_argument("--vision-layers", type=int, default=0, help="depth of each ViT (0: the preset's)")
     parser.add_argument("--dtype", default="", help="compute dtype (empty: the preset's), e.g. bfloat16")
+    parser.add_argument("--freeze", action="append", default=[], metavar="REGEX",
+                        help="also freeze the params whose path matches (repeatable)")
     parser.add_argument("--compare", metavar="REV", default="",
                         help="also time git revision REV, alternating with this checkout")
     parser.add_argument("--rounds", type=int, default=2, help="alternations with --compare")
@@ -262,7 +268,8 @@ def main() -> None:
     if args.compare:
         print(json.dumps(compare(args.compare, args), indent=1))
     else:
-        print(json.dumps(measure(args.preset, args.batch, args.steps, args.tokens, model_overrides(args)), indent=1))
+        print(json.dumps(measure(args.preset, args.batch, args.steps, args.tokens, model_overrides(args),
+                                 args.freeze), indent=1))
 
 
 if __name__ == "__main__":

@@ -77,6 +77,8 @@ def test_policy_params_restore_peaks_near_the_params_size(big_run):
     # orbax reads each array into a host buffer and copies it onto the device: while the one
     # large embedding table is read, it is there twice (measured 2.09x here).
     assert 0.8 * params_bytes < params_only < 2.3 * params_bytes, (params_only, params_bytes)
-    # The same measurement sees the two moments when the whole train state is read (6.1x).
+    # The same measurement sees the two moments when the whole train state is read (5.1-6.1x).
     assert whole_state > 5.0 * params_bytes, (whole_state, params_bytes)
-    np.testing.assert_array_less(params_only, 0.4 * whole_state)
+    # The params are a third of the whole state's arrays; half leaves room for the allocator's
+    # run-to-run variation (0.34-0.41 measured on a busy machine).
+    np.testing.assert_array_less(params_only, 0.5 * whole_state)

@@ -92,3 +92,33 @@ def test_non_finite_loss_or_grad_skips_update_and_counts():
                     jax.tree.leaves((state.params, state.opt_state))):
         np.testing.assert_array_equal(a, b)
     assert int(skipped.skipped) == 2 and int(skipped.step) == 2 and int(metrics["skipped"]) == 2
+
+
+def test_frozen_as_constants_zeroes_their_gradients_and_drops_their_backward_pass():
+    # loss = sum(tanh(tanh(x A) B) C) with A and B frozen: only C's weight gradient is left.
+    n, d = 64, 128
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(n, d)).astype(np.float32)
+    params = {"encoder": {"a": rng.normal(0, d ** -0.5, (d, d)).astype(np.float32),
+                          "b": rng.normal(0, d ** -0.5, (d, d)).astype(np.float32)},
+              "head": {"c": rng.normal(0, d ** -0.5, (d, d)).astype(np.float32)}}
+
+    def loss(p):
+        return jnp.sum(jnp.tanh(jnp.tanh(x @ p["encoder"]["a"]) @ p["encoder"]["b"]) @ p["head"]["c"])
+
+    def held(p):
+        return loss(optim.frozen_as_constants(p, (r"^encoder/",)))
+
+    grads = jax.jit(jax.grad(held))(params)
+    assert all(not np.any(np.asarray(g)) for g in jax.tree.leaves(grads["encoder"]))
+    hidden = np.tanh(np.tanh(x.astype(np.float64) @ params["encoder"]["a"]) @ params["encoder"]["b"])
+    np.testing.assert_allclose(grads["head"]["c"], hidden.T @ np.ones((n, d)), rtol=1e-4, atol=1e-4)
+
+    # FLOPs (XLA's count): the forward pass is 3 matmuls of 2·n·d² each. Held constant, the
+    # backward pass is C's weight gradient alone (1 matmul); in full it adds C's input gradient,
+    # B's two and A's weight gradient (4 more). The tanh's are n·d each, 0.4 % of a matmul.
+    matmul = 2 * n * d * d
+    flops = {name: jax.jit(jax.value_and_grad(fn)).lower(params).cost_analysis()["flops"]
+             for name, fn in (("held", held), ("full", loss))}
+    np.testing.assert_allclose(flops["held"], 4 * matmul, rtol=0.02)
+    np.testing.assert_allclose(flops["full"], 8 * matmul, rtol=0.02)

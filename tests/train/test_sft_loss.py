@@ -54,3 +54,51 @@ def test_model_config_applies_scale_and_dtype_overrides():
     assert model.llm.dtype == model.vision.dinov2.dtype == model.vision.siglip.dtype == "bfloat16"
     big = config_lib.load_config("sft.py:navfom7b")
     assert sft.model_config(big).trajectory_scale == presets.navfom7b().trajectory_scale
+
+
+def test_frozen_vision_encoders_cost_no_backward_pass():
+    """With ``visual/encoder`` frozen, the SFT step's gradient is cheaper by the encoders'
+    backward pass, whose FLOPs come from a gradient of the encoders alone (XLA's counts of
+    the lowered programs, from shapes: nothing is compiled or run)."""
+    import flax.linen as nn
+    import jax
+
+    from urbanvla_jax.models import presets
+    from urbanvla_jax.models.urbanvla import UrbanVLA, init_params
+    from urbanvla_jax.models.vision import DualVisionEncoder
+    from urbanvla_jax.train import optim
+
+    config = presets.tiny()
+    model = UrbanVLA(config)
+    params = nn.unbox(jax.eval_shape(lambda rng: init_params(model, rng), jax.random.key(0)))
+    rng = np.random.default_rng(0)
+    b, t, c, n = 2, config.max_frames, config.num_cameras, 12
+    images = rng.integers(0, 256, (b, t, c, *config.image_size, 3), dtype=np.uint8)
+    batch = {"navigation": {
+        "images": images, "frame_mask": np.ones((b, t), bool),
+        "frame_time": np.tile(-0.5 * np.arange(t - 1, -1, -1, dtype=np.float32), (b, 1)),
+        "azimuth": np.zeros((b, c), np.float32), "camera_mask": np.ones((b, c), bool),
+        "tokens": rng.integers(3, 100, (b, n)).astype(np.int32), "token_mask": np.ones((b, n), bool),
+        "roadbook": rng.normal(0, 10, (b, config.roadbook_waypoints, 2)).astype(np.float32),
+        "trajectory": rng.normal(0, 0.3, (b, config.num_waypoints, 3)).astype(np.float32)}}
+
+    def loss(p):
+        return sft.sft_loss(p, model, batch, beta=1.0)[0]
+
+    def held(p):
+        return loss(optim.frozen_as_constants(p, (r"^visual/encoder/",)))
+
+    def flops(fn, *args):
+        return jax.jit(fn).lower(*args).cost_analysis()["flops"]
+
+    encoder = DualVisionEncoder(config.vision)
+    pixels = images.reshape(-1, *config.image_size, 3)
+
+    def encoder_sum(p):
+        return jnp.sum(encoder.apply({"params": p}, pixels))
+
+    encoder_params = params["visual"]["encoder"]
+    encoder_backward = flops(jax.value_and_grad(encoder_sum), encoder_params) - flops(encoder_sum, encoder_params)
+    saved = flops(jax.value_and_grad(loss), params) - flops(jax.value_and_grad(held), params)
+    # Beyond the encoders' own backward pass, the projector's input gradient (~1 %) goes too.
+    assert encoder_backward < saved < 1.05 * encoder_backward, (saved, encoder_backward)

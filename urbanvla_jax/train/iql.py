@@ -17,6 +17,7 @@ function is pure and shape-polymorphic over the batch.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from pathlib import Path
 from typing import NamedTuple
 
@@ -202,19 +203,19 @@ def iql_loss(params: dict, model, batch: dict, config: IQLConfig):
     return losses.total, losses
 
 
-def make_iql_step(model, tx, config: IQLConfig, schedule=None):
+def make_iql_step(model, tx, config: IQLConfig, schedule=None, freeze: Sequence[str] = ()):
     """The pure IQL step ``step(state, batch) -> (state, metrics)`` (jit it with shardings).
 
     One gradient of the summed IQL losses updates V, Q and the policy (backbone + action
     head, freezing per ``tx``); then the target Q moves by Polyak averaging. ``tx`` must
     freeze ``target_q_head`` (it is written only by the Polyak update). A non-finite
-    loss skips the whole update, target included.
+    loss skips the whole update, target included. ``freeze``: the regexes ``tx`` freezes,
+    held constant in the gradient (``optim.frozen_as_constants``).
     """
     def step(state, batch):
         state, _ = state.next_rng()
-        (loss, losses), grads = jax.value_and_grad(iql_loss, has_aux=True)(
-            state.params, model, batch, config
-        )
+        loss_of = lambda params: iql_loss(optim.frozen_as_constants(params, freeze), model, batch, config)  # noqa: E731
+        (loss, losses), grads = jax.value_and_grad(loss_of, has_aux=True)(state.params)
         skipped_before = state.skipped
         learning_rate = schedule(state.step - state.skipped) if schedule is not None else jnp.zeros(())
         state, opt_metrics = optim.apply_gradients(state, grads, loss, tx)
@@ -308,7 +309,7 @@ def make_task(config, make_data=None):
     return loop.Task(
         init_params=lambda rng: with_target_q(init_params(model, rng)),
         tx=tx,
-        step=make_iql_step(model, tx, iql_cfg, schedule),
+        step=make_iql_step(model, tx, iql_cfg, schedule, freeze=tuple(config.optimizer.freeze)),
         make_data=make_data,
         freeze=tuple(config.optimizer.freeze),
         tokens_per_sample=sft.tokens_per_sample(model_cfg, config.data.max_tokens),

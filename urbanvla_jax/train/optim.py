@@ -61,6 +61,19 @@ def trainable_mask(params, freeze: Sequence[str]):
     return jax.tree.map(lambda lab: lab != FROZEN, param_labels(params, (), freeze))
 
 
+def frozen_as_constants(params, freeze: Sequence[str]):
+    """``params`` with every frozen leaf (a ``freeze`` regex matches its path) behind
+    ``jax.lax.stop_gradient``.
+
+    A loss of these params has exact-zero gradients for the frozen leaves, and no backward pass
+    is traced through a module whose params are all frozen and whose input needs no gradient:
+    frozen vision encoders reading images then cost their forward pass only, instead of a
+    backward pass whose gradients the optimizer would discard.
+    """
+    trainable = trainable_mask(params, freeze)
+    return jax.tree.map(lambda p, t: p if t else jax.lax.stop_gradient(p), params, trainable)
+
+
 def warmup_cosine(learning_rate: float, warmup_steps: int, total_steps: int, end_lr_ratio: float):
     """Linear warmup from 0 to ``learning_rate``, then cosine decay to ``end_lr_ratio``·lr."""
     if total_steps < 1:
@@ -131,7 +144,8 @@ def apply_gradients(
     A dropped update leaves params and optimizer state bit-identical (so the learning
     rate schedule does not advance either); ``state.step`` counts every step and
     ``state.skipped`` the dropped ones. Returns the new state and metrics
-    (``grad_norm`` of the raw gradients, ``update_norm``, ``param_norm``, ``skipped``).
+    (``grad_norm`` of the raw gradients (zero for params the step holds
+    constant, see ``frozen_as_constants``), ``update_norm``, ``param_norm``, ``skipped``).
     """
     updates, new_opt_state = tx.update(grads, state.opt_state, state.params)
     new_params = optax.apply_updates(state.params, updates)

@@ -102,8 +102,12 @@ def make_sft_step(
     *,
     beta: float,
     schedule: Callable[[jax.Array], jax.Array] | None = None,
+    freeze: Sequence[str] = (),
 ) -> Callable[[TrainState, dict], tuple[TrainState, dict]]:
     """The pure SFT step ``step(state, batch) -> (state, metrics)`` (jit it with shardings).
+
+    ``freeze``: the regexes of the params ``tx`` freezes; the loss is differentiated with them
+    held constant (``optim.frozen_as_constants``), so frozen modules cost no backward pass.
 
     Metrics: ``loss``, the terms of ``sft_loss``, ``grad_norm``, ``update_norm``,
     ``param_norm``, ``skipped`` (total non-finite steps so far) and ``learning_rate``.
@@ -111,9 +115,8 @@ def make_sft_step(
 
     def step(state: TrainState, batch: dict) -> tuple[TrainState, dict]:
         state, _ = state.next_rng()
-        (loss, metrics), grads = jax.value_and_grad(sft_loss, has_aux=True)(
-            state.params, model, batch, beta=beta
-        )
+        loss_of = lambda params: sft_loss(optim.frozen_as_constants(params, freeze), model, batch, beta=beta)  # noqa: E731
+        (loss, metrics), grads = jax.value_and_grad(loss_of, has_aux=True)(state.params)
         learning_rate = schedule(state.step - state.skipped) if schedule is not None else jnp.zeros(())
         state, opt_metrics = optim.apply_gradients(state, grads, loss, tx)
         return state, {"loss": loss, **metrics, **opt_metrics, "learning_rate": learning_rate}
@@ -273,7 +276,8 @@ def make_task(config, make_data: Callable[[], Any] | None = None) -> loop.Task:
     return loop.Task(
         init_params=lambda rng: init_params(model, rng),
         tx=tx,
-        step=make_sft_step(model, tx, beta=config.loss.beta, schedule=schedule),
+        step=make_sft_step(model, tx, beta=config.loss.beta, schedule=schedule,
+                           freeze=tuple(config.optimizer.freeze)),
         make_data=make_data,
         freeze=tuple(config.optimizer.freeze),
         tokens_per_sample=tokens,
