@@ -4,6 +4,7 @@
     python bench/train_step.py --preset navfom7b --llm-layers 4 --vision-layers 4 --dtype bfloat16 \
         --batch 8 --steps 5      # on one accelerator: the 7B's layers at reduced depth
     python bench/train_step.py --freeze '^visual/encoder/' --compare REV   # frozen ViTs
+    python bench/train_step.py --preset navfom7b --flops-only [--compare REV]  # FLOPs from shapes
 
 Prints steps/s and samples/s of the jitted, donated SFT step (synthetic batches of the
 preset's shapes: 3/4 navigation, 1/4 VideoQA), the FLOPs of one step from XLA's cost
@@ -142,24 +143,45 @@ def card_peak() -> float | None:
     return None
 
 
+def _setup(preset: str, batch_size: int, tokens: int, model_overrides=(), freeze=()):
+    """(config, navigation and VideoQA samples per batch, model config, task, 1-device mesh,
+    state initialiser) of ``preset``'s SFT job at these shapes; ``freeze``: regexes of params
+    frozen on top of the preset's ``optimizer.freeze``."""
+    config = config_lib.load_config(f"sft.py:{preset}")
+    frozen = (*config.optimizer.freeze, *freeze)
+    config_lib.apply_overrides(config, [("batch_size", str(batch_size)), ("data.max_tokens", str(tokens)),
+                                        ("optimizer.freeze", repr(frozen)), *model_overrides])
+    navigation, videoqa = sft.split_batch(config)
+    task = sft.make_task(config, make_data=lambda: None)
+    mesh = mesh_lib.make_mesh({"data": 1}, jax.devices()[:1])
+    init, _, _ = loop.create_state(task, mesh, jax.random.key(0))
+    return config, navigation, videoqa, sft.model_config(config), task, mesh, init
+
+
+def count_flops(preset: str, batch_size: int, tokens: int, model_overrides=(), freeze=()) -> dict:
+    """XLA's FLOPs of one SFT step lowered from shapes alone (nothing is allocated, compiled or
+    run, so any preset fits), next to the dry run's model-FLOP count of the same step."""
+    config, navigation, videoqa, model, task, mesh, init = _setup(preset, batch_size, tokens, model_overrides, freeze)
+    state = jax.eval_shape(init, jax.random.key(0))
+    batch = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype),
+                         synthetic_batch(model, navigation, videoqa, tokens))
+    with mesh_lib.use_mesh(mesh):
+        flops_per_step = step_flops(task.step, state, batch)
+    return {"preset": preset, "batch": batch_size, "navigation": navigation, "videoqa": videoqa,
+            "llm_layers": model.llm.num_layers, "vision_layers": model.vision.dinov2.num_layers,
+            "frozen": list(config.optimizer.freeze), "flops_per_step": flops_per_step,
+            "dry_run_flops_per_step": task.flops_per_sample * batch_size}
+
+
 def measure(preset: str, batch_size: int, steps: int, tokens: int, model_overrides=(), freeze=()) -> dict:
     """Times ``steps`` jitted SFT steps after one compiling step; MFU against the matmul peak.
 
     The peak (a matmul in the step's compute dtype; 2048² on a CPU, 8192² on an accelerator) is
     measured before and after the steps and the better one is kept, so a burst of load from
     elsewhere during one of them does not inflate the utilisation. On a known accelerator the
-    MFU against the card's dense bfloat16 peak is reported as well. ``freeze``: regexes of params
-    frozen on top of the preset's ``optimizer.freeze``.
+    MFU against the card's dense bfloat16 peak is reported as well.
     """
-    config = config_lib.load_config(f"sft.py:{preset}")
-    frozen = (*config.optimizer.freeze, *freeze)
-    config_lib.apply_overrides(config, [("batch_size", str(batch_size)), ("data.max_tokens", str(tokens)),
-                                        ("optimizer.freeze", repr(frozen)), *model_overrides])
-    navigation, videoqa = sft.split_batch(config)
-    model = sft.model_config(config)
-    task = sft.make_task(config, make_data=lambda: None)
-    mesh = mesh_lib.make_mesh({"data": 1}, jax.devices()[:1])
-    init, _, _ = loop.create_state(task, mesh, jax.random.key(0))
+    config, navigation, videoqa, model, task, mesh, init = _setup(preset, batch_size, tokens, model_overrides, freeze)
     state = init(jax.random.key(0))
     batch = jax.device_put(synthetic_batch(model, navigation, videoqa, tokens))
     card = card_peak()
@@ -188,7 +210,7 @@ def measure(preset: str, batch_size: int, steps: int, tokens: int, model_overrid
         "flops_per_step": flops_per_step, "achieved_gflops": round(flops_per_step / step_s / 1e9, 2),
         "matmul_peak_gflops": round(peak / 1e9, 2), "mfu_vs_matmul_peak": round(flops_per_step / step_s / peak, 3),
         "llm_layers": model.llm.num_layers, "vision_layers": model.vision.dinov2.num_layers,
-        "dtype": model.llm.dtype, "frozen": list(frozen), "device": jax.devices()[0].device_kind,
+        "dtype": model.llm.dtype, "frozen": list(config.optimizer.freeze), "device": jax.devices()[0].device_kind,
     }
     if card is not None:
         result["mfu_vs_card_bf16_peak"] = round(flops_per_step / step_s / card, 3)
@@ -208,7 +230,7 @@ def _measure_in(root: pathlib.Path, args) -> dict:
     command = [sys.executable, __file__, "--preset", args.preset, "--batch", str(args.batch),
                "--steps", str(args.steps), "--tokens", str(args.tokens), "--llm-layers", str(args.llm_layers),
                "--vision-layers", str(args.vision_layers), "--dtype", args.dtype]
-    command += [f"--freeze={pattern}" for pattern in args.freeze]
+    command += [f"--freeze={pattern}" for pattern in args.freeze] + (["--flops-only"] if args.flops_only else [])
     env = dict(os.environ, PYTHONPATH=str(root))
     out = subprocess.run(command, cwd=root, env=env, check=True, capture_output=True, text=True)
     return json.loads(out.stdout)
@@ -240,13 +262,14 @@ def compare(revision: str, args) -> dict:
         finally:
             subprocess.run(["git", "-C", str(repo), "worktree", "remove", "--force", str(worktree)], check=True)
     summary = {"revision": revision, "rounds": args.rounds}
+    keys = ("flops_per_step",) if args.flops_only else (
+        "step_s_median", "samples_per_s", "flops_per_step", "matmul_peak_gflops", "mfu_vs_matmul_peak")
     for side, runs in results.items():
-        summary[side] = {
-            key: round(float(np.median([run[key] for run in runs])), 4)
-            for key in ("step_s_median", "samples_per_s", "flops_per_step", "matmul_peak_gflops",
-                        "mfu_vs_matmul_peak")
-        }
-    summary["speedup"] = round(summary["old"]["step_s_median"] / summary["new"]["step_s_median"], 3)
+        summary[side] = {key: round(float(np.median([run[key] for run in runs])), 4) for key in keys}
+    if args.flops_only:
+        summary["flops_ratio"] = round(summary["old"]["flops_per_step"] / summary["new"]["flops_per_step"], 3)
+    else:
+        summary["speedup"] = round(summary["old"]["step_s_median"] / summary["new"]["step_s_median"], 3)
     return summary
 
 
@@ -261,12 +284,17 @@ def main() -> None:
     parser.add_argument("--dtype", default="", help="compute dtype (empty: the preset's), e.g. bfloat16")
     parser.add_argument("--freeze", action="append", default=[], metavar="REGEX",
                         help="also freeze the params whose path matches (repeatable)")
+    parser.add_argument("--flops-only", action="store_true",
+                        help="only count the step's FLOPs, lowered from shapes (any preset, no memory)")
     parser.add_argument("--compare", metavar="REV", default="",
                         help="also time git revision REV, alternating with this checkout")
     parser.add_argument("--rounds", type=int, default=2, help="alternations with --compare")
     args = parser.parse_args()
     if args.compare:
         print(json.dumps(compare(args.compare, args), indent=1))
+    elif args.flops_only:
+        print(json.dumps(count_flops(args.preset, args.batch, args.tokens, model_overrides(args), args.freeze),
+                         indent=1))
     else:
         print(json.dumps(measure(args.preset, args.batch, args.steps, args.tokens, model_overrides(args),
                                  args.freeze), indent=1))
