@@ -164,7 +164,8 @@ def _iql_setup(target_update_rate=0.25):
     from urbanvla_jax.train.state import TrainState
 
     model = UrbanVLA(presets.tiny())
-    params = iql.with_target_q(nn.unbox(init_params(model, jax.random.key(0))))
+    init = jax.jit(lambda rng: init_params(model, rng), compiler_options={"xla_backend_optimization_level": 0})
+    params = iql.with_target_q(nn.unbox(init(jax.random.key(0))))
     opt_cfg = ml_collections.ConfigDict(dict(
         learning_rate=1e-3, warmup_steps=0, end_lr_ratio=1.0, weight_decay=0.0, b1=0.9, b2=0.99,
         eps=1e-8, clip_norm=1.0, lr_multipliers=(), freeze=_FREEZE,

@@ -84,14 +84,21 @@ def test_non_finite_loss_or_grad_skips_update_and_counts():
     tx = optim.make_optimizer(_opt_config(), total_steps=10)
     state = TrainState.create(params, tx.init(params), jax.random.key(0))
     grads = jax.tree.map(jnp.ones_like, params)
-    nan_grads = jax.tree.map(lambda g: g.at[(0,) * g.ndim].set(jnp.nan), grads)
+    one_entry = lambda value: jax.tree.map(lambda g: g.at[(0,) * g.ndim].set(value), grads)  # noqa: E731
     step = _jitted(tx)
-    skipped, metrics = step(state, nan_grads, jnp.float32(1.0))
+    skipped, metrics = step(state, one_entry(jnp.nan), jnp.float32(1.0))
+    skipped, metrics = step(skipped, one_entry(-jnp.inf), jnp.float32(1.0))
+    # Finite, but the squares overflow float32: no usable norm to clip by.
+    skipped, metrics = step(skipped, one_entry(3e19), jnp.float32(1.0))
     skipped, metrics = step(skipped, grads, jnp.float32(jnp.inf))
     for a, b in zip(jax.tree.leaves((skipped.params, skipped.opt_state)),
                     jax.tree.leaves((state.params, state.opt_state))):
         np.testing.assert_array_equal(a, b)
-    assert int(skipped.skipped) == 2 and int(skipped.step) == 2 and int(metrics["skipped"]) == 2
+    assert int(skipped.skipped) == 4 and int(skipped.step) == 4 and int(metrics["skipped"]) == 4
+    # A large but representable norm is an ordinary, clipped step.
+    moved, metrics = step(skipped, one_entry(1e18), jnp.float32(1.0))
+    assert int(metrics["skipped"]) == 4 and float(metrics["grad_norm"]) > 1e18
+    assert not np.array_equal(moved.params["llm"]["kernel"], state.params["llm"]["kernel"])
 
 
 def test_frozen_as_constants_zeroes_their_gradients_and_drops_their_backward_pass():

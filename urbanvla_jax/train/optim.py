@@ -131,11 +131,6 @@ def make_optimizer(config, total_steps: int) -> optax.GradientTransformation:
     )
 
 
-def _all_finite(tree) -> jax.Array:
-    leaves = [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)]
-    return jnp.all(jnp.stack(leaves)) if leaves else jnp.array(True)
-
-
 def apply_gradients(
     state: TrainState, grads, loss: jax.Array, tx: optax.GradientTransformation
 ) -> tuple[TrainState, dict[str, jax.Array]]:
@@ -146,10 +141,16 @@ def apply_gradients(
     ``state.skipped`` the dropped ones. Returns the new state and metrics
     (``grad_norm`` of the raw gradients (zero for params the step holds
     constant, see ``frozen_as_constants``), ``update_norm``, ``param_norm``, ``skipped``).
+
+    The gradients count as finite when their global norm is: a NaN or inf anywhere makes the
+    norm NaN or inf, and so does a norm beyond float32's range (~1.8e19), which clipping could
+    not use either. One norm, computed for the metric anyway, instead of a finiteness
+    reduction per leaf: those made XLA:CPU compile the step for 12 s longer at 103 leaves.
     """
     updates, new_opt_state = tx.update(grads, state.opt_state, state.params)
     new_params = optax.apply_updates(state.params, updates)
-    finite = jnp.isfinite(loss) & _all_finite(grads)
+    grad_norm = optax.tree.norm(grads)
+    finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
     keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, old)  # noqa: E731
     params = keep(new_params, state.params)
     new_state = state.replace(
@@ -159,7 +160,7 @@ def apply_gradients(
         skipped=state.skipped + (~finite).astype(jnp.int32),
     )
     metrics = {
-        "grad_norm": optax.tree.norm(grads),
+        "grad_norm": grad_norm,
         "update_norm": jnp.where(finite, optax.tree.norm(updates), 0.0),
         "param_norm": optax.tree.norm(params),
         "skipped": new_state.skipped,
