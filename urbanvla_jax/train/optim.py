@@ -145,7 +145,7 @@ def apply_gradients(
     The gradients count as finite when their global norm is: a NaN or inf anywhere makes the
     norm NaN or inf, and so does a norm beyond float32's range (~1.8e19), which clipping could
     not use either. One norm, computed for the metric anyway, instead of a finiteness
-    reduction per leaf: those made XLA:CPU compile the step for 12 s longer at 103 leaves.
+    reduction per leaf, which doubled XLA:CPU's compile time of the update.
     """
     updates, new_opt_state = tx.update(grads, state.opt_state, state.params)
     new_params = optax.apply_updates(state.params, updates)
