@@ -56,7 +56,7 @@ def test_model_config_applies_scale_and_dtype_overrides():
     assert sft.model_config(big).trajectory_scale == presets.navfom7b().trajectory_scale
 
 
-def test_frozen_vision_encoders_cost_no_backward_pass():
+def test_frozen_vision_encoders_cost_no_backward_pass(make_synthetic_data):
     """With ``visual/encoder`` frozen, the SFT step's gradient is cheaper by the encoders'
     backward pass, whose FLOPs come from a gradient of the encoders alone (XLA's counts of
     the lowered programs, from shapes: nothing is compiled or run)."""
@@ -71,16 +71,8 @@ def test_frozen_vision_encoders_cost_no_backward_pass():
     config = presets.tiny()
     model = UrbanVLA(config)
     params = nn.unbox(jax.eval_shape(lambda rng: init_params(model, rng), jax.random.key(0)))
-    rng = np.random.default_rng(0)
-    b, t, c, n = 2, config.max_frames, config.num_cameras, 12
-    images = rng.integers(0, 256, (b, t, c, *config.image_size, 3), dtype=np.uint8)
-    batch = {"navigation": {
-        "images": images, "frame_mask": np.ones((b, t), bool),
-        "frame_time": np.tile(-0.5 * np.arange(t - 1, -1, -1, dtype=np.float32), (b, 1)),
-        "azimuth": np.zeros((b, c), np.float32), "camera_mask": np.ones((b, c), bool),
-        "tokens": rng.integers(3, 100, (b, n)).astype(np.int32), "token_mask": np.ones((b, n), bool),
-        "roadbook": rng.normal(0, 10, (b, config.roadbook_waypoints, 2)).astype(np.float32),
-        "trajectory": rng.normal(0, 0.3, (b, config.num_waypoints, 3)).astype(np.float32)}}
+    batch = next(make_synthetic_data("tiny", navigation=2, videoqa=0)())
+    images = batch["navigation"]["images"]
 
     def loss(p):
         return sft.sft_loss(p, model, batch, beta=1.0)[0]
