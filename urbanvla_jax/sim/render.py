@@ -18,6 +18,7 @@ top. Poses are world ENU [x, y, yaw] with yaw CCW from +x.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import functools
 import math
 
@@ -365,6 +366,14 @@ def _ground(world: World, origin, dirs, ground_dist):
     return jnp.where(inside, packed, jnp.uint32(pack_rgb(HORIZON)))
 
 
+def _ground_class(world: World, origin, dirs, ground_dist):
+    """PixelClass (C, Hg, W) int32 of the rows below the horizon; off the raster is SKY."""
+    pts = origin + ground_dist[None, :, :, None] * dirs[:, None]
+    flat, inside, _ = _lookup(world, pts)
+    semantic = world.semantic.reshape(-1)[flat].astype(jnp.int32)
+    return jnp.where(inside, jnp.asarray(_GROUND_CLASS)[semantic], PixelClass.SKY)
+
+
 def _identity_copy(x, axis_size=None):
     """Exact copy of a finite float array (..., n) computed into a buffer of its own.
 
@@ -401,6 +410,31 @@ def _validate(world: World, pose, ped_xy, ped_valid):
                          f"{ped_valid.shape}")
 
 
+class PixelClass(enum.IntEnum):
+    """What the ray of a pixel hits (``render_labelled``): the renderer's privileged labels."""
+
+    SIDEWALK = 0
+    CROSSWALK = 1
+    ROAD = 2
+    LANE_MARKING = 3
+    BUILDING = 4
+    VEGETATION = 5        # grass, tree trunks and canopies
+    OBJECT = 6            # poles, hydrants, benches, planters, bins, cones, bollards, signs, racks
+    PEDESTRIAN = 7
+    SKY = 8               # nothing within range (also the ground beyond the world's raster)
+
+
+NUM_PIXEL_CLASSES = len(PixelClass)
+WALKABLE_CLASSES = (PixelClass.SIDEWALK, PixelClass.CROSSWALK)
+# Raster Semantic -> PixelClass of the ground.
+_GROUND_CLASS = np.array([PixelClass.ROAD, PixelClass.SIDEWALK, PixelClass.CROSSWALK, PixelClass.VEGETATION,
+                          PixelClass.BUILDING, PixelClass.LANE_MARKING], np.int32)
+# Primitive category (``_ORDER``) -> PixelClass.
+_PRIMITIVE_CLASS = np.array([PixelClass.VEGETATION if n in ("tree", "canopy") else
+                             PixelClass.PEDESTRIAN if n == "pedestrian" else PixelClass.OBJECT
+                             for n in _ORDER], np.int32)
+
+
 @functools.partial(jax.jit, static_argnames=("config",))
 def render_cameras(world: World, pose, ped_xy, ped_valid,
                    config: CameraConfig = CameraConfig()):
@@ -409,6 +443,25 @@ def render_cameras(world: World, pose, ped_xy, ped_valid,
     world: one World (vmap for batches); pose (3,) world [x, y, yaw]; ped_xy (P, 2) m
     pedestrian centres; ped_valid (P,) bool.
     """
+    return _render(world, pose, ped_xy, ped_valid, config, labels=False)[0]
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def render_labelled(world: World, pose, ped_xy, ped_valid,
+                    config: CameraConfig = CameraConfig()):
+    """The RGB frames of ``render_cameras`` (bit for bit) and their privileged labels, in one pass.
+
+    Returns ``(images (C, H, W, 3) uint8, pixel_class (C, H, W) int32 PixelClass,
+    depth (C, H, W) float32)``. Depth is the horizontal distance (m) from the camera to the
+    surface the pixel shows, measured along the pixel's column ray: exact for the ground
+    (camera height / tan of the pixel's depression) and façades; for objects and pedestrians,
+    the distance at which the column ray enters the primitive. Sky pixels get ``max_range_m``.
+    """
+    return _render(world, pose, ped_xy, ped_valid, config, labels=True)
+
+
+def _render(world: World, pose, ped_xy, ped_valid, config: CameraConfig, labels: bool):
+    """(images, pixel_class, depth) with ``labels``, else (images,); see ``render_labelled``."""
     pose = jnp.asarray(pose, jnp.float32)
     ped_xy = jnp.asarray(ped_xy, jnp.float32)
     ped_valid = jnp.asarray(ped_valid, bool)
@@ -455,6 +508,9 @@ def render_cameras(world: World, pose, ped_xy, ped_valid,
         lo = jnp.where(layer["ok"], lo, far)                                # never covered
         features.append(jnp.stack([lo, hi, (limits[..., 0] - h) / t0, (limits[..., 1] - h) / t0,
                                    (z1 - h) / t0, (z0 - h) / t0], -1))
+    if labels:
+        features += [jnp.stack([jnp.asarray(_PRIMITIVE_CLASS)[layer["category"]].astype(jnp.float32),
+                                layer["t0"]], -1) for layer in layers]
     features = jnp.concatenate(features, -1)
     # Per-column values computed once (not inside every pixel's loop), feature-major.
     features = jnp.moveaxis(_identity_copy(features), -1, 0)[:, :, None]   # (n, C, 1, W)
@@ -492,5 +548,24 @@ def render_cameras(world: World, pose, ped_xy, ped_valid,
                                                                 colour))
         priority = jnp.uint32((len(layers) + 1 - number) << 24)
         candidates.append(jnp.where((s >= lo) & (s <= hi), colour | priority, 0))
-    packed = functools.reduce(jnp.maximum, candidates) & 0xFFFFFF
-    return jax.lax.bitcast_convert_type(packed, jnp.uint8)[..., :3]
+    packed = functools.reduce(jnp.maximum, candidates)
+    images = jax.lax.bitcast_convert_type(packed & 0xFFFFFF, jnp.uint8)[..., :3]
+    if not labels:
+        return (images,)
+    # The surface that won the composite (its priority) names the pixel's class and depth.
+    winner = (packed >> 24).astype(jnp.int32)                               # (C, H, W)
+    ground_class = _ground_class(world, origin, dirs_m, jnp.asarray(ground_dist, jnp.float32))
+    sky_rows = jnp.full((ground_class.shape[0], horizon_row, config.width), PixelClass.SKY, jnp.int32)
+    pixel_class = jnp.concatenate([sky_rows, ground_class], 1)
+    depth = jnp.broadcast_to(jnp.asarray(np.concatenate(
+        [np.full((horizon_row, config.width), config.max_range_m, np.float32), ground_dist], 0)),
+        pixel_class.shape)
+    depth = jnp.where(pixel_class == PixelClass.SKY, config.max_range_m, depth)
+    pixel_class = jnp.where(winner == 1, PixelClass.BUILDING, pixel_class)
+    depth = jnp.where(winner == 1, wall_t, depth)
+    label_features = features[e + 6 + 6 * len(layers):]
+    for number in range(len(layers)):
+        won = winner == len(layers) + 1 - number
+        pixel_class = jnp.where(won, label_features[2 * number].astype(jnp.int32), pixel_class)
+        depth = jnp.where(won, label_features[2 * number + 1], depth)
+    return images, pixel_class, jnp.minimum(depth, config.max_range_m)

@@ -51,7 +51,9 @@ Metrics = dict[str, Any]
 
 # config.task -> module providing ``make_task(config) -> Task`` and
 # ``make_evaluation(config) -> (workdir -> dict) | None``.
-TASK_MODULES = {"sft": "urbanvla_jax.train.sft", "rft": "urbanvla_jax.train.iql"}
+TASK_MODULES = {"sft": "urbanvla_jax.train.sft", "rft": "urbanvla_jax.train.iql",
+                "perception": "urbanvla_jax.train.perception"}
+CURVES = ("loss", "trajectory_mse", "videoqa_ce", "ade_m", "fde_m")
 
 
 def task_module(config):
@@ -87,6 +89,9 @@ class Task:
         the model's remat), for the dry run's memory report.
       init_report: what ``warm_start`` reads from which checkpoint, for the dry run.
       init_paths: the param paths ``warm_start`` replaces, for the dry run's memory report.
+      prepare: work to finish before the run starts (a stage it initialises from); called by
+        ``train`` on a new run only, before the workdir is touched.
+      curves: the logged metrics ``curves.png`` plots.
     """
 
     init_params: Callable[[jax.Array], Any]
@@ -102,6 +107,8 @@ class Task:
     activation_bytes: Callable[[int], int] | None = None
     init_report: str | None = None
     init_paths: tuple[str, ...] = ()
+    prepare: Callable[[], None] | None = None
+    curves: tuple[str, ...] = CURVES
 
 
 # ----------------------------------------------------------------------------- sharding
@@ -226,7 +233,7 @@ def read_metrics(workdir: str | Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def plot_curves(workdir: Path, keys=("loss", "trajectory_mse", "videoqa_ce", "ade_m", "fde_m")) -> Path:
+def plot_curves(workdir: Path, keys=CURVES) -> Path:
     """``<workdir>/curves.png``: the logged losses and errors against the step."""
     import matplotlib
 
@@ -241,7 +248,7 @@ def plot_curves(workdir: Path, keys=("loss", "trajectory_mse", "videoqa_ce", "ad
         ax.plot(steps, [r[key] for r in rows])
         ax.set_title(key)
         ax.set_xlabel("step")
-        if key in ("loss", "trajectory_mse", "videoqa_ce") and all(r[key] > 0 for r in rows):
+        if key in ("loss", "trajectory_mse", "videoqa_ce", "semantic_ce", "geometry_mse") and all(r[key] > 0 for r in rows):
             ax.set_yscale("log")
     fig.tight_layout()
     path = workdir / "curves.png"
@@ -302,6 +309,7 @@ def train(
     evaluate: Callable[[Path], dict] | None = None,
     progress: bool = True,
     devices: list | None = None,
+    disconnect: bool = True,
 ) -> dict:
     """Runs (or resumes) ``config.steps`` steps of ``task`` in ``workdir``.
 
@@ -317,9 +325,15 @@ def train(
     alone checks, locks and marks the workdir, writes the logs, plots and the evaluation; the
     checkpoints are written by all together. After the last step the processes disconnect and
     process 0 runs the evaluation in a child process of its own (a single-process JAX program).
+    With ``disconnect=False`` (a stage trained before another run of the same processes) they stay
+    connected, and ``evaluate`` runs on process 0 alone only in a single-process program.
+
+    ``task.prepare`` runs first when the workdir holds no checkpoint yet.
     """
     workdir = Path(workdir).expanduser().resolve()
     config_lib.validate(config)
+    if task.prepare is not None and not finished_steps(workdir):
+        task.prepare()
     primary = distributed.is_primary()
     if primary:
         rundir.check_workdir(workdir)
@@ -328,14 +342,24 @@ def train(
     with rundir.RunLock(workdir) if primary else contextlib.nullcontext():
         result = _train(config, workdir, task, progress=progress and primary, devices=devices)
     if jax.process_count() > 1:
-        jax.distributed.shutdown()
-        evaluate = _child_evaluation if evaluate is not None else None
+        if disconnect:
+            jax.distributed.shutdown()
+        evaluate = _child_evaluation if evaluate is not None and disconnect else None
     if primary and read_metrics(workdir):
-        plot_curves(workdir)
+        plot_curves(workdir, task.curves)
     if primary and result["stopped_by"] is None and evaluate is not None and config.eval.at_end:
         result["evaluation"] = evaluate(workdir)
         (workdir / "evaluation.json").write_text(json.dumps(result["evaluation"], indent=2))
     return result
+
+
+def finished_steps(workdir: str | Path) -> list[int]:
+    """Steps of the finished checkpoints in ``workdir`` (none for a new or empty one), read from
+    the folder names alone."""
+    folder = Path(workdir).expanduser() / "checkpoints"
+    if not folder.is_dir():
+        return []
+    return sorted(int(p.name) for p in folder.iterdir() if p.is_dir() and p.name.isdigit())
 
 
 def _child_evaluation(workdir: Path) -> dict:
