@@ -22,7 +22,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     size = arg or DEFAULT_SIZE
     if size not in SIZES:
         raise ValueError(f"configs/perception.py: unknown size {size!r}; valid sizes are {list(SIZES)}")
-    steps, batch, scenes = {"tiny": (4, 8, 2), "small": (1500, 32, 48)}[size]
+    steps, batch, scenes = {"tiny": (4, 8, 2), "small": (1000, 32, 48)}[size]
     config = ml_collections.ConfigDict(
         {
             "name": "perception" if size == DEFAULT_SIZE else f"perception_{size}",

@@ -117,7 +117,11 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
             # Pretrained weights of a new run (train.pretrained); "" = fresh. llm / dinov2 / siglip:
             # a downloaded Hugging Face directory or its third_party_weights/convert.py output;
             # urbanvla: another run's directory (all of its params). The tokenizer follows init.llm.
-            "init": {"llm": "", "dinov2": "", "siglip": "", "urbanvla": ""},
+            # vision: the encoders of a perception run (train.perception): its directory, or a
+            # config such as "perception.py:small", whose run is trained first (or reused from
+            # the cache beside data.cache_dir) and then initialises both ViT towers.
+            "init": {"llm": "", "vision": "perception.py:small" if size == "small" else "", "dinov2": "",
+                     "siglip": "", "urbanvla": ""},
             # Mesh axis sizes; one may be -1 (filled with the remaining devices).
             "mesh": {"data": -1, "fsdp": 1, "tensor": 1}
             if size != "navfom7b"

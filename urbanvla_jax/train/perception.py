@@ -162,9 +162,10 @@ def abstract_state(config, sharding=None):
     return jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sharding), abstract)
 
 
-def restore_params(workdir: str | Path, field: str = "init.vision") -> tuple[dict, Any, int]:
-    """(params, the run's config, step) of the newest checkpoint of a perception run."""
-    config, step = read_run(workdir, field)
+def restore_params(workdir: str | Path, field: str = "init.vision", step: int | None = None) -> tuple[dict, Any, int]:
+    """(params, the run's config, step) of checkpoint ``step`` (default the newest) of a perception run."""
+    config, newest = read_run(workdir, field)
+    step = newest if step is None else step
     checkpointer = Checkpointer(workdir, read_only=True, async_save=False, field=field)
     try:
         state = checkpointer.restore_item(step, "state", abstract_state(config))

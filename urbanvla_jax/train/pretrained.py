@@ -4,10 +4,11 @@
     init.dinov2    Dinov2Model                  -> visual/encoder/dinov2/...
     init.siglip    SiglipVisionModel / SiglipModel's vision tower -> visual/encoder/siglip/...
     init.urbanvla  a whole UrbanVLA: another training run's directory -> every param it has
+    init.vision    a perception run (``train.perception``)  -> visual/encoder/...
 
 Each of the first three names a downloaded Hugging Face directory (``config.json`` +
 ``*.safetensors``) or its ``third_party_weights/convert.py`` output. ``init.urbanvla`` is applied
-first, so a part's own key overrides that part of it. Everything no key provides (projector,
+first, then ``init.vision``, then the parts, so a narrower key overrides a wider one there. Everything no key provides (projector,
 indicator tokens, action query and head, value heads, roadbook token) keeps its fresh
 initialisation.
 
@@ -38,10 +39,12 @@ from urbanvla_jax.models.urbanvla import UrbanVLAConfig
 from urbanvla_jax.models.vit import ViT
 from urbanvla_jax.policy import checkpoint as policy_checkpoint
 from urbanvla_jax.text.tokenizer import Tokenizer
+from urbanvla_jax.train import perception
 
 # Part key -> where its params go in UrbanVLA's tree.
 PARTS = {"llm": "llm", "dinov2": "visual/encoder/dinov2", "siglip": "visual/encoder/siglip"}
-KEYS = ("urbanvla", *PARTS)          # application order: a part overrides init.urbanvla there
+VISION = "visual/encoder"
+KEYS = ("urbanvla", "vision", *PARTS)    # application order: a narrower key overrides a wider one
 TOKENIZER_FILE = "tokenizer.json"
 
 
@@ -207,6 +210,23 @@ def _run_source(path: str) -> tuple[Source, UrbanVLAConfig]:
                   _orbax_loader(abstract, restore, {p: p for p in abstract})), record.model
 
 
+def _vision_source(path: str, model: UrbanVLAConfig) -> Source:
+    """The source of ``init.vision``: the encoders of the newest checkpoint of a perception run."""
+    config, step = perception.read_run(path)
+    perception.check_fits(config, model)
+    abstract = perception.abstract_state(config)
+    encoder = _flat_leaves(abstract.params[perception.ENCODER], VISION)
+
+    def load(targets):
+        params, _, _ = perception.restore_params(path, step=step)
+        ours = _flat_leaves(params[perception.ENCODER], VISION)
+        return {p: _place(np.asarray(ours[p]), target) for p, target in targets.items()}
+
+    described = {p: (tuple(a.shape), f"state/params/{perception.ENCODER}/{p[len(VISION) + 1:]}")
+                 for p, a in encoder.items()}
+    return Source("init.vision", path, f"perception run, step {step}", described, (), load)
+
+
 # ----------------------------------------------------------------------------- fit checks
 
 
@@ -260,6 +280,9 @@ def plan(model: UrbanVLAConfig, init: Mapping[str, str], target: Mapping[str, tu
             source, run_model = _run_source(path)
             _check_numerics("init.urbanvla", run_model.llm, model.llm, ("rope_theta", "rms_norm_eps"), "llm")
             _check_fits(source, target, None)
+        elif key == "vision":
+            source = _vision_source(path, model)
+            _check_fits(source, target, VISION)
         else:
             source, config = _part_source(f"init.{key}", key, path)
             _check_fits(source, target, PARTS[key])

@@ -29,7 +29,7 @@ from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import render as render_lib
 from urbanvla_jax.text import chat
 from urbanvla_jax.text.tokenizer import IM_END_TOKEN, IM_START_TOKEN, Tokenizer
-from urbanvla_jax.train import datasets, flops, loop, optim, pretrained
+from urbanvla_jax.train import datasets, flops, loop, optim, perception, pretrained
 from urbanvla_jax.train.state import TrainState
 
 log = logging.getLogger(__name__)
@@ -264,7 +264,8 @@ def make_task(config, make_data: Callable[[], Any] | None = None) -> loop.Task:
     model_cfg = record.model
     model = UrbanVLA(model_cfg)
     tokens = tokens_per_sample(model_cfg, config.data.max_tokens)
-    init = init_plan(config, model_cfg)
+    paths, prepare = vision_stage(config, model_cfg)
+    init = None if prepare is not None else init_plan(config, model_cfg, paths)
     schedule = optim.learning_rate(config.optimizer, config.steps)
     tx = optim.make_optimizer(config.optimizer, config.steps)
     if make_data is None:
@@ -283,9 +284,14 @@ def make_task(config, make_data: Callable[[], Any] | None = None) -> loop.Task:
         tokens_per_sample=tokens,
         flops_per_sample=flops.train_flops_per_sample(model_cfg, tokens, vision_frozen=vision_frozen(config)),
         activation_bytes=lambda batch: flops.decoder_activation_bytes(model_cfg.llm, tokens, batch),
-        warm_start=None if init is None else warm_start(init),
-        init_report=None if init is None else init.report(),
-        init_paths=() if init is None else tuple(init.assignment),
+        warm_start=deferred_warm_start(config, model_cfg, paths) if prepare is not None
+        else None if init is None else warm_start(init),
+        init_report=f"init.vision = {init_paths(config)['vision']}: the perception stage in {paths['vision']} is "
+                    "trained before SFT (it is not in the cache yet)" if prepare is not None
+        else None if init is None else init.report(),
+        init_paths=tuple(p for p in pretrained.describe_paths(abstract_params(model_cfg)) if p.startswith(pretrained.VISION))
+        if prepare is not None else () if init is None else tuple(init.assignment),
+        prepare=prepare,
         policy=record.to_json(),
     )
 
@@ -296,14 +302,41 @@ def vision_frozen(config) -> bool:
     return any(re.search(pattern, probe) for pattern in config.optimizer.freeze)
 
 
-def init_plan(config, model: UrbanVLAConfig) -> pretrained.InitPlan | None:
-    """The ``train.pretrained`` plan of the run's ``init`` keys (None when all are empty): configs,
-    headers and metadata are read and checked against the model's param shapes now, before any
-    compute."""
-    init = init_paths(config)
+def init_plan(config, model: UrbanVLAConfig, paths: dict[str, str] | None = None) -> pretrained.InitPlan | None:
+    """The ``train.pretrained`` plan of the run's ``init`` keys (``paths``: them resolved by
+    ``vision_stage``; None when all are empty): configs, headers and metadata are read and checked
+    against the model's param shapes now, before any compute."""
+    init = init_paths(config) if paths is None else paths
     if not any(init.values()):
         return None
     return pretrained.plan(model, init, pretrained.describe_paths(abstract_params(model)))
+
+
+def vision_stage(config, model: UrbanVLAConfig) -> tuple[dict[str, str], Callable[[], Any] | None]:
+    """(the ``init`` paths with ``init.vision`` resolved, the stage to train first or None).
+
+    An ``init.vision`` that names a perception config (``perception.py:small``) becomes its cached
+    run (``train.perception.stage_dir``), checked now to hold this model's encoders; while that run
+    is unfinished, the returned callable trains (or resumes) it."""
+    paths = init_paths(config)
+    spec = paths.get("vision", "")
+    if not spec or not perception.is_config_spec(spec):
+        return paths, None
+    stage, stage_config = perception.stage_dir(spec, config.data.cache_dir)
+    perception.check_fits(stage_config, model)
+    paths = {**paths, "vision": str(stage)}
+    steps = loop.finished_steps(stage)
+    if steps and steps[-1] >= stage_config.steps:
+        return paths, None
+    return paths, lambda: perception.ensure_stage(spec, config.data.cache_dir)
+
+
+def deferred_warm_start(config, model: UrbanVLAConfig, paths: dict[str, str]):
+    """``warm_start`` of a plan made when the run starts, after its perception stage is trained."""
+    def start(params, mesh):
+        return warm_start(init_plan(config, model, paths))(params, mesh)
+
+    return start
 
 
 def warm_start(init: pretrained.InitPlan):

@@ -1,0 +1,135 @@
+"""Open-loop trajectory error on held-out nav-app-route frames: the policy against the expert's labels.
+
+    python bench/open_loop.py --runs RUN [RUN ...] [--episodes 6] [--seed 10000] \
+        [--tasks pointnav,socialnav] [--splits test] [--behaviours expert,noisy_expert,drifting_expert] \
+        [--max-samples 768] [--json OUT]
+
+Held-out datasets (scenes ``seed ..``, 10,000 and up, used by no training or tuning) are collected
+once into the dataset cache: per (task, split, behaviour policy), ``--episodes`` episodes on nav-app
+routes, every step labelled with the expert's plan, so that the perturbed and drifting behaviours
+give recovery states. For each run it prints, on the same samples (nav-app routes as recorded, no
+HTL), the normalised trajectory MSE, the average and final waypoint errors (m) and the lateral
+error at the last waypoint (m), and the same with mid-grey camera frames: what the cameras carry.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from urbanvla_jax.data import collect, pipeline
+from urbanvla_jax.data import episodes as E
+from urbanvla_jax.models import heads
+from urbanvla_jax.models.urbanvla import UrbanVLA, navigation_keys
+from urbanvla_jax.policy import checkpoint as policy_checkpoint
+from urbanvla_jax.train import config as config_lib
+from urbanvla_jax.train import sft
+
+DEFAULT_CACHE = "~/.cache/urbanvla_jax/datasets"
+
+
+def heldout_datasets(tasks, splits, behaviours, episodes: int, seed: int, image_size: int,
+                     num_waypoints: int, cache_dir: str) -> dict[str, str]:
+    """``{"task/split/behaviour": dataset dir}``, collected into the cache when missing."""
+    out = {}
+    for task in tasks:
+        for split in splits:
+            for behaviour in behaviours:
+                config = collect.CollectConfig(
+                    task=task, split=split, episodes=episodes, out="-", policy=behaviour, seed=seed,
+                    batch_size=min(8, episodes), image_size=image_size, route_noise="app",
+                    num_waypoints=num_waypoints)
+                root = collect.cached(config, cache_dir, progress=False)
+                E.validate(root)
+                out[f"{task}/{split}/{behaviour}"] = root
+    return out
+
+
+def errors(prediction, target, scale) -> dict[str, np.ndarray]:
+    """Per-sample errors of (B, N, 3) normalised trajectories: mse, ade_m, fde_m, lateral_m (last waypoint)."""
+    p, t = heads.denormalize(prediction, scale), heads.denormalize(target, scale)
+    distance = jnp.linalg.norm(p[..., :2] - t[..., :2], axis=-1)
+    return {"mse": jnp.mean((prediction - target) ** 2, axis=(1, 2)), "ade_m": distance.mean(-1),
+            "fde_m": distance[:, -1], "lateral_m": jnp.abs(p[:, -1, 1] - t[:, -1, 1])}
+
+
+def evaluate_run(run: str, datasets: dict[str, str], max_samples: int, batch: int = 32) -> dict:
+    record, params, step = policy_checkpoint.restore(run, field="--runs")
+    config = config_lib.from_json((Path(run) / "config.json").read_text())
+    model = UrbanVLA(record.model)
+    keys = navigation_keys(record.model)
+    scale = tuple(record.model.trajectory_scale)
+
+    @jax.jit
+    def run_errors(inputs, target):
+        out = {}
+        for name, images in (("", inputs["images"]), ("grey_", jnp.full_like(inputs["images"], 128))):
+            prediction = model.apply({"params": params}, **{**inputs, "images": images},
+                                     method=UrbanVLA.navigate).trajectory
+            out.update({name + k: v for k, v in errors(prediction, target, scale).items()})
+        return out
+
+    result = {"run": run, "step": step}
+    for cell, root in datasets.items():
+        pipe = dataclasses.replace(
+            sft.pipeline_config(config, record.inputs, [root], tokenizer_json=record.tokenizer_json),
+            batch_size=batch, shuffle=False, num_epochs=1, htl_probability=0.0, roadbook_shift_m=0.0,
+            videoqa_batch_size=0)
+        parts: dict[str, list] = {}
+        count = 0
+        for b in pipeline.make_pipeline(pipe):
+            if count >= max_samples:
+                break
+            values = jax.device_get(run_errors({k: b[k] for k in keys}, b["trajectory"]))
+            for k, v in values.items():
+                parts.setdefault(k, []).append(np.asarray(v))
+            count += len(b["trajectory"])
+        result[cell] = {k: float(np.concatenate(v)[:max_samples].mean()) for k, v in parts.items()}
+        result[cell]["samples"] = min(count, max_samples)
+    return result
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", nargs="+", required=True)
+    parser.add_argument("--episodes", type=int, default=6)
+    parser.add_argument("--seed", type=int, default=10_000)
+    parser.add_argument("--tasks", default="pointnav,socialnav")
+    parser.add_argument("--splits", default="test")
+    parser.add_argument("--behaviours", default="expert,noisy_expert,drifting_expert")
+    parser.add_argument("--max-samples", type=int, default=768)
+    parser.add_argument("--cache-dir", default=DEFAULT_CACHE)
+    parser.add_argument("--json", default=None)
+    args = parser.parse_args(argv)
+    if args.seed < 10_000:
+        parser.error(f"--seed: held-out episodes start at 10,000, got {args.seed}")
+    record, _ = policy_checkpoint.read_record(args.runs[0], field="--runs")
+    datasets = heldout_datasets(args.tasks.split(","), args.splits.split(","), args.behaviours.split(","),
+                                args.episodes, args.seed, int(record.model.image_size[0]),
+                                record.model.num_waypoints, args.cache_dir)
+    header = ["run", "cell", "samples", "MSE", "ADE m", "FDE m", "lateral m", "grey: FDE m", "grey: lateral m"]
+    print("| " + " | ".join(header) + " |\n|" + "---|" * len(header), flush=True)
+    results = {}
+    for run in args.runs:
+        result = evaluate_run(run, datasets, args.max_samples)
+        results[run] = result
+        cells = [c for c in result if "/" in c]
+        mean = {k: float(np.mean([result[c][k] for c in cells])) for k in result[cells[0]] if k != "samples"}
+        for cell in [*cells, "mean"]:
+            r = mean if cell == "mean" else result[cell]
+            samples = sum(result[c]["samples"] for c in cells) if cell == "mean" else r["samples"]
+            print(f"| {run} | {cell} | {samples} | {r['mse']:.4f} | {r['ade_m']:.3f} | {r['fde_m']:.3f} | "
+                  f"{r['lateral_m']:.3f} | {r['grey_fde_m']:.3f} | {r['grey_lateral_m']:.3f} |", flush=True)
+        result["mean"] = mean
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2))
+    return results
+
+
+if __name__ == "__main__":
+    main()
