@@ -48,7 +48,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
                 # the patch log depth, MSE of the normalised walkway geometry.
                 "semantic": 1.0,
                 "depth": 1.0,
-                "geometry": 1.0,
+                "geometry": 3.0,
             },
             "data": {
                 # data.perception.FrameConfig: scenes are episodes of the train split (seeds
@@ -61,8 +61,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
                 "heading_rad": 0.6,           # heading off the route, uniform in +-
                 "corner_fraction": 0.3,       # share of frames within corner_window_m of a corner
                 "corner_window_m": 8.0,
-                "read_threads": 2,
-                "prefetch_buffer": 4,
+                "read_threads": 0,
+                "prefetch_buffer": 0,
             },
             "steps": steps,
             "batch_size": batch,              # frames (of all cameras) per step

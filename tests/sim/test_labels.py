@@ -171,6 +171,14 @@ def test_walkway_corner_distance_and_heading_ahead():
     np.testing.assert_allclose(labels[1, 0], 0.0, atol=1e-6)
 
 
+def test_heading_turns_smoothly_through_a_corner():
+    """At the vertex of a right-angle corner the route's direction is the chord's: pi/4 with a
+    2 m window ((28, 0) -> (30, 2)); 2 m or more from the vertex it is the leg's own."""
+    route = _route([(0.0, 0.0), (30.0, 0.0), (30.0, 30.0)])
+    np.testing.assert_allclose(walkway.heading_at(route, [27.0, 30.0, 33.0], 2.0), [0.0, math.pi / 4, math.pi / 2],
+                               atol=1e-9)
+
+
 @pytest.mark.parametrize("road_y, side", [(-4.0, -1.0), (4.0, 1.0)])
 def test_road_side(road_y, side):
     semantic = np.full((SIZE, SIZE), Semantic.SIDEWALK, np.uint8)

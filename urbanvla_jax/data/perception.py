@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from urbanvla_jax import geometry
 from urbanvla_jax.data.pipeline import ProcessBlocks
 from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import render as render_lib
@@ -128,8 +129,8 @@ def sample_poses(scene: Scene, config: FrameConfig, rng: np.random.Generator, co
         around = route.corner_arc[rng.integers(len(route.corner_arc), size=count)]
         s = np.where(near, around + rng.uniform(-config.corner_window_m, config.corner_window_m, count), s)
     s = np.clip(s, 0.0, route.length_m)
-    on_route = np.asarray(route_xy_at(route, s))
-    direction = walkway_lib._heading_at(route, s)
+    on_route = geometry.interpolate(route.xy, s, route.arc)
+    direction = walkway_lib.heading_at(route, s, walkway_lib.WalkwayConfig().heading_window_m)
     normal = np.stack([-np.sin(direction), np.cos(direction)], -1)
     lateral = rng.uniform(-config.lateral_m, config.lateral_m, count)
     xy = on_route + lateral[:, None] * normal
@@ -142,13 +143,6 @@ def sample_poses(scene: Scene, config: FrameConfig, rng: np.random.Generator, co
     xy = np.where(_building(scene.world, xy)[:, None], on_route, xy)
     yaw = direction + rng.uniform(-config.heading_rad, config.heading_rad, count)
     return np.concatenate([xy, yaw[:, None]], -1).astype(np.float32)
-
-
-def route_xy_at(route: walkway_lib.ReferenceRoute, s: np.ndarray) -> np.ndarray:
-    """Points (..., 2) of the route at arc positions ``s`` (...,) m."""
-    x = np.interp(s, route.arc, route.xy[:, 0])
-    y = np.interp(s, route.arc, route.xy[:, 1])
-    return np.stack([x, y], -1)
 
 
 @functools.partial(jax.jit, static_argnames=("camera", "grid"))

@@ -7,7 +7,9 @@ in the robot's egocentric frame (x forward, y left):
 * ``lateral_m``: the signed lateral offset of the route's closest point (m, + = the route is to
   the robot's left);
 * ``heading_rad``: the route's direction there relative to the robot's yaw (rad, + = the route
-  points to the left of where the robot faces);
+  points to the left of where the robot faces); the direction is that of the chord between the
+  route points ``heading_window_m`` before and after, so that it turns smoothly through a corner
+  instead of jumping at its vertex;
 * ``lateral_ahead_m`` / ``heading_ahead_rad``: the same for the route point ``ahead_m`` further
   along the route;
 * ``corner_m``: the distance along the route to its next corner (``route.corners``), capped at
@@ -36,12 +38,13 @@ class WalkwayConfig:
     """How far ahead the second route point lies, the corner-distance cap and the road search (m)."""
 
     ahead_m: float = 4.0
+    heading_window_m: float = 2.0
     corner_cap_m: float = 30.0
     road_search_m: float = 15.0
     road_search_step_m: float = 0.25
 
     def __post_init__(self):
-        for name in ("ahead_m", "corner_cap_m", "road_search_m", "road_search_step_m"):
+        for name in ("ahead_m", "heading_window_m", "corner_cap_m", "road_search_m", "road_search_step_m"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ValueError(f"WalkwayConfig.{name}: expected a positive finite number, got {value!r}")
@@ -67,10 +70,13 @@ class ReferenceRoute:
         return float(self.arc[-1])
 
 
-def _heading_at(route: ReferenceRoute, s: np.ndarray) -> np.ndarray:
-    """Direction (rad) of the route segment that contains arc position ``s`` (...,)."""
-    seg = np.clip(np.searchsorted(route.arc, s, side="right") - 1, 0, len(route.arc) - 2)
-    d = route.xy[seg + 1] - route.xy[seg]
+def heading_at(route: ReferenceRoute, s, window_m: float) -> np.ndarray:
+    """Direction (rad) of the route at arc positions ``s`` (...,): of the chord from ``s - window_m``
+    to ``s + window_m`` (clipped to the route)."""
+    s = np.asarray(s, np.float64)
+    a = geometry.interpolate(route.xy, np.clip(s - window_m, 0.0, route.length_m), route.arc)
+    b = geometry.interpolate(route.xy, np.clip(s + window_m, 0.0, route.length_m), route.arc)
+    d = b - a
     return np.arctan2(d[..., 1], d[..., 0])
 
 
@@ -116,14 +122,14 @@ def walkway_geometry(world: World, route: ReferenceRoute, poses,
         d = points - poses[:, :2]
         return -s * d[:, 0] + c * d[:, 1]
 
-    heading_here = _heading_at(route, s_here)
+    heading_here = heading_at(route, s_here, config.heading_window_m)
     upcoming = route.corner_arc[None, :] > s_here[:, None] + 1e-6
     corner = np.where(upcoming, route.corner_arc[None, :] - s_here[:, None], np.inf).min(-1, initial=np.inf)
     labels = np.stack([
         lateral(here.closest),
         geometry.wrap_angle(heading_here - yaw),
         lateral(ahead_xy),
-        geometry.wrap_angle(_heading_at(route, s_ahead) - yaw),
+        geometry.wrap_angle(heading_at(route, s_ahead, config.heading_window_m) - yaw),
         np.minimum(corner, config.corner_cap_m),
         road_side(world, here.closest, heading_here, config),
     ], -1)
