@@ -9,7 +9,9 @@ once into the dataset cache: per (task, split, behaviour policy), ``--episodes``
 routes, every step labelled with the expert's plan, so that the perturbed and drifting behaviours
 give recovery states. For each run it prints, on the same samples (nav-app routes as recorded, no
 HTL), the normalised trajectory MSE, the average and final waypoint errors (m) and the lateral
-error at the last waypoint (m), and the same with mid-grey camera frames: what the cameras carry.
+error at the last waypoint (m), and the same with mid-grey camera frames (what the cameras carry)
+and for blind pure pursuit of the sample's roadbook (``sim.route_follower``: what the blind
+follower would do). A policy that uses its eyes has clearly smaller errors than both.
 """
 from __future__ import annotations
 
@@ -27,6 +29,7 @@ from urbanvla_jax.data import episodes as E
 from urbanvla_jax.models import heads
 from urbanvla_jax.models.urbanvla import UrbanVLA, navigation_keys
 from urbanvla_jax.policy import checkpoint as policy_checkpoint
+from urbanvla_jax.sim.route_follower import route_follower_trajectory
 from urbanvla_jax.train import config as config_lib
 from urbanvla_jax.train import sft
 
@@ -58,6 +61,13 @@ def errors(prediction, target, scale) -> dict[str, np.ndarray]:
             "fde_m": distance[:, -1], "lateral_m": jnp.abs(p[:, -1, 1] - t[:, -1, 1])}
 
 
+def follower(roadbook, num_waypoints: int):
+    """(B, N, 3) egocentric trajectories of blind pure pursuit along roadbooks (B, R, 2) m."""
+    plan = lambda route: route_follower_trajectory(  # noqa: E731
+        jnp.zeros(3), route, jnp.int32(route.shape[0]), num_waypoints=num_waypoints)
+    return jax.vmap(plan)(roadbook)
+
+
 def evaluate_run(run: str, datasets: dict[str, str], max_samples: int, batch: int = 32) -> dict:
     record, params, step = policy_checkpoint.restore(run, field="--runs")
     config = config_lib.from_json((Path(run) / "config.json").read_text())
@@ -66,12 +76,14 @@ def evaluate_run(run: str, datasets: dict[str, str], max_samples: int, batch: in
     scale = tuple(record.model.trajectory_scale)
 
     @jax.jit
-    def run_errors(inputs, target):
+    def run_errors(inputs, roadbook, target):
         out = {}
         for name, images in (("", inputs["images"]), ("grey_", jnp.full_like(inputs["images"], 128))):
             prediction = model.apply({"params": params}, **{**inputs, "images": images},
                                      method=UrbanVLA.navigate).trajectory
             out.update({name + k: v for k, v in errors(prediction, target, scale).items()})
+        out.update({"follower_" + k: v for k, v in errors(
+            heads.normalize(follower(roadbook, target.shape[1]), scale), target, scale).items()})
         return out
 
     result = {"run": run, "step": step}
@@ -85,7 +97,7 @@ def evaluate_run(run: str, datasets: dict[str, str], max_samples: int, batch: in
         for b in pipeline.make_pipeline(pipe):
             if count >= max_samples:
                 break
-            values = jax.device_get(run_errors({k: b[k] for k in keys}, b["trajectory"]))
+            values = jax.device_get(run_errors({k: b[k] for k in keys}, b["roadbook"], b["trajectory"]))
             for k, v in values.items():
                 parts.setdefault(k, []).append(np.asarray(v))
             count += len(b["trajectory"])
@@ -112,7 +124,8 @@ def main(argv=None) -> dict:
     datasets = heldout_datasets(args.tasks.split(","), args.splits.split(","), args.behaviours.split(","),
                                 args.episodes, args.seed, int(record.model.image_size[0]),
                                 record.model.num_waypoints, args.cache_dir)
-    header = ["run", "cell", "samples", "MSE", "ADE m", "FDE m", "lateral m", "grey: FDE m", "grey: lateral m"]
+    header = ["run", "cell", "samples", "MSE", "ADE m", "FDE m", "lateral m", "grey: FDE m", "grey: lateral m",
+              "pure pursuit: FDE m", "pure pursuit: lateral m"]
     print("| " + " | ".join(header) + " |\n|" + "---|" * len(header), flush=True)
     results = {}
     for run in args.runs:
@@ -124,7 +137,8 @@ def main(argv=None) -> dict:
             r = mean if cell == "mean" else result[cell]
             samples = sum(result[c]["samples"] for c in cells) if cell == "mean" else r["samples"]
             print(f"| {run} | {cell} | {samples} | {r['mse']:.4f} | {r['ade_m']:.3f} | {r['fde_m']:.3f} | "
-                  f"{r['lateral_m']:.3f} | {r['grey_fde_m']:.3f} | {r['grey_lateral_m']:.3f} |", flush=True)
+                  f"{r['lateral_m']:.3f} | {r['grey_fde_m']:.3f} | {r['grey_lateral_m']:.3f} | "
+                  f"{r['follower_fde_m']:.3f} | {r['follower_lateral_m']:.3f} |", flush=True)
         result["mean"] = mean
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))

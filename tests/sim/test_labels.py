@@ -1,38 +1,21 @@
 """Privileged labels against closed forms: pixel classes and depth of hand-built scenes, and the
 walkway geometry of routes with a known offset, heading, corner and road side."""
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from urbanvla_jax.sim import walkway
-from urbanvla_jax.sim import world as W
 from urbanvla_jax.sim.render import CameraConfig, PixelClass, render_cameras, render_labelled
-from urbanvla_jax.sim.world import OBJECT_CATEGORIES, Semantic
+from urbanvla_jax.sim.world import Semantic
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_render import RES, SIZE, _world  # noqa: E402  (the renderer tests' hand-made worlds)
 
 CAM = CameraConfig(height=32, width=32)
-RES = 0.25
-SIZE = 200                      # 50 m x 50 m raster centred on the origin
 FRONT = 0
-
-
-def _world(semantic=None, objects=()):
-    """Hand-made World centred on (0, 0); objects: (x, y, radius, height, category)."""
-    if semantic is None:
-        semantic = np.full((SIZE, SIZE), Semantic.SIDEWALK, np.uint8)
-    k = max(4, len(objects))
-    xy, size = np.zeros((k, 2), np.float32), np.zeros((k, 2), np.float32)
-    height, category, valid = np.zeros(k, np.float32), np.zeros(k, np.int32), np.zeros(k, bool)
-    for n, (x, y, r, h, cat) in enumerate(objects):
-        xy[n], size[n], height[n] = (x, y), (r, r), h
-        category[n], valid[n] = OBJECT_CATEGORIES.index(cat), True
-    facade = np.zeros((SIZE, SIZE, 3), np.uint8)
-    facade[semantic == Semantic.BUILDING] = (150, 60, 40)
-    return W.World(
-        semantic=semantic, zone=np.zeros((SIZE, SIZE), np.uint8), facade_color=facade,
-        origin=np.array([-SIZE * RES / 2] * 2, np.float32), resolution=np.array(RES, np.float32),
-        object_xy=xy, object_size=size, object_height=height,
-        object_shape=np.zeros(k, np.int32), object_category=category, object_valid=valid)
 
 
 def _labelled(world, pose=(0.0, 0.0, 0.0), peds=np.zeros((0, 2)), config=CAM):

@@ -112,12 +112,9 @@ def make_scene(config: FrameConfig, index: int) -> Scene:
 
 
 def _building(world: world_lib.World, xy: np.ndarray) -> np.ndarray:
-    semantic = np.asarray(world.semantic)
-    hr, wr = semantic.shape
-    rel = (xy - np.asarray(world.origin)) / float(world.resolution)
-    j, i = np.floor(rel[..., 0]).astype(int), np.floor(rel[..., 1]).astype(int)
-    inside = (i >= 0) & (i < hr) & (j >= 0) & (j < wr)
-    return ~inside | (semantic[np.clip(i, 0, hr - 1), np.clip(j, 0, wr - 1)] == world_lib.Semantic.BUILDING)
+    """(...,) bool: points (..., 2) m inside a building or off the raster."""
+    semantic, inside = world_lib.semantic_at_points(world, xy)
+    return ~inside | (semantic == world_lib.Semantic.BUILDING)
 
 
 def sample_poses(scene: Scene, config: FrameConfig, rng: np.random.Generator, count: int) -> np.ndarray:

@@ -27,7 +27,7 @@ import numpy as np
 
 from urbanvla_jax import geometry
 from urbanvla_jax.route import corners as corners_lib
-from urbanvla_jax.sim.world import Semantic, World
+from urbanvla_jax.sim.world import Semantic, World, semantic_at_points
 
 GEOMETRY_FIELDS = ("lateral_m", "heading_rad", "lateral_ahead_m", "heading_ahead_rad", "corner_m", "road_side")
 NUM_GEOMETRY = len(GEOMETRY_FIELDS)
@@ -87,16 +87,9 @@ def road_side(world: World, xy, direction, config: WalkwayConfig = WalkwayConfig
     direction = np.asarray(direction, np.float64)
     normal = np.stack([-np.sin(direction), np.cos(direction)], -1)              # left of the route
     steps = np.arange(config.road_search_step_m, config.road_search_m + 1e-9, config.road_search_step_m)
-    semantic = np.asarray(world.semantic)
-    hr, wr = semantic.shape
-    origin, res = np.asarray(world.origin, np.float64), float(world.resolution)
 
     def first_road(sign: float) -> np.ndarray:
-        pts = xy[..., None, :] + sign * steps[:, None] * normal[..., None, :]    # (..., S, 2)
-        j = np.floor((pts[..., 0] - origin[0]) / res).astype(int)
-        i = np.floor((pts[..., 1] - origin[1]) / res).astype(int)
-        inside = (i >= 0) & (i < hr) & (j >= 0) & (j < wr)
-        cls = semantic[np.clip(i, 0, hr - 1), np.clip(j, 0, wr - 1)]
+        cls, inside = semantic_at_points(world, xy[..., None, :] + sign * steps[:, None] * normal[..., None, :])
         road = inside & ((cls == Semantic.ROAD) | (cls == Semantic.LANE_MARKING))
         return np.where(road.any(-1), steps[np.argmax(road, -1)], np.inf)
 

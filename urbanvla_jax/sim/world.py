@@ -714,14 +714,19 @@ def segment_walkable(world: World, a, b, step_m: float = 0.1) -> bool:
     return bool(points_walkable(world, pts).all())
 
 
+def semantic_at_points(world: World, xy) -> tuple[np.ndarray, np.ndarray]:
+    """(Semantic class (...,) uint8, inside the raster (...,) bool) of points (..., 2) m; points
+    off the raster read the nearest edge cell."""
+    xy = np.asarray(xy, np.float64)
+    ij = np.floor((xy - np.asarray(world.origin, np.float64)) / float(world.resolution)).astype(np.int64)
+    hr, wr = world.semantic.shape
+    inside = (ij[..., 0] >= 0) & (ij[..., 0] < wr) & (ij[..., 1] >= 0) & (ij[..., 1] < hr)
+    return np.asarray(world.semantic)[np.clip(ij[..., 1], 0, hr - 1), np.clip(ij[..., 0], 0, wr - 1)], inside
+
+
 def points_walkable(world: World, xy) -> np.ndarray:
     """(N,) bool: points (N, 2) m lie on paved walkable cells (False off the raster)."""
-    xy = np.asarray(xy, np.float64)
-    res = float(world.resolution)
-    ij = np.floor((xy - np.asarray(world.origin)) / res).astype(np.int64)
-    hr, wr = world.semantic.shape
-    inside = (ij[:, 0] >= 0) & (ij[:, 0] < wr) & (ij[:, 1] >= 0) & (ij[:, 1] < hr)
-    sem = np.asarray(world.semantic)[np.clip(ij[:, 1], 0, hr - 1), np.clip(ij[:, 0], 0, wr - 1)]
+    sem, inside = semantic_at_points(world, xy)
     return inside & walkable_mask(sem)
 
 
