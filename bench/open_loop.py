@@ -1,11 +1,13 @@
 """Open-loop trajectory error on held-out nav-app-route frames: the policy against the expert's labels.
 
-    python bench/open_loop.py --runs RUN [RUN ...] [--episodes 6] [--seed 10000] \
+    python bench/open_loop.py --runs RUN [RUN ...] [--episodes 6] [--collect-seed 1] \
         [--tasks pointnav,socialnav] [--splits test] [--behaviours expert,noisy_expert,drifting_expert] \
         [--max-samples 768] [--json OUT]
 
-Held-out datasets (scenes ``seed ..``, 10,000 and up, used by no training or tuning) are collected
-once into the dataset cache: per (task, split, behaviour policy), ``--episodes`` episodes on nav-app
+Held-out datasets are collected once into the dataset cache, on worlds of the held-out splits: per
+(task, split, behaviour policy), ``--episodes`` episodes of collection seed ``--collect-seed`` (episode
+seeds ``100,000 * collect_seed ..``: 1 and up give seeds above 10,000, for reported numbers; 0 gives
+development seeds, for choosing a recipe) on nav-app
 routes, every step labelled with the expert's plan, so that the perturbed and drifting behaviours
 give recovery states. For each run it prints, on the same samples (nav-app routes as recorded, no
 HTL), the normalised trajectory MSE, the average and final waypoint errors (m) and the lateral
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 from pathlib import Path
 
@@ -36,7 +39,7 @@ from urbanvla_jax.train import sft
 DEFAULT_CACHE = "~/.cache/urbanvla_jax/datasets"
 
 
-def heldout_datasets(tasks, splits, behaviours, episodes: int, seed: int, image_size: int,
+def heldout_datasets(tasks, splits, behaviours, episodes: int, collect_seed: int, image_size: int,
                      num_waypoints: int, cache_dir: str) -> dict[str, str]:
     """``{"task/split/behaviour": dataset dir}``, collected into the cache when missing."""
     out = {}
@@ -44,7 +47,7 @@ def heldout_datasets(tasks, splits, behaviours, episodes: int, seed: int, image_
         for split in splits:
             for behaviour in behaviours:
                 config = collect.CollectConfig(
-                    task=task, split=split, episodes=episodes, out="-", policy=behaviour, seed=seed,
+                    task=task, split=split, episodes=episodes, out="-", policy=behaviour, seed=collect_seed,
                     batch_size=min(8, episodes), image_size=image_size, route_noise="app",
                     num_waypoints=num_waypoints)
                 root = collect.cached(config, cache_dir, progress=False)
@@ -68,15 +71,15 @@ def follower(roadbook, num_waypoints: int):
     return jax.vmap(plan)(roadbook)
 
 
-def evaluate_run(run: str, datasets: dict[str, str], max_samples: int, batch: int = 32) -> dict:
-    record, params, step = policy_checkpoint.restore(run, field="--runs")
-    config = config_lib.from_json((Path(run) / "config.json").read_text())
-    model = UrbanVLA(record.model)
-    keys = navigation_keys(record.model)
-    scale = tuple(record.model.trajectory_scale)
+@functools.lru_cache
+def errors_fn(model_config):
+    """Jitted ``(params, inputs, roadbook, target) -> per-sample errors`` of a model (one compile
+    serves every run of the same model)."""
+    model = UrbanVLA(model_config)
+    scale = tuple(model_config.trajectory_scale)
 
     @jax.jit
-    def run_errors(inputs, roadbook, target):
+    def run_errors(params, inputs, roadbook, target):
         out = {}
         for name, images in (("", inputs["images"]), ("grey_", jnp.full_like(inputs["images"], 128))):
             prediction = model.apply({"params": params}, **{**inputs, "images": images},
@@ -85,6 +88,15 @@ def evaluate_run(run: str, datasets: dict[str, str], max_samples: int, batch: in
         out.update({"follower_" + k: v for k, v in errors(
             heads.normalize(follower(roadbook, target.shape[1]), scale), target, scale).items()})
         return out
+
+    return run_errors
+
+
+def evaluate_run(run: str, datasets: dict[str, str], max_samples: int, batch: int = 32) -> dict:
+    record, params, step = policy_checkpoint.restore(run, field="--runs")
+    config = config_lib.from_json((Path(run) / "config.json").read_text())
+    keys = navigation_keys(record.model)
+    run_errors = errors_fn(record.model)
 
     result = {"run": run, "step": step}
     for cell, root in datasets.items():
@@ -97,7 +109,7 @@ def evaluate_run(run: str, datasets: dict[str, str], max_samples: int, batch: in
         for b in pipeline.make_pipeline(pipe):
             if count >= max_samples:
                 break
-            values = jax.device_get(run_errors({k: b[k] for k in keys}, b["roadbook"], b["trajectory"]))
+            values = jax.device_get(run_errors(params, {k: b[k] for k in keys}, b["roadbook"], b["trajectory"]))
             for k, v in values.items():
                 parts.setdefault(k, []).append(np.asarray(v))
             count += len(b["trajectory"])
@@ -110,7 +122,7 @@ def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", nargs="+", required=True)
     parser.add_argument("--episodes", type=int, default=6)
-    parser.add_argument("--seed", type=int, default=10_000)
+    parser.add_argument("--collect-seed", type=int, default=1)
     parser.add_argument("--tasks", default="pointnav,socialnav")
     parser.add_argument("--splits", default="test")
     parser.add_argument("--behaviours", default="expert,noisy_expert,drifting_expert")
@@ -118,11 +130,11 @@ def main(argv=None) -> dict:
     parser.add_argument("--cache-dir", default=DEFAULT_CACHE)
     parser.add_argument("--json", default=None)
     args = parser.parse_args(argv)
-    if args.seed < 10_000:
-        parser.error(f"--seed: held-out episodes start at 10,000, got {args.seed}")
+    if args.collect_seed < 0:
+        parser.error(f"--collect-seed: expected >= 0, got {args.collect_seed}")
     record, _ = policy_checkpoint.read_record(args.runs[0], field="--runs")
     datasets = heldout_datasets(args.tasks.split(","), args.splits.split(","), args.behaviours.split(","),
-                                args.episodes, args.seed, int(record.model.image_size[0]),
+                                args.episodes, args.collect_seed, int(record.model.image_size[0]),
                                 record.model.num_waypoints, args.cache_dir)
     header = ["run", "cell", "samples", "MSE", "ADE m", "FDE m", "lateral m", "grey: FDE m", "grey: lateral m",
               "pure pursuit: FDE m", "pure pursuit: lateral m"]

@@ -10,8 +10,8 @@ frames, it prints per held-out split (scenes ``seed ..``, 10,000 and up: used by
 tuning) patch semantic accuracy, walkable-vs-not IoU, depth AbsRel and the walkway probe's
 lateral-offset and heading MAE (``train.probe``: ridge fitted on train-split frames), beside the
 MAE of predicting the fit frames' mean. Then the stage's cost: frames rendered per second with
-labels, frames trained per second (a short timed run of the stage's step) and the run's wall
-time (its first to last file).
+labels (one thread, scenes already built) and frames trained per second (a short timed run of the
+stage's step on prepared batches), and the training time they imply for the run's steps.
 """
 from __future__ import annotations
 
@@ -39,9 +39,9 @@ def _row(name: str, split: str, scores: dict) -> str:
 def _stage_cost(config, steps: int = 10) -> dict:
     """Frames/s of the labelled renderer and of the stage's train step (batches prepared first)."""
     source = perception.frame_source(config, seed=config.seed + 7)
-    source.frames(1)                                     # scene pool and compile
+    source.frames(8)                                     # the groups' scenes and the compile
     start = time.perf_counter()
-    frames = source.frames(8, start=1)
+    source.frames(8)
     render = 8 * config.data.frames_per_group / (time.perf_counter() - start)
     task = perception.make_task(config, make_data=lambda: None)
     batch_size = int(config.batch_size)
@@ -58,14 +58,9 @@ def _stage_cost(config, steps: int = 10) -> dict:
             state, metrics = step(state, batch)
         jax.block_until_ready(metrics)
         train = steps * batch_size / (time.perf_counter() - start)
-    del frames
-    return {"render_frames_per_s": render, "train_frames_per_s": train}
-
-
-def _wall_time(run: Path) -> float:
-    files = [p for p in run.rglob("*") if p.is_file()]
-    times = [p.stat().st_mtime for p in files]
-    return max(times) - min(p.stat().st_mtime for p in files if p.name in ("run.json", "config.json"))
+    frames = config.steps * batch_size
+    return {"render_frames_per_s": render, "train_frames_per_s": train,
+            "implied_stage_s": frames / train + frames / render}
 
 
 def main(argv=None) -> dict:
@@ -110,12 +105,12 @@ def main(argv=None) -> dict:
         results[f"(d) perception, grey frames/{split}"] = scores
         print(_row("(d) perception, grey frames", split, scores), flush=True)
     cost = _stage_cost(config)
-    cost["run_wall_s"] = _wall_time(run)
     cost["images_per_frame"] = model.num_cameras
     results["cost"] = cost
     print(f"\nlabelled rendering {cost['render_frames_per_s']:.0f} frames/s; training "
           f"{cost['train_frames_per_s']:.0f} frames/s ({cost['train_frames_per_s'] * model.num_cameras:.0f} images/s); "
-          f"the run took {cost['run_wall_s']:.0f} s")
+          f"{config.steps} steps of {config.batch_size} frames: {cost['implied_stage_s']:.0f} s of rendering and "
+          f"training (plus scene generation, compilation and the final probe)")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
     return results
