@@ -1,7 +1,8 @@
 """Supervised fine-tuning (paper §III-C, "SFT"): trajectory MSE + VideoQA cross-entropy.
 
 ``get_config(arg)`` with ``arg`` in ``tiny`` (tests, CI: under a minute), ``small`` (default:
-one CPU machine, about 30 minutes end to end) or ``navfom7b`` (pods: Qwen2-7B + DINOv2-L +
+one CPU machine, about 35 minutes end to end from an empty cache, the perception stage about 7 of
+them) or ``navfom7b`` (pods: Qwen2-7B + DINOv2-L +
 SigLIP-so400m, vision encoders frozen as in the base model's recipe).
 
     python -m urbanvla_jax.train --config configs/sft.py[:tiny|small|navfom7b] \
@@ -31,8 +32,11 @@ def _optimizer(size: str) -> ml_collections.ConfigDict:
             "eps": 1e-8,
             "clip_norm": clip,                # global-norm clipping over the trainable params
             # (regex, multiplier) pairs on param paths; first match wins, others use 1.0.
-            # Modules new on top of the pretrained NavFoM backbone learn faster there.
-            "lr_multipliers": ((NEW_MODULES, 10.0),) if size == "navfom7b" else (),
+            # Modules new on top of the pretrained NavFoM backbone learn faster there; small's
+            # encoders, from the perception stage, are fine-tuned at a tenth of the rate (as good
+            # as frozen on the development frames and a little better held out: BENCHMARKS
+            # "Perception pretraining").
+            "lr_multipliers": {"navfom7b": ((NEW_MODULES, 10.0),), "small": ((VISION_ENCODERS, 0.1),)}.get(size, ()),
             # Params whose path matches one of these get no update and no optimizer state
             # (vision encoders frozen for navfom7b, as in the base model's recipe).
             "freeze": (VALUE_HEADS, VISION_ENCODERS) if size == "navfom7b" else (VALUE_HEADS,),

@@ -84,7 +84,7 @@ def perception_loss(params, model: PerceptionModel, batch: dict, weights: dict[s
     semantic = -jnp.mean(jnp.sum(batch["semantic"] * log_p, axis=-1))
     depth = jnp.mean(jnp.abs(out["log_depth"] - batch["log_depth"]))
     scale = jnp.asarray(GEOMETRY_SCALE, jnp.float32)
-    geometry = jnp.mean(((out["geometry"] - batch["geometry"] / scale)) ** 2)
+    geometry = jnp.mean((out["geometry"] - batch["geometry"] / scale) ** 2)
     loss = weights["semantic"] * semantic + weights["depth"] * depth + weights["geometry"] * geometry
     error = jnp.abs(out["geometry"] * scale - batch["geometry"])
     accuracy = jnp.mean(jnp.argmax(out["semantic_logits"], -1) == jnp.argmax(batch["semantic"], -1))
@@ -108,6 +108,17 @@ def make_step(model: PerceptionModel, tx: optax.GradientTransformation, weights:
     return step
 
 
+CURVES = ("loss", "semantic_ce", "depth_l1", "geometry_mse", "lateral_mae_m", "heading_mae_rad")
+EVAL_COUNTS = ("train_groups", "heldout_groups", "heldout_scenes")
+
+
+def _check_eval(config) -> None:
+    for key in EVAL_COUNTS:
+        value = config.eval[key]
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"config.eval.{key}: expected an integer >= 1, got {value!r}")
+
+
 def _weights(config) -> dict[str, float]:
     weights = {k: float(config.loss[k]) for k in ("semantic", "depth", "geometry")}
     bad = {k: v for k, v in weights.items() if not (np.isfinite(v) and v >= 0)}
@@ -120,17 +131,20 @@ def make_task(config, make_data: Callable[[], Any] | None = None) -> loop.Task:
     """The perception job of ``config`` for ``loop.train``."""
     model = make_model(config)
     weights = _weights(config)
+    _check_eval(config)
     image_size = tuple(model_config(config).image_size)
     tx = optim.make_optimizer(config.optimizer, config.steps)
     schedule = optim.learning_rate(config.optimizer, config.steps)
+    source = frame_source(config)            # validates the frame settings before anything runs
+    if config.batch_size % config.data.frames_per_group:
+        raise ValueError(f"config.batch_size: expected a multiple of data.frames_per_group "
+                         f"({config.data.frames_per_group}), got {config.batch_size}")
     if make_data is None:
-        source = frame_source(config)
         make_data = lambda: iter(frames_lib.make_stream(  # noqa: E731
             source, config.batch_size, read_threads=config.data.read_threads,
             prefetch_buffer=config.data.prefetch_buffer))
     v = model.vision
-    images = model.num_cameras
-    per_frame = images * (flops.vit_forward_flops(v.dinov2, v.dinov2_image_size)
+    per_frame = model.num_cameras * (flops.vit_forward_flops(v.dinov2, v.dinov2_image_size)
                           + flops.vit_forward_flops(v.siglip, v.siglip_image_size))
     return loop.Task(
         init_params=lambda rng: init_params(model, rng, image_size),
@@ -139,6 +153,7 @@ def make_task(config, make_data: Callable[[], Any] | None = None) -> loop.Task:
         make_data=make_data,
         freeze=tuple(config.optimizer.freeze),
         flops_per_sample=3 * per_frame,
+        curves=CURVES,
     )
 
 
