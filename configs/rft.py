@@ -29,7 +29,6 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     config = sft.get_config(size)
     config.unlock()
     config.name = "rft" if size == sft.DEFAULT_SIZE else f"rft_{size}"
-    config.init.vision = ""          # the encoders come with the SFT run
     config.task = "rft"
     # SFT run whose latest checkpoint initialises the model ("" = from scratch, for tests).
     config.init_from = "runs/sft" if size == sft.DEFAULT_SIZE else f"runs/sft_{size}"

@@ -1,8 +1,7 @@
 """Supervised fine-tuning (paper §III-C, "SFT"): trajectory MSE + VideoQA cross-entropy.
 
 ``get_config(arg)`` with ``arg`` in ``tiny`` (tests, CI: under a minute), ``small`` (default:
-one CPU machine, about 35 minutes end to end from an empty cache, the perception stage about 7 of
-them) or ``navfom7b`` (pods: Qwen2-7B + DINOv2-L +
+one CPU machine, about 30 minutes end to end) or ``navfom7b`` (pods: Qwen2-7B + DINOv2-L +
 SigLIP-so400m, vision encoders frozen as in the base model's recipe).
 
     python -m urbanvla_jax.train --config configs/sft.py[:tiny|small|navfom7b] \
@@ -32,11 +31,10 @@ def _optimizer(size: str) -> ml_collections.ConfigDict:
             "eps": 1e-8,
             "clip_norm": clip,                # global-norm clipping over the trainable params
             # (regex, multiplier) pairs on param paths; first match wins, others use 1.0.
-            # Modules new on top of the pretrained NavFoM backbone learn faster there; small's
-            # encoders, from the perception stage, are fine-tuned at a tenth of the rate (as good
-            # as frozen on the development frames and a little better held out: BENCHMARKS
-            # "Perception pretraining").
-            "lr_multipliers": {"navfom7b": ((NEW_MODULES, 10.0),), "small": ((VISION_ENCODERS, 0.1),)}.get(size, ()),
+            # Modules new on top of the pretrained NavFoM backbone learn faster there. With
+            # init.vision, ((VISION_ENCODERS, 0.1),) fine-tunes the perception stage's encoders at
+            # a tenth of the rate (BENCHMARKS "Perception pretraining").
+            "lr_multipliers": ((NEW_MODULES, 10.0),) if size == "navfom7b" else (),
             # Params whose path matches one of these get no update and no optimizer state
             # (vision encoders frozen for navfom7b, as in the base model's recipe).
             "freeze": (VALUE_HEADS, VISION_ENCODERS) if size == "navfom7b" else (VALUE_HEADS,),
@@ -123,9 +121,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
             # urbanvla: another run's directory (all of its params). The tokenizer follows init.llm.
             # vision: the encoders of a perception run (train.perception): its directory, or a
             # config such as "perception.py:small", whose run is trained first (or reused from
-            # the cache beside data.cache_dir) and then initialises both ViT towers.
-            "init": {"llm": "", "vision": "perception.py:small" if size == "small" else "", "dinov2": "",
-                     "siglip": "", "urbanvla": ""},
+            # the cache beside data.cache_dir) and then initialises both ViT towers. Not the
+            # default: SFT from them has a lower open-loop error but did worse in closed loop
+            # (BENCHMARKS "Perception pretraining").
+            "init": {"llm": "", "vision": "", "dinov2": "", "siglip": "", "urbanvla": ""},
             # Mesh axis sizes; one may be -1 (filled with the remaining devices).
             "mesh": {"data": -1, "fsdp": 1, "tensor": 1}
             if size != "navfom7b"
