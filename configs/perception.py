@@ -2,9 +2,9 @@
 
 Trains a preset's two ViT towers (DINOv2-style and SigLIP-style) with light heads on frames of
 train-split worlds rendered on the fly with privileged labels: per-patch semantic classes and
-depth, per-frame walkway geometry (``models.perception``, ``data.perception``). SFT starts from
-the result with ``init.vision`` (``configs/sft.py`` does by default, training this stage first
-or reusing it from the cache).
+depth, per-frame walkway geometry (``models.perception``, ``data.perception``). An SFT run
+starts from the result with ``--config.init.vision=perception.py:small``, which trains this stage
+first or reuses it from the cache.
 
     python -m urbanvla_jax.train --config configs/perception.py[:tiny|small] [--workdir DIR]
 

@@ -18,7 +18,7 @@ A batch (``make_stream``) holds, for B frames of the rig's C cameras:
 * ``log_depth``: (B, C, Gh, Gw) float32, the mean over each patch of log depth (log metres);
 * ``geometry``: (B, 6) float32 ``sim.walkway.GEOMETRY_FIELDS`` of the frame's pose.
 
-Rendering a group costs far less than a training step on it (``bench/perception.py`` prints
+Rendering a batch costs about a fifth of a training step on it (``bench/perception.py`` prints
 both), which is why frames are rendered on the fly rather than cached.
 """
 from __future__ import annotations
@@ -194,8 +194,12 @@ def _merge_groups(batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 
 def make_stream(source: FrameSource, batch_size: int, *, shard: tuple[int, int] | None = None,
-                read_threads: int = 2, prefetch_buffer: int = 4) -> grain.IterDataset:
+                read_threads: int = 0, prefetch_buffer: int = 0) -> grain.IterDataset:
     """Batches of ``batch_size`` frames (global; this process's share of each) from ``source``.
+
+    By default groups are rendered in the iterating thread, between training steps: prefetch
+    threads would run beside XLA's own thread pool (slower on 2 cores, BENCHMARKS "Perception
+    pretraining") and keep rendering after the iterator is dropped.
 
     ``batch_size`` must be a multiple of ``frames_per_group`` times the process count; process
     ``i`` of ``n`` reads every group of its ``ProcessBlocks``, so that the processes' batches side by

@@ -99,9 +99,8 @@ def road_side(world: World, xy, direction, config: WalkwayConfig = WalkwayConfig
 
 def walkway_geometry(world: World, route: ReferenceRoute, poses,
                      config: WalkwayConfig = WalkwayConfig()) -> np.ndarray:
-    """The ``GEOMETRY_FIELDS`` labels of robot poses: (N, 3) world [x, y, yaw] -> (N, 6) float32."""
-    poses = geometry.check_pose(poses, "poses") if np.ndim(poses) == 1 else np.asarray(poses, np.float64)
-    poses = np.atleast_2d(poses)
+    """The ``GEOMETRY_FIELDS`` labels of robot poses: (N, 3) (or one (3,)) world [x, y, yaw] -> (N, 6) float32."""
+    poses = np.atleast_2d(np.asarray(poses, np.float64))
     if poses.ndim != 2 or poses.shape[1] != 3 or not np.isfinite(poses).all():
         raise ValueError(f"poses: expected finite (N, 3) [x, y, yaw], got shape {np.shape(poses)}")
     here = geometry.project(route.xy, poses[:, :2], route.arc)

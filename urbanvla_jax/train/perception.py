@@ -157,17 +157,21 @@ def make_task(config, make_data: Callable[[], Any] | None = None) -> loop.Task:
     )
 
 
+def _run_config(checkpointer: Checkpointer, field: str) -> tuple[Any, int]:
+    stored, step = checkpointer.latest_json("config")
+    config = config_lib.from_json(json.dumps(stored))
+    if config.get("task") != "perception":
+        raise ValueError(f"{field}: {checkpointer.workdir} is a {config.get('task')!r} run, not a perception run")
+    return config, step
+
+
 def read_run(workdir: str | Path, field: str = "init.vision") -> tuple[Any, int]:
     """(config, newest step) of a perception run; ``ValueError`` naming ``field`` if it is none."""
     checkpointer = Checkpointer(workdir, read_only=True, async_save=False, field=field)
     try:
-        stored, step = checkpointer.latest_json("config")
+        return _run_config(checkpointer, field)
     finally:
         checkpointer.close()
-    config = config_lib.from_json(json.dumps(stored))
-    if config.get("task") != "perception":
-        raise ValueError(f"{field}: {workdir} is a {config.get('task')!r} run, not a perception run")
-    return config, step
 
 
 def abstract_state(config, sharding=None):
@@ -179,10 +183,10 @@ def abstract_state(config, sharding=None):
 
 def restore_params(workdir: str | Path, field: str = "init.vision", step: int | None = None) -> tuple[dict, Any, int]:
     """(params, the run's config, step) of checkpoint ``step`` (default the newest) of a perception run."""
-    config, newest = read_run(workdir, field)
-    step = newest if step is None else step
     checkpointer = Checkpointer(workdir, read_only=True, async_save=False, field=field)
     try:
+        config, newest = _run_config(checkpointer, field)
+        step = newest if step is None else step
         state = checkpointer.restore_item(step, "state", abstract_state(config))
     finally:
         checkpointer.close()
@@ -232,11 +236,16 @@ def stage_dir(spec: str, cache_dir: str) -> tuple[Path, Any]:
     return root / f"{config.name}-{digest}", config
 
 
+def is_finished(workdir: Path, config) -> bool:
+    """Whether the perception run in ``workdir`` has its last checkpoint (``config.steps``)."""
+    steps = loop.finished_steps(workdir)
+    return bool(steps) and steps[-1] >= config.steps
+
+
 def ensure_stage(spec: str, cache_dir: str, *, progress: bool = True) -> Path:
     """The cached perception run of ``spec``, trained (or its training resumed) when unfinished."""
     workdir, config = stage_dir(spec, cache_dir)
-    steps = loop.finished_steps(workdir)
-    if steps and steps[-1] >= config.steps:
+    if is_finished(workdir, config):
         return workdir
     log.warning("perception stage %s: training into %s", spec, workdir)
     loop.train(config, workdir, make_task(config), evaluate=make_evaluation(config), progress=progress,

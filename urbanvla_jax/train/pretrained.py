@@ -8,9 +8,9 @@
 
 Each of the first three names a downloaded Hugging Face directory (``config.json`` +
 ``*.safetensors``) or its ``third_party_weights/convert.py`` output. ``init.urbanvla`` is applied
-first, then ``init.vision``, then the parts, so a narrower key overrides a wider one there. Everything no key provides (projector,
-indicator tokens, action query and head, value heads, roadbook token) keeps its fresh
-initialisation.
+first, then ``init.vision``, then the parts, so a narrower key overrides a wider one there.
+Everything no key provides (projector, indicator tokens, action query and head, value heads,
+roadbook token) keeps its fresh initialisation.
 
 ``plan(model, init)`` reads only configs, headers and checkpoint metadata: it maps every tensor to
 its param path and fails, before any compute, on the first tensor whose shape does not fit the

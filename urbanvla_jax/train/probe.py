@@ -13,6 +13,7 @@ of the fit frames, so the scored frames choose nothing. Three probes read an enc
 """
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import jax
@@ -66,8 +67,10 @@ def fit_probe(features, targets, strengths: Sequence[float] = RIDGE_STRENGTHS, s
     return fit_ridge(x, y, best), best
 
 
+@functools.lru_cache
 def encoder_fn(vision: VisionConfig):
-    """Jitted ``(encoder params, images (N, H, W, 3) uint8) -> (N, Gh, Gw, F)`` patch features."""
+    """Jitted ``(encoder params, images (N, H, W, 3) uint8) -> (N, Gh, Gw, F)`` patch features (one
+    compile per encoder config and image shape, shared by every call)."""
     encoder = DualVisionEncoder(vision)
     return jax.jit(lambda params, images: encoder.apply({"params": params}, images))
 

@@ -265,7 +265,17 @@ def make_task(config, make_data: Callable[[], Any] | None = None) -> loop.Task:
     model = UrbanVLA(model_cfg)
     tokens = tokens_per_sample(model_cfg, config.data.max_tokens)
     paths, prepare = vision_stage(config, model_cfg)
-    init = None if prepare is not None else init_plan(config, model_cfg, paths)
+    if prepare is not None:            # the plan is made once the stage it reads is trained
+        start = deferred_warm_start(config, model_cfg, paths)
+        report = (f"init.vision = {init_paths(config)['vision']}: the perception stage in {paths['vision']} is "
+                  "trained before SFT (it is not in the cache yet)")
+        replaced = tuple(p for p in pretrained.describe_paths(abstract_params(model_cfg))
+                         if p.startswith(pretrained.VISION))
+    else:
+        init = init_plan(config, model_cfg, paths)
+        start = None if init is None else warm_start(init)
+        report = None if init is None else init.report()
+        replaced = () if init is None else tuple(init.assignment)
     schedule = optim.learning_rate(config.optimizer, config.steps)
     tx = optim.make_optimizer(config.optimizer, config.steps)
     if make_data is None:
@@ -284,13 +294,9 @@ def make_task(config, make_data: Callable[[], Any] | None = None) -> loop.Task:
         tokens_per_sample=tokens,
         flops_per_sample=flops.train_flops_per_sample(model_cfg, tokens, vision_frozen=vision_frozen(config)),
         activation_bytes=lambda batch: flops.decoder_activation_bytes(model_cfg.llm, tokens, batch),
-        warm_start=deferred_warm_start(config, model_cfg, paths) if prepare is not None
-        else None if init is None else warm_start(init),
-        init_report=f"init.vision = {init_paths(config)['vision']}: the perception stage in {paths['vision']} is "
-                    "trained before SFT (it is not in the cache yet)" if prepare is not None
-        else None if init is None else init.report(),
-        init_paths=tuple(p for p in pretrained.describe_paths(abstract_params(model_cfg)) if p.startswith(pretrained.VISION))
-        if prepare is not None else () if init is None else tuple(init.assignment),
+        warm_start=start,
+        init_report=report,
+        init_paths=replaced,
         prepare=prepare,
         policy=record.to_json(),
     )
@@ -325,8 +331,7 @@ def vision_stage(config, model: UrbanVLAConfig) -> tuple[dict[str, str], Callabl
     stage, stage_config = perception.stage_dir(spec, config.data.cache_dir)
     perception.check_fits(stage_config, model)
     paths = {**paths, "vision": str(stage)}
-    steps = loop.finished_steps(stage)
-    if steps and steps[-1] >= stage_config.steps:
+    if perception.is_finished(stage, stage_config):
         return paths, None
     return paths, lambda: perception.ensure_stage(spec, config.data.cache_dir)
 
