@@ -9,7 +9,8 @@ encoders, (b) SFT_RUN's encoders, (c) RUN's encoders and (d) RUN's encoders fed 
 frames, it prints per held-out split (scenes ``seed ..``, 10,000 and up: used by no training or
 tuning) patch semantic accuracy, walkable-vs-not IoU, depth AbsRel and the walkway probe's
 lateral-offset and heading MAE (``train.probe``: ridge fitted on train-split frames), beside the
-MAE of predicting the fit frames' mean. Then the stage's cost: frames rendered per second with
+MAE of predicting the fit frames' mean, and where (c)'s walkway probe errs: by how far the route
+runs off the street axes and by the distance to its next corner. Then the stage's cost: frames rendered per second with
 labels (one thread, scenes already built) and frames trained per second (a short timed run of the
 stage's step on prepared batches), and the training time they imply for the run's steps.
 """
@@ -27,6 +28,7 @@ from urbanvla_jax.data import perception as frames_lib
 from urbanvla_jax.models.perception import init_params
 from urbanvla_jax.parallel import mesh as mesh_lib
 from urbanvla_jax.policy import checkpoint as policy_checkpoint
+from urbanvla_jax.sim import walkway as walkway_lib
 from urbanvla_jax.train import loop, perception, probe
 
 
@@ -34,6 +36,37 @@ def _row(name: str, split: str, scores: dict) -> str:
     return (f"| {name} | {split} | {scores['semantic_accuracy']:.3f} | {scores['walkable_iou']:.3f} | "
             f"{scores['depth_absrel']:.3f} | {scores['lateral_m_mae']:.3f} | {scores['heading_rad_mae']:.3f} | "
             f"{scores['geometry_mean_baseline_lateral_m_mae']:.3f} / {scores['geometry_mean_baseline_heading_rad_mae']:.3f} |")
+
+
+def _off_axis(world_heading: np.ndarray) -> np.ndarray:
+    """(N,) rad: how far route directions are from the nearest street axis (the grid's x or y)."""
+    return np.abs((world_heading + np.pi / 4) % (np.pi / 2) - np.pi / 4)
+
+
+def _breakdown(source: frames_lib.FrameSource, groups: int, fit: dict, heldout: dict, vision, encoder) -> dict:
+    """Where the stage's walkway probe errs on the held-out frames: its lateral / heading MAE by
+    how far the route runs off the street axes and by the distance to the next route corner, and
+    the share of off-axis frames for chord windows of 1-6 m."""
+    draws = [source.draw(g) for g in range(groups)]
+    yaw = np.concatenate([poses[:, 2] for _, poses in draws])
+    off = _off_axis(heldout["geometry"][:, 1] + yaw)
+    errors, _ = probe.walkway_errors({**fit, "features": probe.encode(vision, encoder, fit["images"])},
+                                     {**heldout, "features": probe.encode(vision, encoder, heldout["images"])})
+    corner = heldout["geometry"][:, 4]
+    out = {"off_axis_share_0.1": float((off > 0.1).mean()), "off_axis_share_0.3": float((off > 0.3).mean())}
+    for name, values, edges in (("off_axis_rad", off, (0.0, 0.03, 0.1, 0.3, np.inf)),
+                                ("corner_m", corner, (0.0, 3.0, 6.0, 10.0, np.inf))):
+        for lo, hi in zip(edges[:-1], edges[1:]):
+            sel = (values >= lo) & (values < hi)
+            if sel.any():
+                out[f"{name} [{lo:g}, {hi:g})"] = {"frames": int(sel.sum()), "lateral_m_mae": float(errors[sel, 0].mean()),
+                                                   "heading_rad_mae": float(errors[sel, 1].mean())}
+    for window in (1.0, 2.0, 4.0, 6.0):
+        labels = [walkway_lib.walkway_geometry(scene.world, scene.route, poses,
+                                               walkway_lib.WalkwayConfig(heading_window_m=window))[:, 1]
+                  for scene, poses in draws]
+        out[f"off_axis_share_0.1_window_{window:g}m"] = float((_off_axis(np.concatenate(labels) + yaw) > 0.1).mean())
+    return out
 
 
 def _stage_cost(config, steps: int = 10) -> dict:
@@ -94,9 +127,10 @@ def main(argv=None) -> dict:
     print("| " + " | ".join(header) + " |\n|" + "---|" * len(header), flush=True)
     results: dict = {"run": str(run), "step": step, "fit_frames": len(fit["images"])}
     for split in args.splits.split(","):
-        heldout = frames_lib.FrameSource(
+        source = frames_lib.FrameSource(
             perception.frame_config(config, split=split, scenes=args.heldout_scenes, scene_seed=args.seed,
-                                    seed=args.seed), model.vision.patch_grid).frames(args.heldout_groups)
+                                    seed=args.seed), model.vision.patch_grid)
+        heldout = source.frames(args.heldout_groups)
         for name, params in encoders.items():
             scores = probe.probe_encoder(model.vision, params, fit, heldout)
             results[f"{name}/{split}"] = scores
@@ -104,6 +138,10 @@ def main(argv=None) -> dict:
         scores = probe.probe_encoder(model.vision, trained[perception.ENCODER], fit, heldout, grey=True)
         results[f"(d) perception, grey frames/{split}"] = scores
         print(_row("(d) perception, grey frames", split, scores), flush=True)
+        results[f"(c) breakdown/{split}"] = _breakdown(source, args.heldout_groups, fit, heldout, model.vision,
+                                                       trained[perception.ENCODER])
+    for key in [k for k in results if k.startswith("(c) breakdown/")]:
+        print(f"\n{key}: " + json.dumps(results[key], indent=1))
     cost = _stage_cost(config)
     cost["images_per_frame"] = model.num_cameras
     results["cost"] = cost

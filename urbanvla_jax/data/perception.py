@@ -171,12 +171,16 @@ class FrameSource:
             self._scenes[index] = make_scene(self.config, index)
         return self._scenes[index]
 
-    def group(self, index: int) -> dict[str, np.ndarray]:
-        """Group ``index``: ``frames_per_group`` frames of one scene (batch keys, leading dim F)."""
+    def draw(self, index: int) -> tuple[Scene, np.ndarray]:
+        """(scene, poses (F, 3)) of group ``index``."""
         config = self.config
         rng = np.random.default_rng([config.seed, int(index)])
         scene = self.scene(int(rng.integers(config.scenes)))
-        poses = sample_poses(scene, config, rng, config.frames_per_group)
+        return scene, sample_poses(scene, config, rng, config.frames_per_group)
+
+    def group(self, index: int) -> dict[str, np.ndarray]:
+        """Group ``index``: ``frames_per_group`` frames of one scene (batch keys, leading dim F)."""
+        scene, poses = self.draw(index)
         images, semantic, log_depth = _render_group(scene.world, poses, scene.ped_xy, scene.ped_valid,
                                                     self.camera, self.grid)
         return {"images": np.asarray(images), "semantic": np.asarray(semantic),

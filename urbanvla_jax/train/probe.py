@@ -91,18 +91,24 @@ def _walkable(classes: np.ndarray) -> np.ndarray:
     return np.isin(classes, np.asarray(render_lib.WALKABLE_CLASSES))
 
 
+def walkway_errors(train: dict, heldout: dict) -> tuple[np.ndarray, float]:
+    """(absolute errors (N, 6) of the walkway probe on each held-out frame, its ridge strength):
+    ridge from the cameras' pooled ``features`` (B, C, Gh, Gw, F) of ``train`` to its ``geometry``."""
+    cams = train["features"].shape[1]
+    pooled = {name: np.asarray(pooled_features(jnp.asarray(d["features"].reshape(-1, *d["features"].shape[2:])), cams))
+              for name, d in (("train", train), ("heldout", heldout))}
+    geometry, strength = fit_probe(pooled["train"], train["geometry"])
+    return np.abs(predict(geometry, pooled["heldout"]) - heldout["geometry"]), strength
+
+
 def probe_features(train: dict, heldout: dict) -> dict[str, float]:
     """Probe scores from patch features: ``train`` / ``heldout`` each hold ``features``
     (B, C, Gh, Gw, F) and the frame batch keys of ``data.perception`` (semantic, log_depth,
     geometry). Returns geometry MAEs per field (``<field>_mae``), ``depth_absrel``,
     ``semantic_accuracy``, ``walkable_iou`` and the probes' ridge strengths."""
     out: dict[str, float] = {}
-    cams = train["features"].shape[1]
-    pooled = {name: np.asarray(pooled_features(jnp.asarray(d["features"].reshape(-1, *d["features"].shape[2:])), cams))
-              for name, d in (("train", train), ("heldout", heldout))}
-    geometry, out["geometry_strength"] = fit_probe(pooled["train"], train["geometry"])
-    error = np.abs(predict(geometry, pooled["heldout"]) - heldout["geometry"]).mean(0)
-    out.update({f"{field}_mae": float(e) for field, e in zip(walkway_lib.GEOMETRY_FIELDS, error)})
+    error, out["geometry_strength"] = walkway_errors(train, heldout)
+    out.update({f"{field}_mae": float(e) for field, e in zip(walkway_lib.GEOMETRY_FIELDS, error.mean(0))})
     out["geometry_mean_baseline_lateral_m_mae"] = float(
         np.abs(heldout["geometry"][:, 0] - train["geometry"][:, 0].mean()).mean())
     out["geometry_mean_baseline_heading_rad_mae"] = float(
