@@ -61,6 +61,10 @@ def _data(size: str) -> ml_collections.ConfigDict:
             # decision that a drift starts, its mean length (decisions), the distance from the
             # reference route (metres, inside the 5 m corridor) that ends it.
             "drift": {"prob": 0.05, "steps": 6.0, "max_m": 3.0},
+            # DAgger (Ross et al. 2011): episodes driven by a trained policy ("checkpoint:RUN" or
+            # "bundle:DIR"; "" = none), every step labelled with the expert's plan: the states the
+            # learner's own errors lead to. One round: train, then retrain with the first run here.
+            "dagger": {"policy": "", "episodes": {"pointnav": 0, "socialnav": 0}},
             "videoqa_episodes": max(1, episodes // 4),   # sim episodes turned into VideoQA
             "collect_seed": 0,
             # Nav-app route of the collected episodes: "app" (coarse, offset, noisy) or "sim"
@@ -156,6 +160,18 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
                 # used by no collection, tuning or model selection.
                 "seed": 10_000,
                 "batch": 16,
+                # The open-loop check during training (train.open_loop), logged and plotted in
+                # curves.png: the last waypoint's lateral error of the policy, the policy on grey
+                # frames and pure pursuit of the roadbook, on the first `max_samples` frames of
+                # `episodes` nav-app-route episodes per (task, behaviour) of the test split,
+                # development seeds (collection seed 0), every `every` steps (0: off).
+                "open_loop": {
+                    "every": 0 if size == "tiny" else 100,
+                    "episodes": 1 if size == "tiny" else 6,
+                    "tasks": ("pointnav",) if size == "tiny" else ("pointnav", "socialnav"),
+                    "behaviours": ("expert", "noisy_expert", "drifting_expert"),
+                    "max_samples": 8 if size == "tiny" else 96,
+                },
             },
         }
     )

@@ -76,3 +76,36 @@ def test_a_corrupt_videoqa_cache_is_an_error_before_training(monkeypatch, tmp_pa
     config = config_lib.load_config("sft.py:tiny")
     with pytest.raises(episodes.DatasetError, match=r"\[1\]: bad example record"):
         datasets.videoqa_dataset(config, sft.model_config(config), 2)
+
+
+def test_dagger_episodes_are_driven_by_the_learner_and_keyed_by_its_params(monkeypatch, tmp_path, save_run):
+    """A DAgger dataset is collected with the trained policy, seed offset 4, in a folder that names
+    the policy's checkpoint files: retraining the run in the same folder gives a new dataset."""
+    config = config_lib.load_config("sft.py:tiny")
+    run = tmp_path / "learner"
+    task = sft.make_task(config, make_data=lambda: None)
+    save_run(run, config, task, rng_seed=1)
+    collected = []
+    monkeypatch.setattr(collect, "collect", lambda c, **_: collected.append(c))
+    monkeypatch.setattr(episodes, "validate", lambda root: None)
+    with config.unlocked():
+        config.data.cache_dir = str(tmp_path / "cache")
+        config.data.dagger.policy = f"checkpoint:{run}"
+        config.data.dagger.episodes.pointnav = 3
+    model = sft.model_config(config)
+    first = datasets.dagger_dataset(config, model, "pointnav", 3)
+    (c,) = collected
+    assert (c.policy, c.task, c.split, c.episodes, c.seed) == (f"checkpoint:{run}", "pointnav", "train", 3, 4)
+    assert first.name.startswith(collect.cache_key(c)) and c.out == str(first)
+    assert datasets.dagger_dataset(config, model, "pointnav", 3) == first        # same params, same folder
+    save_run(run, config, task, rng_seed=2, step=4)                               # the run trained on
+    assert datasets.dagger_dataset(config, model, "pointnav", 3) != first
+    monkeypatch.setattr(collect, "cached", lambda c, cache_dir, **_: str(tmp_path / collect.cache_key(c)))
+    with config.unlocked():
+        config.loss.videoqa_ratio = 0.0
+    navigation, _ = datasets.ensure_sft_datasets(config, model)
+    assert len(navigation) == 5 and navigation[-1] == datasets.dagger_dataset(config, model, "pointnav", 3)
+    with config.unlocked():
+        config.data.dagger.policy = "route_follower"
+    with pytest.raises(ValueError, match="data.dagger.policy"):
+        datasets.dagger_dataset(config, model, "pointnav", 3)

@@ -167,7 +167,11 @@ def from_json(text: str) -> ml_collections.ConfigDict:
 
 # Run-level values checked before anything is loaded or compiled.
 POSITIVE_INTEGERS = ("steps", "batch_size", "log_every", "checkpoint_every", "keep_checkpoints",
-                     "data.max_tokens", "data.frame_stride", "eval.episodes", "eval.batch")
+                     "data.max_tokens", "data.frame_stride", "eval.episodes", "eval.batch",
+                     "eval.open_loop.episodes", "eval.open_loop.max_samples")
+NON_NEGATIVE_INTEGERS = ("eval.open_loop.every",)
+OPEN_LOOP_TASKS = ("pointnav", "socialnav")
+OPEN_LOOP_BEHAVIOURS = ("expert", "noisy_expert", "drifting_expert")
 COMPUTE_DTYPES = ("", "float32", "bfloat16", "float16")
 
 
@@ -186,6 +190,14 @@ def validate(config: ml_collections.ConfigDict) -> None:
         value = _get(config, key)
         if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
             raise ValueError(f"config.{key}: expected an integer >= 1, got {value!r}")
+    for key in NON_NEGATIVE_INTEGERS:
+        value = _get(config, key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
+            raise ValueError(f"config.{key}: expected an integer >= 0, got {value!r}")
+    for key, allowed in (("eval.open_loop.tasks", OPEN_LOOP_TASKS), ("eval.open_loop.behaviours", OPEN_LOOP_BEHAVIOURS)):
+        value = _get(config, key)
+        if value is not None and (not value or any(v not in allowed for v in value)):
+            raise ValueError(f"config.{key}: expected a non-empty tuple of names from {allowed}, got {value!r}")
     dtype = _get(config, "model.dtype")
     if dtype is not None and dtype not in COMPUTE_DTYPES:
         raise ValueError(f"config.model.dtype: expected one of {COMPUTE_DTYPES}, got {dtype!r}")

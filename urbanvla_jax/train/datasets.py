@@ -8,11 +8,17 @@ validation is an error before any training step.
 """
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import json
 from pathlib import Path
 
+from urbanvla_jax import checkpoint as run_checkpoint
 from urbanvla_jax.data import collect, videoqa
 from urbanvla_jax.data import episodes as E
 from urbanvla_jax.models.urbanvla import UrbanVLAConfig
+from urbanvla_jax.policy import bundle
+from urbanvla_jax.policy import checkpoint as policy_checkpoint
 
 
 def _image_size(model: UrbanVLAConfig) -> int:
@@ -42,6 +48,39 @@ def collect_config(config, model: UrbanVLAConfig, task: str, episodes: int, seed
 # offset: each policy drives other scenes; offset 1 is the VideoQA's).
 BEHAVIOURS = {"expert": ("episodes", 0), "noisy_expert": ("noisy_episodes", 2),
               "drifting_expert": ("drift_episodes", 3)}
+DAGGER_SEED_OFFSET = 4
+
+
+def policy_identity(spec: str) -> str:
+    """A digest of what a learned policy ``checkpoint:RUN`` / ``bundle:DIR`` is: the files of the
+    run's newest checkpoint (its saved digest, or the files themselves) or the bundle's manifest
+    (which holds its params' sha256), so that a run retrained in the same folder is another policy."""
+    kind, _, path = spec.partition(":")
+    if kind == "checkpoint":
+        _, step = policy_checkpoint.read_record(path, field="data.dagger.policy")
+        saved = Path(path) / run_checkpoint.DIGESTS / f"{step}.json"
+        files = (json.loads(saved.read_text()) if saved.exists()
+                 else run_checkpoint.step_digest(Path(path) / "checkpoints" / str(step)))
+        text = json.dumps({"step": step, "files": files}, sort_keys=True)
+    elif kind == "bundle":
+        text = json.dumps(bundle.read_manifest(Path(path)), sort_keys=True)
+    else:
+        raise ValueError(f"data.dagger.policy: expected 'checkpoint:RUN' or 'bundle:DIR', got {spec!r}")
+    return hashlib.sha256(text.encode()).hexdigest()[:10]
+
+
+def dagger_dataset(config, model: UrbanVLAConfig, task: str, episodes: int) -> Path:
+    """Directory of the DAgger (Ross et al. 2011) dataset of ``task``: train-split episodes driven by
+    the learned policy ``data.dagger.policy``, every step labelled with the expert's plan (the states
+    its own errors lead to), collected if missing; the folder name carries ``policy_identity``."""
+    d = config.data
+    spec = d.dagger.policy
+    collection = collect_config(config, model, task, episodes, d.collect_seed + DAGGER_SEED_OFFSET, policy=spec)
+    root = Path(d.cache_dir).expanduser() / f"{collect.cache_key(collection)}_{policy_identity(spec)}"
+    if not (root / E.MANIFEST).exists():
+        collect.collect(dataclasses.replace(collection, out=str(root)), keyed=True)
+    E.validate(str(root))
+    return root
 
 
 def navigation_dataset(config, model: UrbanVLAConfig, task: str, episodes: int,
@@ -74,6 +113,9 @@ def ensure_sft_datasets(config, model: UrbanVLAConfig) -> tuple[list[Path], list
         for policy, (key, _) in BEHAVIOURS.items()
         for task, n in config.data[key].items() if int(n) > 0
     ]
+    dagger = config.data.get("dagger")                  # absent in older runs' configs
+    if dagger is not None and dagger.policy:
+        navigation += [dagger_dataset(config, model, task, int(n)) for task, n in dagger.episodes.items() if int(n) > 0]
     if not navigation:
         raise ValueError(f"data.episodes: expected at least one task with episodes > 0, got {dict(config.data.episodes)}")
     videoqa = []

@@ -91,7 +91,12 @@ class Task:
       init_paths: the param paths ``warm_start`` replaces, for the dry run's memory report.
       prepare: work to finish before the run starts (a stage it initialises from); called by
         ``train`` on a new run only, before the workdir is touched.
-      curves: the logged metrics ``curves.png`` plots.
+      curves: the logged metrics ``curves.png`` plots, one panel each; a tuple of names shares a
+        panel.
+      make_validation: ``() -> (params -> metrics)``, called once when training starts; the
+        returned check runs on the params every ``validate_every`` steps and after the last step,
+        its metrics logged with that step's (the SFT open-loop check).
+      validate_every: steps between validations (0: none).
     """
 
     init_params: Callable[[jax.Array], Any]
@@ -108,7 +113,9 @@ class Task:
     init_report: str | None = None
     init_paths: tuple[str, ...] = ()
     prepare: Callable[[], None] | None = None
-    curves: tuple[str, ...] = CURVES
+    curves: tuple[str | tuple[str, ...], ...] = CURVES
+    make_validation: Callable[[], Callable[[Any], Metrics]] | None = None
+    validate_every: int = 0
 
 
 # ----------------------------------------------------------------------------- sharding
@@ -233,22 +240,32 @@ def read_metrics(workdir: str | Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
+LOG_SCALE = ("loss", "trajectory_mse", "videoqa_ce", "semantic_ce", "geometry_mse")
+
+
 def plot_curves(workdir: Path, keys=CURVES) -> Path:
-    """``<workdir>/curves.png``: the logged losses and errors against the step."""
+    """``<workdir>/curves.png``: the logged losses and errors against the step, a panel per entry
+    of ``keys`` (a name, or a tuple of names drawn together), each from the rows that log it."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     rows = read_metrics(workdir)
-    keys = [k for k in keys if rows and k in rows[0]]
-    fig, axes = plt.subplots(1, max(len(keys), 1), figsize=(3.2 * max(len(keys), 1), 2.8), squeeze=False)
-    steps = [r["step"] for r in rows]
-    for ax, key in zip(axes[0], keys):
-        ax.plot(steps, [r[key] for r in rows])
-        ax.set_title(key)
+    logged = {k for r in rows for k in r}
+    panels = [names for names in ((k,) if isinstance(k, str) else tuple(k) for k in keys)
+              if any(n in logged for n in names)]
+    fig, axes = plt.subplots(1, max(len(panels), 1), figsize=(3.2 * max(len(panels), 1), 2.8), squeeze=False)
+    for ax, names in zip(axes[0], panels):
+        for name in (n for n in names if n in logged):
+            points = [(r["step"], r[name]) for r in rows if name in r]
+            ax.plot(*zip(*points), marker="." if len(points) < 30 else None, label=name)
+        ax.set_title(names[0])
+        if len(names) > 1:
+            ax.legend(fontsize=6)
         ax.set_xlabel("step")
-        if key in ("loss", "trajectory_mse", "videoqa_ce", "semantic_ce", "geometry_mse") and all(r[key] > 0 for r in rows):
+        values = [r[n] for r in rows for n in names if n in r]
+        if all(n in LOG_SCALE for n in names) and all(v > 0 for v in values):
             ax.set_yscale("log")
     fig.tight_layout()
     path = workdir / "curves.png"
@@ -403,6 +420,7 @@ def _train(config, workdir: Path, task: Task, *, progress: bool, devices) -> dic
             state, start = restored
             log.warning("resuming from %s at step %d", checkpointer.directory / str(start), start)
         step_fn = None
+        validate = task.make_validation() if task.make_validation and task.validate_every else None
         writer = MetricsWriter(workdir, start)
         last: dict[str, float] = {}
         stopped_by = None
@@ -420,8 +438,11 @@ def _train(config, workdir: Path, task: Task, *, progress: bool, devices) -> dic
                         )
                     state, metrics = step_fn(state, batch)
                     done = step == total or stop.requested is not None
-                    if step % config.log_every == 0 or done:
+                    validated = validate is not None and (step % task.validate_every == 0 or done)
+                    if step % config.log_every == 0 or done or validated:
                         last = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                        if validated:
+                            last.update(validate(state.params))
                         writer.write(step, last)
                         bar.set_postfix(loss=f"{last['loss']:.4g}", refresh=False)
                     bar.update(1)

@@ -29,7 +29,7 @@ from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import render as render_lib
 from urbanvla_jax.text import chat
 from urbanvla_jax.text.tokenizer import IM_END_TOKEN, IM_START_TOKEN, Tokenizer
-from urbanvla_jax.train import datasets, flops, loop, optim, perception, pretrained
+from urbanvla_jax.train import datasets, flops, loop, open_loop, optim, perception, pretrained
 from urbanvla_jax.train.state import TrainState
 
 log = logging.getLogger(__name__)
@@ -299,7 +299,32 @@ def make_task(config, make_data: Callable[[], Any] | None = None) -> loop.Task:
         init_paths=replaced,
         prepare=prepare,
         policy=record.to_json(),
+        curves=CURVES,
+        make_validation=open_loop_validation(config, record),
+        validate_every=int(config.eval.open_loop.every) if "open_loop" in config.eval else 0,
     )
+
+
+# The losses and errors of curves.png, with the open-loop check's lateral errors in one panel.
+CURVES = (*loop.CURVES, tuple(f"open_loop_{p}lateral_m" for p in open_loop.PREFIXES))
+
+
+def open_loop_validation(config, record: PolicyRecord):
+    """The loop's ``make_validation`` of ``config.eval.open_loop`` (``train.open_loop``): its
+    development datasets are collected (or reused from ``data.cache_dir``) when training starts."""
+    check = config.eval.get("open_loop")                 # absent in older runs' configs
+    if check is None or not check.every:
+        return None
+
+    def pipes():
+        roots = distributed.primary_first(lambda: open_loop.heldout_datasets(
+            check.tasks, ("test",), check.behaviours, episodes=int(check.episodes), collect_seed=0,
+            image_size=int(record.model.image_size[0]), num_waypoints=record.model.num_waypoints,
+            cache_dir=config.data.cache_dir, max_steps=int(config.data.max_steps)))
+        return {cell: pipeline_config(config, record.inputs, [root], tokenizer_json=record.tokenizer_json)
+                for cell, root in roots.items()}
+
+    return open_loop.make_validation(record.model, pipes, int(check.max_samples))
 
 
 def vision_frozen(config) -> bool:
