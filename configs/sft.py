@@ -162,7 +162,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
                 "batch": 16,
                 # The open-loop check during training (train.open_loop), logged and plotted in
                 # curves.png: the last waypoint's lateral error of the policy, the policy on grey
-                # frames and pure pursuit of the roadbook, on the first `max_samples` frames of
+                # frames and pure pursuit of the roadbook, on `max_samples` frames (evenly spaced) of
                 # `episodes` nav-app-route episodes per (task, behaviour) of the test split,
                 # development seeds (collection seed 0), every `every` steps (0: off).
                 "open_loop": {

@@ -1,10 +1,13 @@
 """SFT through the real loop: sharded (data=2, fsdp=2, tensor=2) equals 1 device; NaN batches skip."""
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
 from jax.sharding import PartitionSpec
 
 from urbanvla_jax.parallel import mesh as mesh_lib
+from urbanvla_jax.policy import registry
 from urbanvla_jax.train import config as config_lib
 from urbanvla_jax.train import loop, sft
 
@@ -86,3 +89,25 @@ def test_batch_not_divisible_by_mesh_is_a_clear_error():
     mesh = mesh_lib.make_mesh({"data": 4, "fsdp": 2, "tensor": 1})
     with pytest.raises(ValueError, match="global batch of 6 rows is not divisible by the data x fsdp mesh size 8"):
         loop.global_batch({"navigation": {"trajectory": np.zeros((6, 8, 3), np.float32)}}, mesh)
+
+
+def test_data_and_validation_are_made_outside_the_mesh(tmp_path, sft_run, observation, make_synthetic_data):
+    """Making the data may drive a learned policy (a DAgger collection) and the check may collect
+    episodes: both run as programs of their own, which the training mesh must not constrain."""
+    workdir, _, _ = sft_run
+    made = []
+
+    def drive_learner():
+        policy = registry.make_policy(f"checkpoint:{workdir}")
+        policy.reset(2)
+        made.append(np.asarray(policy(observation(2))).shape)
+        return make_synthetic_data("tiny", 4, 0)()
+
+    config = tiny_config(2, mesh=(1, 1, 1), batch_size=4, **{"loss.videoqa_ratio": 0.0})
+    task = sft.make_task(config, make_data=drive_learner)
+    task = dataclasses.replace(task, validate_every=1, make_validation=lambda: (
+        made.append(jax.sharding.get_abstract_mesh().empty) or (lambda params: {"checked": 1.0})))
+    loop.train(config, tmp_path / "run", task, progress=False, devices=jax.devices()[:1])
+    assert made == [(2, 8, 3), True]
+    rows = loop.read_metrics(tmp_path / "run")
+    assert [r["checked"] for r in rows] == [1.0, 1.0]

@@ -408,9 +408,12 @@ def _train(config, workdir: Path, task: Task, *, progress: bool, devices) -> dic
         rundir.mark(workdir)
         checkpointer.write_config(config_json)
     total = int(config.steps)
+    # Outside the mesh: making the data may run other programs (a DAgger collection drives a
+    # learned policy, the open-loop check collects its episodes).
+    data = task.make_data()
+    validate = task.make_validation() if task.make_validation and task.validate_every else None
     with mesh_lib.use_mesh(mesh):
         init, shardings, abstract = create_state(task, mesh, jax.random.key(config.seed))
-        data = task.make_data()
         restored = checkpointer.restore(abstract, data)
         if restored is None:
             state, start = init(jax.random.key(config.seed)), 0
@@ -420,7 +423,6 @@ def _train(config, workdir: Path, task: Task, *, progress: bool, devices) -> dic
             state, start = restored
             log.warning("resuming from %s at step %d", checkpointer.directory / str(start), start)
         step_fn = None
-        validate = task.make_validation() if task.make_validation and task.validate_every else None
         writer = MetricsWriter(workdir, start)
         last: dict[str, float] = {}
         stopped_by = None

@@ -129,12 +129,13 @@ def check_pipeline(pipe: pipeline.PipelineConfig) -> pipeline.PipelineConfig:
 
 def batches(pipe: pipeline.PipelineConfig, keys: Sequence[str], max_samples: int,
             batch_size: int = 32) -> Iterator[dict]:
-    """Host batches of the first ``max_samples`` samples of ``check_pipeline(pipe)`` (every process
-    reads them all; the last batch may be short): the model's ``keys``, ``roadbook`` (B, R, 2)
-    egocentric metres and ``trajectory`` (B, N, 3) normalised labels."""
+    """Host batches of ``max_samples`` samples of ``check_pipeline(pipe)`` evenly spaced over its
+    episodes (all of them when there are fewer; every process reads them all; the last batch may be
+    short): the model's ``keys``, ``roadbook`` (B, R, 2) egocentric metres and ``trajectory``
+    (B, N, 3) normalised labels."""
     config = check_pipeline(pipe)
     samples = pipeline.navigation_dataset(config, shard=(0, 1))
-    samples = samples[:max_samples].map(lambda s: {k: v for k, v in s.items() if k in {*keys, ROADBOOK_KEY, "trajectory"}})
+    samples = samples[::max(1, len(samples) // max_samples)][:max_samples].map(lambda s: {k: v for k, v in s.items() if k in {*keys, ROADBOOK_KEY, "trajectory"}})
     options = grain.ReadOptions(num_threads=config.read_threads, prefetch_buffer_size=config.prefetch_buffer)
     yield from samples.to_iter_dataset(options).batch(batch_size, drop_remainder=False)
 
@@ -170,7 +171,7 @@ def metrics(result: dict[str, dict[str, float]]) -> dict[str, float]:
 def make_validation(model: UrbanVLAConfig, pipes: Callable[[], dict[str, pipeline.PipelineConfig]],
                     max_samples: int) -> Callable[[], Callable[[object], dict[str, float]]]:
     """The loop's ``make_validation``: ``pipes()`` (called once, when training starts) gives one
-    run pipeline per cell; their first ``max_samples`` samples are read into memory once and
+    run pipeline per cell; ``max_samples`` samples of each are read into memory once and
     every call ``params -> metrics`` checks the params on them."""
     def build():
         keys = navigation_keys(model)
