@@ -63,7 +63,8 @@ def _data(size: str) -> ml_collections.ConfigDict:
             "drift": {"prob": 0.05, "steps": 6.0, "max_m": 3.0},
             # DAgger (Ross et al. 2011): episodes driven by a trained policy ("checkpoint:RUN" or
             # "bundle:DIR"; "" = none), every step labelled with the expert's plan: the states the
-            # learner's own errors lead to. One round: train, then retrain with the first run here.
+            # learner's own errors lead to. One round: train, then retrain with the first run here
+            # (one round from the frozen-encoder, shifted-roadbook run did worse: BENCHMARKS).
             "dagger": {"policy": "", "episodes": {"pointnav": 0, "socialnav": 0}},
             "videoqa_episodes": max(1, episodes // 4),   # sim episodes turned into VideoQA
             "collect_seed": 0,
@@ -80,7 +81,9 @@ def _data(size: str) -> ml_collections.ConfigDict:
             "videoqa_max_tokens": 48,
             "htl_probability": 0.5,             # HTL-lifted route vs the nav-app route
             # Random world-frame translation (metres, uniform in a disc) of each sample's
-            # roadbook route: an augmentation against reading the sidewalk off the route.
+            # roadbook route: an augmentation against reading the sidewalk off the route. With
+            # the perception stage's encoders frozen, 6.0 makes the policy use its cameras, but it
+            # drove worse on unseen sidewalks (BENCHMARKS "taking the roadbook shortcut away").
             "roadbook_shift_m": 0.0,
             "shuffle": True,
             "read_threads": 2,
