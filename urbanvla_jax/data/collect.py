@@ -356,10 +356,12 @@ def cache_key(config: CollectConfig) -> str:
     return f"{config.task}_{config.split}_{policy}_{config.episodes}ep_{digest}"
 
 
-def cached(config: CollectConfig, cache_dir: str, *, progress: bool = True) -> str:
+def cached(config: CollectConfig, cache_dir: str, *, progress: bool = True, identity: str = "") -> str:
     """The dataset for `config` (its `out` ignored) under cache_dir: reused when complete, else
-    collected (resuming whatever an earlier interrupted run committed). Returns its directory."""
-    root = os.path.join(os.path.expanduser(cache_dir), cache_key(config))
+    collected (resuming whatever an earlier interrupted run committed). Returns its directory.
+    `identity`: appended to the folder name, for what the config does not pin (the params of a
+    learned policy at a `checkpoint:` path)."""
+    root = os.path.join(os.path.expanduser(cache_dir), cache_key(config) + (f"_{identity}" if identity else ""))
     if not os.path.exists(os.path.join(root, E.MANIFEST)):
         collect(dataclasses.replace(config, out=root), progress=progress, keyed=True)
     return root

@@ -16,6 +16,9 @@ from pathlib import Path
 
 import ml_collections
 
+from urbanvla_jax.data import collect
+from urbanvla_jax.sim import env as env_lib
+
 _PACKAGE_DIR = Path(__file__).resolve().parents[1]
 CONFIG_DIRS: tuple[Path, ...] = (Path("configs"), _PACKAGE_DIR / "configs")
 
@@ -170,8 +173,6 @@ POSITIVE_INTEGERS = ("steps", "batch_size", "log_every", "checkpoint_every", "ke
                      "data.max_tokens", "data.frame_stride", "eval.episodes", "eval.batch",
                      "eval.open_loop.episodes", "eval.open_loop.max_samples")
 NON_NEGATIVE_INTEGERS = ("eval.open_loop.every",)
-OPEN_LOOP_TASKS = ("pointnav", "socialnav")
-OPEN_LOOP_BEHAVIOURS = ("expert", "noisy_expert", "drifting_expert")
 COMPUTE_DTYPES = ("", "float32", "bfloat16", "float16")
 
 
@@ -194,7 +195,7 @@ def validate(config: ml_collections.ConfigDict) -> None:
         value = _get(config, key)
         if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
             raise ValueError(f"config.{key}: expected an integer >= 0, got {value!r}")
-    for key, allowed in (("eval.open_loop.tasks", OPEN_LOOP_TASKS), ("eval.open_loop.behaviours", OPEN_LOOP_BEHAVIOURS)):
+    for key, allowed in (("eval.open_loop.tasks", env_lib.TASKS), ("eval.open_loop.behaviours", collect.SIM_BEHAVIOURS)):
         value = _get(config, key)
         if value is not None and (not value or any(v not in allowed for v in value)):
             raise ValueError(f"config.{key}: expected a non-empty tuple of names from {allowed}, got {value!r}")

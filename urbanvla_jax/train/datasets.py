@@ -8,7 +8,6 @@ validation is an error before any training step.
 """
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 from pathlib import Path
@@ -76,11 +75,9 @@ def dagger_dataset(config, model: UrbanVLAConfig, task: str, episodes: int) -> P
     d = config.data
     spec = d.dagger.policy
     collection = collect_config(config, model, task, episodes, d.collect_seed + DAGGER_SEED_OFFSET, policy=spec)
-    root = Path(d.cache_dir).expanduser() / f"{collect.cache_key(collection)}_{policy_identity(spec)}"
-    if not (root / E.MANIFEST).exists():
-        collect.collect(dataclasses.replace(collection, out=str(root)), keyed=True)
-    E.validate(str(root))
-    return root
+    root = collect.cached(collection, d.cache_dir, identity=policy_identity(spec))
+    E.validate(root)
+    return Path(root)
 
 
 def navigation_dataset(config, model: UrbanVLAConfig, task: str, episodes: int,

@@ -32,7 +32,7 @@ from urbanvla_jax.models.urbanvla import ROADBOOK_KEY, UrbanVLA, UrbanVLAConfig,
 from urbanvla_jax.sim.route_follower import route_follower_trajectory
 
 # Behaviour policies of the held-out episodes: on-route states and two kinds of recovery states.
-BEHAVIOURS = ("expert", "noisy_expert", "drifting_expert")
+BEHAVIOURS = collect.SIM_BEHAVIOURS
 GREY = 128
 # Per-sample errors, for the policy, "grey_" the policy on grey frames, "follower_" pure pursuit.
 ERRORS = ("mse", "ade_m", "fde_m", "lateral_m")

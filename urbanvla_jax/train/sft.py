@@ -68,9 +68,8 @@ def waypoint_errors(
     Returns:
       (average over waypoints and batch, final waypoint averaged over batch), metres.
     """
-    delta = heads.denormalize(prediction, scale) - heads.denormalize(target, scale)
-    distance = jnp.linalg.norm(delta[..., :2], axis=-1)
-    return jnp.mean(distance), jnp.mean(distance[:, -1])
+    per_sample = open_loop.errors(prediction, target, scale)
+    return jnp.mean(per_sample["ade_m"]), jnp.mean(per_sample["fde_m"])
 
 
 def sft_loss(
