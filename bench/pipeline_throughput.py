@@ -24,6 +24,7 @@ import numpy as np
 from urbanvla_jax.data import collect
 from urbanvla_jax.data import episodes as E
 from urbanvla_jax.data import pipeline as P
+from urbanvla_jax.policy.transforms import InputSpec
 
 
 def timed(fn, repeats):
@@ -93,8 +94,11 @@ def main():
 
     base_wall, base_cpu = record_rate(ds)
     print(f"\nbaseline: raw record read rate {base_wall:.0f} records/s wall, {base_cpu:.0f} records/s CPU")
-    small = dict(datasets=((root, 1.0),), batch_size=16, num_frames=4, num_cameras=4, image_size=(64, 64),
-                 max_tokens=160, num_waypoints=8, read_threads=2, prefetch_buffer=32)
+    spec = InputSpec(num_frames=4, frame_stride=1, decision_dt_s=ds.info.decision_dt_s, image_size=(64, 64),
+                     azimuths=tuple(c.azimuth for c in ds.info.cameras), num_cameras=4, max_tokens=160,
+                     roadbook_horizon_m=40.0, roadbook_step_m=2.0, roadbook_token=True, num_waypoints=8,
+                     trajectory_scale=tuple(ds.manifest["statistics"]["trajectory_scale"]))
+    small = dict(inputs=spec, datasets=((root, 1.0),), batch_size=16, read_threads=2, prefetch_buffer=32)
     print("\n| pipeline (small: B 16, T 4, C 4, 64x64, L 160) | samples/s wall | samples/s CPU | "
           "vs record reads (CPU) |")
     print("|---|---:|---:|---:|")

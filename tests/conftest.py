@@ -19,6 +19,7 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 # Imported after the flags above: JAX reads them when it first initialises.
+import math
 import types
 
 import jax
@@ -27,6 +28,7 @@ import pytest
 
 from urbanvla_jax.checkpoint import Checkpointer
 from urbanvla_jax.parallel import mesh as mesh_lib
+from urbanvla_jax.policy.transforms import InputSpec
 from urbanvla_jax.train import config as config_lib
 from urbanvla_jax.train import loop, sft
 
@@ -51,6 +53,19 @@ def sft_run(tmp_path_factory):
     config = config_lib.load_config("configs/sft.py:tiny")
     state = _save_run(workdir, config, sft.make_task(config, make_data=lambda: None), rng_seed=123)
     return workdir, config, state
+
+
+@pytest.fixture
+def input_spec():
+    """``input_spec(**fields)``: an ``InputSpec`` of a four-camera simulator rig (T 4, 64x64, 160
+    tokens, the paper's roadbook read as a token, 8 waypoints) with ``fields`` replaced."""
+    def make(**fields):
+        base = dict(num_frames=4, frame_stride=1, decision_dt_s=0.5, image_size=(64, 64),
+                    azimuths=(0.0, math.pi / 2, math.pi, -math.pi / 2), num_cameras=4, max_tokens=160,
+                    roadbook_horizon_m=40.0, roadbook_step_m=2.0, roadbook_token=True, num_waypoints=8,
+                    trajectory_scale=(1.0, 1.0, 1.0))
+        return InputSpec(**{**base, **fields})
+    return make
 
 
 def straight_route_observation(batch: int, seed: int = 0):

@@ -190,7 +190,7 @@ def test_gpx_route_and_nmea_log_drive_the_sim_robot_dry_run(served, tmp_path, ca
     assert records[0]["steps"] == 0 and records[0]["decisions"] == 8        # nothing executed
 
 
-def test_a_recorded_drive_is_a_valid_teleop_dataset_the_rft_pipeline_reads(served, tmp_path):
+def test_a_recorded_drive_is_a_valid_teleop_dataset_the_rft_pipeline_reads(served, tmp_path, input_spec):
     root = tmp_path / "drive"
     deploy.main(["--server", served.url, "--robot", "sim", "--seed", "20", "--max-decisions", "6",
                  "--rate-hz", "0.05", "--record", str(root)])
@@ -201,9 +201,9 @@ def test_a_recorded_drive_is_a_valid_teleop_dataset_the_rft_pipeline_reads(serve
     assert steps[-1].done and not any(s.done for s in steps[:-1])
     completion = sum(s.reward_terms.completion for s in steps)
     assert 0.0 <= completion <= 1.0
-    config = pipeline.PipelineConfig(datasets=((str(root), 1.0),), mode="iql", batch_size=2, num_frames=2,
-                                     trajectory_scale=(8.0, 8.0, math.pi), htl_probability=0.0, num_epochs=1,
-                                     shuffle=False)
+    config = pipeline.PipelineConfig(inputs=input_spec(num_frames=2, trajectory_scale=(8.0, 8.0, math.pi)),
+                                     datasets=((str(root), 1.0),), mode="iql", batch_size=2, htl_probability=0.0,
+                                     num_epochs=1, shuffle=False)
     batch = next(iter(pipeline.make_pipeline(config)))
     assert batch["reward"].shape == (2,) and batch["next_images"].shape == batch["images"].shape
 

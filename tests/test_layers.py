@@ -58,7 +58,7 @@ def test_the_robot_side_client_needs_no_jax():
     for name in ("client.py", "wire.py"):
         imported = [m for m, _ in _imports(PACKAGE / name)]
         assert not [m for m in imported if m.startswith(("jax", "flax", "urbanvla_jax.policy", "urbanvla_jax.models"))]
-        assert all(m.startswith(("numpy", "msgpack", "websockets", "urbanvla_jax.wire", "concurrent", "contextlib",
+        assert all(m.startswith(("numpy", "msgpack", "websockets", "urbanvla_jax.wire", "urbanvla_jax.keys", "concurrent", "contextlib",
                                  "itertools", "time", "__future__", "typing")) for m in imported), imported
 
 

@@ -22,9 +22,7 @@ from websockets.exceptions import WebSocketException
 from websockets.sync.client import ClientConnection, connect
 
 from urbanvla_jax import wire
-
-OBSERVATION_KEYS = ("images", "gnss_pose", "nav_route", "nav_route_len")
-TURNS_KEY = "turns"          # optional: (K, 3) the app's turns, world x, y metres and +1 left / -1 right
+from urbanvla_jax.keys import OBSERVATION_KEYS, TURNS_KEY
 
 
 class ServerError(RuntimeError):

@@ -42,12 +42,13 @@ import cv2
 import jax
 import numpy as np
 
-from urbanvla_jax import evaluate, geometry
+from urbanvla_jax import geometry
 from urbanvla_jax.client import PolicyClient, ServerError
 from urbanvla_jax.data import episodes as E
 from urbanvla_jax.route import geo
 from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import render as render_lib
+from urbanvla_jax.sim import rollout as rollout_lib
 
 CAMERA_NAMES = ("front", "left", "right", "rear")
 
@@ -103,40 +104,36 @@ class LoggingActuator:
 
 
 class SimRobot:
-    """One simulator episode as a robot: its renders and GNSS pose as sensors, ``command`` /
-    ``stop`` (zero motion) step it, with the loop's clock advancing one decision per step."""
+    """One simulator episode (a ``sim.rollout.Rollout`` of one) as a robot: its renders and GNSS
+    pose as sensors, ``command`` / ``stop`` (zero motion) step it, with the loop's clock advancing
+    one decision per step."""
 
     def __init__(self, config: env_lib.EnvConfig, seed: int, num_waypoints: int = 8):
         self.config, self.seed, self.num_waypoints = config, int(seed), num_waypoints
-        self.params = jax.device_put(env_lib.make_params(config, [seed]))
-        self.state, self.obs = env_lib.batch_reset(self.params, jax.vmap(jax.random.key)(np.array([seed], np.uint32)))
+        self.rollout = rollout_lib.Rollout(config, [seed])
         self.done = False
-        self.contacts: list[np.ndarray] = []
-        self.clearance: list[np.ndarray] = []
-        self.invalid: list[bool] = []
+
+    @property
+    def obs(self) -> env_lib.Observation:
+        """The current observation batch (of one)."""
+        return self.rollout.obs
 
     def read(self, now: float) -> Reading:
-        o = jax.tree.map(lambda x: np.asarray(x[0]), self.obs)
+        o = jax.tree.map(lambda x: np.asarray(x[0]), self.rollout.obs)
         n = int(o.nav_route_len)
         return Reading(images=o.images, image_stamps=np.full(len(o.images), now), gnss_pose=o.gnss_pose.astype(np.float64),
                        gnss_stamp=now, route=o.nav_route[:n].astype(np.float64))
 
     def command(self, trajectory: np.ndarray) -> None:
-        self.state, self.obs, _, done, info = env_lib.batch_step(self.params, self.state, np.asarray(trajectory)[None])
-        self.contacts.append(np.asarray(info["contacts"])[0])
-        self.clearance.append(np.asarray(info["min_pedestrian_distance_m"])[0])
-        self.invalid.append(bool(np.asarray(info["invalid_action"])[0]))
-        self.done = bool(np.asarray(done)[0])
+        self.done = bool(self.rollout.step(np.asarray(trajectory)[None]).done[0])
 
     def stop(self, reason: str) -> None:
         del reason
         self.command(np.zeros((self.num_waypoints, 3), np.float32))      # a path under 5 cm: stand still
 
     def record(self) -> dict:
-        """The episode's raw record, as ``evaluate.rollout`` gives it."""
-        contacts = np.stack(self.contacts) if self.contacts else np.zeros((0, 4), bool)
-        return evaluate.episode_record(self.seed, self.state, self.params, 0, contacts,
-                                       np.asarray(self.clearance), np.asarray(self.invalid, bool))
+        """The episode's outcome (``Rollout.outcome``), as ``evaluate.rollout`` gives it."""
+        return self.rollout.outcome(0)
 
 
 class OpenCVCamera:

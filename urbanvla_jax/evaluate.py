@@ -34,6 +34,7 @@ from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import expert as expert_lib
 from urbanvla_jax.sim import metrics as metrics_lib
 from urbanvla_jax.sim import render as render_lib
+from urbanvla_jax.sim import rollout as rollout_lib
 
 log = logging.getLogger(__name__)
 ABLATIONS = ("none", "cameras", "history", "route")
@@ -100,73 +101,41 @@ class AblatedPolicy:
 
 def rollout(config: env_lib.EnvConfig, seeds: Sequence[int], policy: Policy, *,
             video_dir: str | None = None, progress: tqdm.tqdm | None = None) -> list[dict]:
-    """Runs one batch of episodes to the end; returns per-episode raw records (numpy)."""
-    params = jax.device_put(env_lib.make_params(config, seeds))
-    batch = len(seeds)
-    policy.reset(batch)
-    if isinstance(policy, PrivilegedPolicy):
-        policy.bind(params)
-    keys = jax.vmap(lambda s: jax.random.key(s))(jnp.asarray(seeds, jnp.uint32))
-    state, obs = env_lib.batch_reset(params, keys)
-    contacts, clearance, invalid = [], [], []
+    """Runs one batch of episodes to the end (``sim.rollout.run``); returns their outcomes
+    (``Rollout.outcome``), and with ``video_dir`` writes one mp4 per episode."""
+    video = None
     if video_dir:
-        video = dict(episodes=[jax.tree.map(lambda x: np.asarray(x[b]), params) for b in range(batch)],
-                     frames=[[] for _ in range(batch)], birdseye=[[] for _ in range(batch)],
-                     paths=[[] for _ in range(batch)])
-    finished = np.zeros(batch, bool)
-    while not finished.all():
-        if video_dir:
-            _record_frames(video, state, obs, finished)
-        trajectory = policy(obs)
-        state, obs, _, done, info = env_lib.batch_step(params, state, trajectory)
-        contacts.append(np.asarray(info["contacts"]))
-        clearance.append(np.asarray(info["min_pedestrian_distance_m"]))
-        invalid.append(np.asarray(info["invalid_action"]))
-        done = np.asarray(done)
+        video = dict(frames=[[] for _ in seeds], birdseye=[[] for _ in seeds], paths=[[] for _ in seeds])
+
+    def on_decision(run: rollout_lib.Rollout, decision: rollout_lib.Decision) -> None:
+        if video is not None:
+            _record_frames(video, run, decision.observation, ~decision.running)
         if progress is not None:
-            progress.update(int((done & ~finished).sum()))
-        finished = done
-    if video_dir:
-        _record_frames(video, state, obs, np.zeros(batch, bool))
-    contacts, clearance, invalid = np.stack(contacts, 1), np.stack(clearance, 1), np.stack(invalid, 1)
-    records = []
-    for b, seed in enumerate(seeds):
-        records.append(episode_record(int(seed), state, params, b, contacts[b], clearance[b], invalid[b]))
-        if video_dir:
+            progress.update(int((decision.done & decision.running).sum()))
+
+    run = rollout_lib.run(config, seeds, policy, on_decision=on_decision)
+    if video is not None:
+        _record_frames(video, run, run.obs, np.zeros(len(seeds), bool))
+        for b, seed in enumerate(run.seeds):
             viz.write_episode_video(os.path.join(video_dir, f"episode_{seed:06d}.mp4"),
                                     video["frames"][b], video["birdseye"][b], fps=2)
-    return records
+    return [run.outcome(b) for b in range(len(seeds))]
 
 
-def episode_record(seed: int, state: env_lib.EnvState, params: env_lib.EnvParams, b: int, contacts: np.ndarray,
-                   clearance: np.ndarray, invalid: np.ndarray) -> dict:
-    """The raw record of episode ``b`` of a batch at its end: outcome from the batched ``state`` and
-    ``params``, and its per-decision ``contacts`` (T, 4), ``clearance`` (T,) metres and ``invalid``
-    (T,) flags, cut at the episode's own length."""
-    steps = int(state.t[b])
-    return dict(
-        seed=seed, steps=steps,
-        route_completion=float(state.progress_m[b] / params.reference_length_m[b]),
-        out_of_corridor=bool(state.out_of_corridor[b]), reached_goal=bool(state.reached_goal[b]),
-        driven_length_m=float(state.driven_m[b]),
-        reference_length_m=float(params.reference_length_m[b]),
-        contacts=contacts[:steps, :3], road_steps=int(contacts[:steps, 3].sum()),
-        min_pedestrian_distance_m=clearance[:steps],
-        invalid_actions=int(invalid[:steps].sum()))
-
-
-def _record_frames(video, state, obs, finished):
-    """Appends the cameras and a bird's-eye map of every running episode to `video`."""
-    images = np.asarray(obs.images)
-    poses = np.asarray(state.pose)
-    ped_xy, ped_valid = np.asarray(state.pedestrians.xy), np.asarray(state.pedestrians.valid)
+def _record_frames(video: dict, run: rollout_lib.Rollout, obs: env_lib.Observation, finished: np.ndarray) -> None:
+    """Appends the cameras and a bird's-eye map of every running episode to `video` (the agent
+    where ``obs`` was taken)."""
+    images, poses = np.asarray(obs.images), np.asarray(obs.pose)
+    if "params" not in video:
+        video["params"] = jax.tree.map(np.asarray, run.params)
+    params = video["params"]
+    ped_xy, ped_valid = np.asarray(obs.privileged.ped_xy), np.asarray(obs.privileged.ped_valid)
     for b in np.flatnonzero(~finished):
-        one = video["episodes"][b]
         video["paths"][b].append(poses[b, :2])
         video["frames"][b].append(images[b])
         video["birdseye"][b].append(viz.birdseye(
-            one.world, reference_route=one.reference_route,
-            nav_route=one.nav_route[: int(one.nav_route_len)],
+            jax.tree.map(lambda a: a[b], params.world), reference_route=params.reference_route[b],
+            nav_route=params.nav_route[b][: int(params.nav_route_len[b])],
             driven_path=np.asarray(video["paths"][b]), ped_xy=ped_xy[b][ped_valid[b]],
             agent_pose=poses[b], size_px=256))
 

@@ -6,6 +6,7 @@ import pytest
 
 from urbanvla_jax.data import collect as C
 from urbanvla_jax.data import episodes as E
+from urbanvla_jax.sim import expert as expert_lib
 from urbanvla_jax.sim import route_follower
 
 
@@ -73,7 +74,8 @@ def test_next_drifting_by_hand():
     u = np.random.default_rng(0).random(4)
     drifting = np.array([True, True, True, False])
     lateral = np.array([1.0, 3.2, 1.0, 1.0])
-    got = C.next_drifting(drifting, lateral, np.random.default_rng(0), config)
+    got = expert_lib.next_drifting(drifting, lateral, np.random.default_rng(0), prob=config.drift_prob,
+                                   mean_steps=config.drift_steps, max_m=config.drift_max_m)
     assert u[0] >= 0.25 and u[2] < 0.25 and u[3] < 0.5
     np.testing.assert_array_equal(got, [True, False, False, True])
 

@@ -1,4 +1,5 @@
 """Navigation / IQL / VideoQA pipelines on hand-made datasets whose values the tests recompute."""
+import dataclasses
 import re
 
 import numpy as np
@@ -7,15 +8,23 @@ import pytest
 from urbanvla_jax.data import episodes as E
 from urbanvla_jax.data import pipeline as P
 from urbanvla_jax.data import videoqa
+from urbanvla_jax.policy.transforms import InputSpec
 from urbanvla_jax.text.tokenizer import Tokenizer
 
 SCALE = (2.0, 1.0, 0.5)
 N = 4  # waypoints of the hand dataset (conftest)
 
 
+SPEC_FIELDS = {f.name for f in dataclasses.fields(InputSpec)}
+
+
 def _config(paths, **kw):
-    base = dict(datasets=tuple((p, 1.0) for p in paths), batch_size=4, num_frames=3, num_cameras=4,
-                image_size=(16, 16), max_tokens=160, num_waypoints=N, trajectory_scale=SCALE, seed=3,
+    """A pipeline over ``paths``; keywords that are ``InputSpec`` fields go to its spec."""
+    spec = dict(num_frames=3, frame_stride=1, decision_dt_s=0.5, image_size=(16, 16), azimuths=(0.0,),
+                num_cameras=4, max_tokens=160, roadbook_horizon_m=40.0, roadbook_step_m=2.0, roadbook_token=True,
+                num_waypoints=N, trajectory_scale=SCALE)
+    spec.update({k: kw.pop(k) for k in list(kw) if k in SPEC_FIELDS})
+    base = dict(inputs=InputSpec(**spec), datasets=tuple((p, 1.0) for p in paths), batch_size=4, seed=3,
                 read_threads=1, prefetch_buffer=2)
     base.update(kw)
     return P.PipelineConfig(**base)
@@ -23,7 +32,7 @@ def _config(paths, **kw):
 
 def _sampler(path, **kw):
     config = _config([path], **kw)
-    return P.NavigationSampler(E.open_dataset(path), config, np.asarray(SCALE), Tokenizer.default())
+    return P.NavigationSampler(E.open_dataset(path), config, Tokenizer.default())
 
 
 def test_batch_shapes_and_dtypes(hand_dataset):
@@ -280,15 +289,18 @@ def test_skip_bad_and_errors(hand_dataset):
     assert sampler.skipped > 0 and outputs.count(None) == sampler.skipped
     assert all(o is not None for o in outputs[20:])       # episode 1 is intact
     with pytest.raises(ValueError, match="num_waypoints: dataset .* stores 4, config wants 8"):
-        P.NavigationSampler(ds, _config([hand_dataset], num_waypoints=8), np.ones(3), Tokenizer.default())
+        P.NavigationSampler(ds, _config([hand_dataset], num_waypoints=8), Tokenizer.default())
     with pytest.raises(ValueError, match="mode: expected one of"):
         _config([hand_dataset], mode="ppo")
     with pytest.raises(ValueError, match="datasets: expected at least one"):
         P.PipelineConfig()
     with pytest.raises(ValueError, match=r"datasets: expected \(directory, weight\) pairs"):
         P.PipelineConfig(datasets=("some/dir",))
-    reloaded = P.PipelineConfig(datasets=[[hand_dataset, 2]], image_size=[16, 16])   # lists, as from JSON
-    assert reloaded.datasets == ((hand_dataset, 2.0),) and reloaded.image_size == (16, 16)
+    spec = {**_config([hand_dataset]).inputs.to_dict(), "image_size": [16, 16]}
+    reloaded = P.PipelineConfig(inputs=spec, datasets=[[hand_dataset, 2]])   # lists, as from JSON
+    assert reloaded.datasets == ((hand_dataset, 2.0),) and reloaded.inputs.image_size == (16, 16)
+    with pytest.raises(ValueError, match="inputs: expected the policy's InputSpec"):
+        P.PipelineConfig(datasets=((hand_dataset, 1.0),))
 
 
 def test_sft_pipeline_with_videoqa(hand_dataset, tmp_path):
@@ -348,7 +360,6 @@ def test_batches_fit_the_small_model(hand_dataset, tmp_path):
     examples = [videoqa.VideoQAExample(np.zeros((2, 8, 8, 3), np.uint8), np.array([-0.5, 0.0], np.float32),
                                        "Which side is the road on?", "left", "road_side", "0")]
     videoqa.write_videoqa(str(tmp_path / "qa"), examples, source="sim")
-    qa = next(iter(P.make_pipeline(P.PipelineConfig(
-        videoqa_datasets=((str(tmp_path / "qa"), 1.0),), batch_size=2, num_frames=model.max_frames,
-        image_size=model.image_size, read_threads=1))))
+    qa = next(iter(P.make_pipeline(dataclasses.replace(
+        config, datasets=(), videoqa_datasets=((str(tmp_path / "qa"), 1.0),), mode="sft"))))
     urbanvla.validate_inputs(model, **{k: qa[k] for k in urbanvla.INPUT_KEYS})

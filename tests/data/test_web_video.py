@@ -50,7 +50,7 @@ def write_clip(root, stem, *, jitter=0.15, seed=0, nan_row=None, swap_rows=None)
     return t, poses
 
 
-def test_ingest_known_walk(tmp_path):
+def test_ingest_known_walk(tmp_path, input_spec):
     _, noisy = write_clip(tmp_path, "walk")
     manifest, skipped = W.ingest(W.find_clips(str(tmp_path))[0], str(tmp_path / "ds"))
     assert skipped == [] and manifest["source"] == "web" and manifest["num_episodes"] == 1
@@ -94,8 +94,8 @@ def test_ingest_known_walk(tmp_path):
     assert np.max(np.min(np.linalg.norm(nav[:, None] - xy[None], axis=-1), axis=1)) < 4.5  # HTL corridor 4 m
     assert E.validate(str(tmp_path / "ds")).ok
     # The web dataset feeds the navigation pipeline: one camera of four, resized, HTL routes.
-    config = P.PipelineConfig(datasets=((str(tmp_path / "ds"), 1.0),), batch_size=2, num_frames=2,
-                              image_size=(32, 32), trajectory_scale=(1.0, 1.0, 1.0), htl_probability=1.0,
+    config = P.PipelineConfig(inputs=input_spec(num_frames=2, image_size=(32, 32)),
+                              datasets=((str(tmp_path / "ds"), 1.0),), batch_size=2, htl_probability=1.0,
                               read_threads=1)
     batch = next(iter(P.make_pipeline(config)))
     assert batch["images"].shape == (2, 2, 4, 32, 32, 3) and batch["trajectory"].shape == (2, 8, 3)

@@ -1,4 +1,4 @@
-"""Collect simulator episodes with the privileged expert into an episode dataset.
+"""Collect simulator episodes into an episode dataset, each step labelled with the expert's plan.
 
     python -m urbanvla_jax.data.collect --task pointnav|socialnav --split train --episodes N \
         --out DIR [--policy expert|noisy_expert|drifting_expert|route_follower|checkpoint:RUN|bundle:DIR]
@@ -45,6 +45,7 @@ from urbanvla_jax.policy import registry
 from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import expert as expert_lib
 from urbanvla_jax.sim import render as render_lib
+from urbanvla_jax.sim import rollout as rollout_lib
 from urbanvla_jax.sim import route_follower
 
 # Behaviours simulated here (they need the expert's plan or the env's feedback); every other
@@ -123,24 +124,6 @@ def dataset_info(config: CollectConfig) -> E.DatasetInfo:
                          attributes={"collect": dataclasses.asdict(config)})
 
 
-def perturb(plan: np.ndarray, rng: np.random.Generator, config: CollectConfig) -> np.ndarray:
-    """The noisy expert's swerved copy of an expert trajectory (N, 3) (`sim.expert.perturb_plan`
-    with the config's perturb_prob, perturb_lateral_m, perturb_yaw_rad)."""
-    return expert_lib.perturb_plan(plan, rng, prob=config.perturb_prob, lateral_m=config.perturb_lateral_m,
-                                   yaw_rad=config.perturb_yaw_rad)
-
-
-def next_drifting(drifting: np.ndarray, lateral_m: np.ndarray, rng: np.random.Generator,
-                  config: CollectConfig) -> np.ndarray:
-    """Which episodes the route follower drives next decision (B,) bool, from this decision's
-    `drifting` (B,) bool and the agent's distance from the reference route `lateral_m` (B,) metres:
-    a drift ends after a geometric number of decisions (mean drift_steps) or at drift_max_m; an
-    expert stretch turns into a drift with probability drift_prob per decision."""
-    u = rng.random(drifting.shape)
-    stop = (u < 1.0 / config.drift_steps) | (lateral_m >= config.drift_max_m)
-    return np.where(drifting, ~stop, u < config.drift_prob)
-
-
 @functools.lru_cache(maxsize=4)
 def _expert(num_waypoints: int) -> expert_lib.ExpertPolicy:
     """One expert per waypoint count, so its jit-compiled planner is reused across groups."""
@@ -159,6 +142,42 @@ def _driving_policy(spec: str, num_waypoints: int):
     return registry.make_policy(spec, num_waypoints=num_waypoints)
 
 
+class Labelled:
+    """A policy that drives as it is, with the expert's plan of each decision beside its own
+    trajectory (``expert_plan``, the SFT target of what it drove into)."""
+
+    def __init__(self, policy, expert: expert_lib.ExpertPolicy):
+        self.policy, self.expert = policy, expert
+        self.expert_plan: np.ndarray | None = None
+
+    def bind(self, params: env_lib.EnvParams) -> None:
+        self.expert.bind(params)
+
+    def reset(self, batch_size: int) -> None:
+        self.policy.reset(batch_size)
+
+    def __call__(self, observation: env_lib.Observation) -> np.ndarray:
+        self.expert_plan = self.expert(observation)
+        return np.asarray(self.policy(observation), np.float32)
+
+
+def behaviour_policy(config: CollectConfig):
+    """The policy that drives a collection (``config.policy``), with ``expert_plan`` after every
+    decision: the expert, the noisy or drifting expert of the config's settings, or a
+    registry policy ``Labelled`` with the expert's plans."""
+    expert = _expert(config.num_waypoints)
+    if config.policy == "expert":
+        return expert
+    if config.policy == "noisy_expert":
+        return expert_lib.NoisyExpertPolicy(prob=config.perturb_prob, lateral_m=config.perturb_lateral_m,
+                                            yaw_rad=config.perturb_yaw_rad, seed=config.seed, expert=expert)
+    if config.policy == "drifting_expert":
+        return expert_lib.DriftingExpertPolicy(expert, _route_follower(config.num_waypoints),
+                                               prob=config.drift_prob, mean_steps=config.drift_steps,
+                                               max_m=config.drift_max_m, seed=config.seed)
+    return Labelled(_driving_policy(config.policy, config.num_waypoints), expert)
+
+
 def _trimmed(route: np.ndarray, length: int | None = None) -> np.ndarray:
     """Drop the padding (repeats of the end point) of a fixed-size env route."""
     route = np.asarray(route, np.float64)[:length]
@@ -169,74 +188,45 @@ def _trimmed(route: np.ndarray, length: int | None = None) -> np.ndarray:
 
 def rollout_group(config: CollectConfig, indices: list[int], on_step=None, *,
                   privileged: bool = False) -> list[dict]:
-    """Simulate the episodes `indices` (one batch group) and return, per episode, its steps,
-    routes and meta. on_step(n) is called after every decision with the number of episode steps
-    it recorded (progress reporting).
+    """Simulate the episodes `indices` (one batch group, ``sim.rollout.run`` with
+    ``behaviour_policy``) and return, per episode, its steps, routes and meta. on_step(n) is
+    called after every decision with the number of episode steps it recorded (progress reporting).
     privileged=True adds "pedestrians": per step (ped_xy (P, 2), ped_valid (P,)) and "world"
     (the episode's world.World as numpy), for questions about the scene."""
-    cfg = env_config(config)
     group = list(indices) + [indices[0]] * (config.batch_size - len(indices))   # fixed batch shape
     seeds = [config.episode_seed(i) for i in group]
-    params = env_lib.make_params(cfg, seeds)
-    state, obs = env_lib.batch_reset(params, jax.vmap(jax.random.PRNGKey)(np.asarray(seeds, np.uint32)))
-    expert = _expert(config.num_waypoints)
-    expert.bind(params)
-    rngs = [np.random.default_rng([config.seed, s, 7]) for s in seeds]
-    learned = None if config.policy in SIM_BEHAVIOURS else _driving_policy(config.policy, config.num_waypoints)
-    follower = _route_follower(config.num_waypoints) if config.policy == "drifting_expert" else None
-    drift_rng = np.random.default_rng([config.seed, seeds[0], 11])
-    drifting = np.zeros(len(group), bool)
-    if learned is not None:
-        learned.reset(len(group))
+    policy = behaviour_policy(config)
     steps = [[] for _ in group]
     peds = [[] for _ in group]
-    live = np.ones(len(group), bool)
-    horizon = int(np.max(np.asarray(params.time_limit)))
-    limit = min(horizon, config.max_steps) if config.max_steps else horizon
-    for t in range(limit):
-        plan = np.asarray(expert(obs), np.float32)
-        if learned is not None:
-            action = np.asarray(learned(obs), np.float32)
-        elif config.policy == "expert":
-            action = plan
-        elif follower is not None:
-            action = np.where(drifting[:, None, None], np.asarray(follower(obs), np.float32), plan)
-        else:
-            action = np.stack([perturb(p, r, config) for p, r in zip(plan, rngs)]).astype(np.float32)
-        state, next_obs, rewards, done, info = env_lib.batch_step(params, state, action)
-        if follower is not None:
-            drifting = next_drifting(drifting, np.asarray(info["lateral_m"]), drift_rng, config)
-        o = jax.tree.map(np.asarray, obs)
-        rewards, done = jax.tree.map(np.asarray, rewards), np.asarray(done)
-        for b in np.flatnonzero(live):
-            ref, nav = E.route_id(group[b], "reference"), E.route_id(group[b], "nav")
+
+    def record(rollout: rollout_lib.Rollout, decision: rollout_lib.Decision) -> None:
+        o, rewards, plan = jax.tree.map(np.asarray, decision.observation), decision.rewards, policy.expert_plan
+        for b in np.flatnonzero(decision.running):
             steps[b].append(E.StepRecord(
-                images=o.images[b], pose=o.pose[b], gnss_pose=o.gnss_pose[b], reference_route_id=ref,
-                nav_route_id=nav, action=action[b], expert_trajectory=plan[b],
+                images=o.images[b], pose=o.pose[b], gnss_pose=o.gnss_pose[b],
+                reference_route_id=E.route_id(group[b], "reference"), nav_route_id=E.route_id(group[b], "nav"),
+                action=decision.action[b], expert_trajectory=plan[b],
                 reward_terms=E.RewardTerms(float(rewards["completion"][b]), bool(rewards["collision"][b] > 0),
                                            bool(rewards["deviation"][b] > 0)),
-                done=bool(done[b]), time_s=0.5 * t))
+                done=bool(decision.done[b]), time_s=0.5 * decision.t))
             if privileged:
                 peds[b].append((o.privileged.ped_xy[b], o.privileged.ped_valid[b]))
         if on_step is not None:
-            on_step(int(live[:len(indices)].sum()))
-        live &= ~done
-        obs = next_obs
-        if not live.any():
-            break
-    s = jax.tree.map(np.asarray, state)
-    p = jax.tree.map(np.asarray, params)
+            on_step(int(decision.running[:len(indices)].sum()))
+
+    rollout = rollout_lib.run(env_config(config), seeds, policy, max_steps=config.max_steps, on_decision=record)
+    p = jax.tree.map(np.asarray, rollout.params)
     out = []
     for b, index in enumerate(indices):
-        meta = {"seed": seeds[b], "task": config.task, "split": config.split, "policy": config.policy,
-                "steps": len(steps[b]), "reached_goal": bool(s.reached_goal[b]),
-                "out_of_corridor": bool(s.out_of_corridor[b]),
-                "route_completion": float(s.progress_m[b] / p.reference_length_m[b]),
-                "reference_length_m": float(p.reference_length_m[b]), "driven_m": float(s.driven_m[b]),
-                "contact_steps": dict(zip(env_lib.CONTACT_KINDS, s.contact_steps[b].tolist())),
-                "nav_noise_m": float(p.nav_noise_m[b])}
-        meta["success"] = meta["route_completion"] > 0.95 and not meta["out_of_corridor"]
-        meta["truncated"] = not steps[b][-1].done          # stopped by max_steps: no terminal state
+        outcome = rollout.outcome(b)
+        meta = {"seed": outcome["seed"], "task": config.task, "split": config.split, "policy": config.policy,
+                "steps": outcome["steps"], "reached_goal": outcome["reached_goal"],
+                "out_of_corridor": outcome["out_of_corridor"], "route_completion": outcome["route_completion"],
+                "reference_length_m": outcome["reference_length_m"],
+                "driven_m": outcome["driven_length_m"],               # the stored name (schema 1)
+                "contact_steps": outcome["contact_steps"], "nav_noise_m": outcome["nav_noise_m"],
+                "success": outcome["success"],
+                "truncated": not steps[b][-1].done}                    # stopped by max_steps: no terminal state
         routes = {E.route_id(index, "reference"): _trimmed(p.reference_route[b]),
                   E.route_id(index, "nav"): _trimmed(p.nav_route[b], int(p.nav_route_len[b]))}
         out.append({"index": index, "steps": steps[b], "routes": routes, "meta": meta})

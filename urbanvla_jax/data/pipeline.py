@@ -6,16 +6,18 @@ datasets mixed with weights (grain mix) -> this JAX process's shard -> threaded 
 batch. The iterator is a grain `DatasetIterator`: `get_state()` / `set_state()` (or orbax via
 `grain.checkpoint`) restore it exactly.
 
-A navigation sample at step t of an episode (no batch dim; built
-with `policy.transforms`, the functions a deployed policy builds its inputs with):
+A navigation sample at step t of an episode (no batch dim): the model inputs of the config's
+`InputSpec` (`inputs.model_keys`), built by `policy.transforms.model_inputs`, the function a
+deployed policy builds its inputs with, and its label:
   images (T, C, H, W, 3) uint8   frames t-(T-1)s .. t (s = frame_stride); frames before the
                                  episode start are zeros and masked; cameras beyond the dataset's
                                  are zeros and masked
   frame_mask (T,) bool, frame_time (T,) float32 seconds relative to the newest frame
   azimuth (C,) float32 radians, camera_mask (C,) bool
   tokens (L,) int32 / token_mask (L,) bool: the roadbook instruction, right-padded with pad_id
-  roadbook (R, 2) float32: the roadbook's egocentric waypoints, metres (R = horizon / step)
-  trajectory (N, 3) float32: the expert's future trajectory (egocentric) / trajectory_scale
+  roadbook (R, 2) float32: the roadbook's egocentric waypoints, metres (R = horizon / step),
+                          when `inputs.roadbook_token`
+  trajectory (N, 3) float32: the expert's future trajectory (egocentric) / inputs.trajectory_scale
 The route of the roadbook is, with probability `htl_probability`, an HTL-lifted route of the
 episode's whole ground-truth route (the expert's reference route in simulator data, the recorded
 trajectory in web video): one of `htl_routes` routes lifted once per episode, so that, as a
@@ -25,14 +27,14 @@ roadbook is made at the GNSS pose when the dataset has one (what the deployed po
 the true pose.
 IQL samples add `action` (N, 3) normalised, `reward` () float32 =
 λc·Δcompletion − λcol·collision − λdev·deviation (λ from the manifest unless configured),
-`done` () bool, and `next_<key>` for each visual/text key at step t + 1 with the same route (at a
+`done` () bool, and `next_<key>` for each model input at step t + 1 with the same route (at a
 terminal step, s' repeats s and done masks it; the last step of a truncated episode is dropped).
 """
 from __future__ import annotations
 
 import dataclasses
 import logging
-from typing import Sequence
+from collections.abc import Mapping, Sequence
 
 import grain
 import jax
@@ -42,28 +44,26 @@ from urbanvla_jax import geometry
 from urbanvla_jax.data import episodes as E
 from urbanvla_jax.data import videoqa as vqa
 from urbanvla_jax.route import htl
-from urbanvla_jax.policy import transforms
-from urbanvla_jax.policy.transforms import resize_images, roadbook_inputs, window_steps
+from urbanvla_jax.policy.transforms import InputSpec, model_inputs, nominal_frame_times, window_steps
 from urbanvla_jax.route.roadbook import turns_from_corners
 from urbanvla_jax.text.tokenizer import Tokenizer
 
 MODES = ("sft", "iql")
-STATE_KEYS = transforms.MODEL_KEYS + (transforms.ROADBOOK_KEY,)  # model inputs
 
 
 @dataclasses.dataclass(frozen=True)
 class PipelineConfig:
     """Input pipeline settings (embed in a training config as a dict: `PipelineConfig(**d)`).
 
+    inputs: the ``InputSpec`` the samples are built with (frames, image size, cameras, tokens,
+      roadbook, waypoints, trajectory scale, chat format); a dict (from JSON) is read with
+      ``InputSpec.from_dict``. Its ``azimuths`` and ``decision_dt_s`` are a deployed robot's; a
+      sample takes them from its dataset.
     datasets: ((directory, weight), ...) navigation datasets mixed with these weights.
     videoqa_datasets: ((directory, weight), ...) VideoQA datasets; with videoqa_batch_size > 0 the
       SFT pipeline yields {"navigation": batch, "videoqa": batch}.
     batch_size / videoqa_batch_size: global batch sizes (split evenly over JAX processes).
-    num_frames: T frames per sample; frame_stride: steps between them.
-    num_cameras: C of the model; image_size: (H, W) of the model's images.
-    max_tokens / videoqa_max_tokens: L of the instruction / prompt+answer tokens.
-    trajectory_scale: (3,) scales (x m, y m, yaw rad) of normalised trajectories; () = the first
-      navigation dataset's stored statistics.
+    videoqa_max_tokens: L of the VideoQA prompt+answer tokens.
     htl_probability: chance of an HTL-lifted route instead of the nav-app route.
     htl_routes: HTL routes lifted per episode (each once, seeded by `seed`, the episode and
       its number); a sample picks one of them at random.
@@ -72,32 +72,22 @@ class PipelineConfig:
       lateral offset from the agent stops telling where the sidewalk is); 0 = none.
     reward_weights: (completion, collision, deviation) λ; () = each dataset's manifest.
     tokenizer_json: the text of a tokenizer.json (the run's); "" = the bundled default.
-    chat_format: ``text.chat`` format of the instructions and VideoQA prompts.
     num_epochs: passes over the data; 0 = repeat forever.
     read_threads / prefetch_buffer: grain ReadOptions for the per-sample work.
     skip_bad: drop (and count) samples whose records are bad instead of raising.
     """
+    inputs: InputSpec | None = None
     datasets: tuple = ()
     videoqa_datasets: tuple = ()
     mode: str = "sft"
     batch_size: int = 8
     videoqa_batch_size: int = 0
-    num_frames: int = 4
-    frame_stride: int = 1
-    num_cameras: int = 4
-    image_size: tuple = (64, 64)
-    max_tokens: int = 160
     videoqa_max_tokens: int = 48
-    num_waypoints: int = 8
-    trajectory_scale: tuple = ()
     htl_probability: float = 0.5
     htl_routes: int = 4
     roadbook_shift_m: float = 0.0
-    roadbook_horizon_m: float = transforms.ROADBOOK_HORIZON_M
-    roadbook_step_m: float = transforms.ROADBOOK_STEP_M
     reward_weights: tuple = ()
     tokenizer_json: str = ""
-    chat_format: str = "none"
     seed: int = 0
     shuffle: bool = True
     num_epochs: int = 0
@@ -106,30 +96,28 @@ class PipelineConfig:
     skip_bad: bool = False
 
     def __post_init__(self):
+        if isinstance(self.inputs, Mapping):
+            object.__setattr__(self, "inputs", InputSpec.from_dict(self.inputs))
         # Configs reloaded from JSON hold lists: normalise to tuples (hashable, comparable).
         for name in ("datasets", "videoqa_datasets"):
             entries = getattr(self, name)
             if any(isinstance(e, str) or len(e) != 2 for e in entries):
                 raise ValueError(f"{name}: expected (directory, weight) pairs, got {entries!r}")
             object.__setattr__(self, name, tuple((str(p), float(w)) for p, w in entries))
-        for name in ("image_size", "trajectory_scale", "reward_weights"):
-            object.__setattr__(self, name, tuple(getattr(self, name)))
+        object.__setattr__(self, "reward_weights", tuple(self.reward_weights))
         if self.mode not in MODES:
             raise ValueError(f"mode: expected one of {MODES}, got {self.mode!r}")
         if not self.datasets and not self.videoqa_datasets:
             raise ValueError("datasets: expected at least one (directory, weight) pair, got none")
+        if not isinstance(self.inputs, InputSpec):
+            raise ValueError(f"inputs: expected the policy's InputSpec (or its dict), got {self.inputs!r}")
         for name in ("datasets", "videoqa_datasets"):
             for entry in getattr(self, name):
                 if not entry[1] > 0:
                     raise ValueError(f"{name}: expected (directory, weight > 0) pairs, got {entry!r}")
-        for name in ("batch_size", "num_frames", "frame_stride", "num_cameras", "max_tokens", "num_waypoints",
-                     "htl_routes"):
+        for name in ("batch_size", "htl_routes", "videoqa_max_tokens"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name}: expected >= 1, got {getattr(self, name)}")
-        if len(self.image_size) != 2 or min(self.image_size) < 1:
-            raise ValueError(f"image_size: expected (H, W) >= 1, got {self.image_size}")
-        if self.trajectory_scale and (len(self.trajectory_scale) != 3 or min(self.trajectory_scale) <= 0):
-            raise ValueError(f"trajectory_scale: expected 3 positive values or (), got {self.trajectory_scale}")
         if self.reward_weights and len(self.reward_weights) != 3:
             raise ValueError(f"reward_weights: expected (completion, collision, deviation) or (), "
                              f"got {self.reward_weights}")
@@ -153,21 +141,20 @@ def reward(terms: E.RewardTerms, weights: Sequence[float]) -> float:
 class NavigationSampler:
     """Builds navigation / IQL samples from one episode dataset (picklable for grain workers)."""
 
-    def __init__(self, dataset: E.Dataset, config: PipelineConfig, trajectory_scale: np.ndarray,
-                 tokenizer: Tokenizer):
+    def __init__(self, dataset: E.Dataset, config: PipelineConfig, tokenizer: Tokenizer):
         self.ds, self.config, self.tokenizer = dataset, config, tokenizer
-        self.scale = np.asarray(trajectory_scale, np.float32)
+        spec = config.inputs
+        self.scale = np.asarray(spec.trajectory_scale, np.float32)
         info = dataset.info
-        if info.num_waypoints != config.num_waypoints:
+        if info.num_waypoints != spec.num_waypoints:
             raise ValueError(f"num_waypoints: dataset {dataset.root} stores {info.num_waypoints}, "
-                             f"config wants {config.num_waypoints}")
-        if len(info.cameras) > config.num_cameras:
+                             f"config wants {spec.num_waypoints}")
+        if len(info.cameras) > spec.num_cameras:
             raise ValueError(f"num_cameras: dataset {dataset.root} has {len(info.cameras)} cameras, "
-                             f"config allows {config.num_cameras}")
+                             f"config allows {spec.num_cameras}")
         self.weights = tuple(config.reward_weights) or tuple(
             info.reward_weights[k] for k in ("completion", "collision", "deviation"))
-        self.azimuth, self.camera_mask = transforms.camera_inputs([c.azimuth for c in info.cameras],
-                                                                  config.num_cameras)
+        self.azimuths = tuple(c.azimuth for c in info.cameras)
         lengths = np.array([dataset.episode_length(e) for e in range(dataset.num_episodes)])
         self.offsets = np.concatenate([[0], np.cumsum(lengths)])
         self.skipped = 0
@@ -229,24 +216,22 @@ class NavigationSampler:
         return self._route_turns[key]
 
     def _state(self, episode: int, step: int, route_xy: np.ndarray, turns: list) -> tuple[dict, E.StepRecord]:
-        cfg = self.config
-        steps, valid = window_steps(step, cfg.num_frames, cfg.frame_stride)
+        """The model inputs at (episode, step) with the roadbook of ``route_xy``, and its record."""
+        spec = self.config.inputs
+        steps, valid = window_steps(step, spec.num_frames, spec.frame_stride)
         wanted = sorted(set(steps[valid].tolist()))
         records = dict(zip(wanted, self.ds.read_steps(episode, wanted)))
         current = records[step]
-        images = np.zeros((cfg.num_frames, cfg.num_cameras, *cfg.image_size, 3), np.uint8)
-        frame_time = transforms.nominal_frame_times(cfg.num_frames, cfg.frame_stride, self.ds.info.decision_dt_s)
+        images = np.zeros((spec.num_frames, *current.images.shape), np.uint8)
+        frame_time = nominal_frame_times(spec.num_frames, spec.frame_stride, self.ds.info.decision_dt_s)
         for j, (s, ok) in enumerate(zip(steps, valid)):
             if ok:
                 rec = records[int(s)]
-                images[j, :len(rec.images)] = resize_images(rec.images, cfg.image_size)
+                images[j] = rec.images
                 frame_time[j] = rec.time_s - current.time_s
         pose = current.gnss_pose if current.gnss_pose is not None else current.pose
-        state = {"images": images, "frame_mask": valid, "frame_time": frame_time, "azimuth": self.azimuth,
-                 "camera_mask": self.camera_mask,
-                 **roadbook_inputs(route_xy, pose, self.tokenizer, max_tokens=cfg.max_tokens,
-                                   horizon_m=cfg.roadbook_horizon_m, step_m=cfg.roadbook_step_m, turns=turns,
-                                   chat_format=cfg.chat_format)}
+        state = model_inputs(spec, self.tokenizer, images=images, frame_mask=valid, frame_time=frame_time,
+                             azimuths=self.azimuths, pose=pose, route_xy=route_xy, turns=turns)
         return state, current
 
     def sample(self, index: int, rng: np.random.Generator) -> dict | None:
@@ -268,7 +253,7 @@ class NavigationSampler:
                 out.update({"action": (current.action / self.scale).astype(np.float32),
                             "reward": np.float32(reward(current.reward_terms, self.weights)),
                             "done": np.bool_(current.done)})
-                out.update({f"next_{k}": next_state[k] for k in STATE_KEYS})
+                out.update({f"next_{k}": v for k, v in next_state.items()})
             return out
         except E.DatasetError as err:
             if not self.config.skip_bad:
@@ -299,27 +284,16 @@ class _VideoQASample(grain.transforms.RandomMap):
                 raise
             logging.warning("skipping bad VideoQA example: %s", err)
             return None
-        return vqa.make_videoqa_sample(example, self.tokenizer, num_frames=self.config.num_frames,
-                                       max_tokens=self.config.videoqa_max_tokens, image_size=self.config.image_size,
-                                       chat_format=self.config.chat_format)
+        spec = self.config.inputs
+        return vqa.make_videoqa_sample(example, self.tokenizer, num_frames=spec.num_frames,
+                                       max_tokens=self.config.videoqa_max_tokens, image_size=spec.image_size,
+                                       chat_format=spec.chat_format)
 
 
 # ----------------------------------------------------------------------------- pipelines
 
 def _tokenizer(config: PipelineConfig) -> Tokenizer:
     return Tokenizer.from_json(config.tokenizer_json) if config.tokenizer_json else Tokenizer.default()
-
-
-def resolve_trajectory_scale(config: PipelineConfig) -> np.ndarray:
-    """(3,) trajectory scales: the configured ones, else the first navigation dataset's statistics."""
-    if config.trajectory_scale:
-        return np.asarray(config.trajectory_scale, np.float32)
-    if not config.datasets:
-        raise ValueError("trajectory_scale: () needs a navigation dataset to read the scales from")
-    stats = E.open_dataset(config.datasets[0][0]).manifest["statistics"]
-    if "trajectory_scale" not in stats:
-        raise ValueError(f"trajectory_scale: dataset {config.datasets[0][0]} has no stored trajectory_scale")
-    return np.asarray(stats["trajectory_scale"], np.float32)
 
 
 def _shard() -> tuple[int, int]:
@@ -382,10 +356,10 @@ def navigation_dataset(config: PipelineConfig, *, salt: int = 0, shard: tuple[in
     """Per-sample MapDataset (mixture of the navigation datasets); shard = (index, count) of this
     JAX process (default: jax.process_index(), jax.process_count()), in blocks of ``block``
     samples (``ProcessBlocks``)."""
-    tokenizer, scale = _tokenizer(config), resolve_trajectory_scale(config)
+    tokenizer = _tokenizer(config)
     sources = []
-    for i, (path, _) in enumerate(config.datasets):
-        sampler = NavigationSampler(E.open_dataset(path), config, scale, tokenizer)
+    for path, _ in config.datasets:
+        sampler = NavigationSampler(E.open_dataset(path), config, tokenizer)
         sources.append((len(sampler), _Sample(sampler)))
     return _mixed(sources, [w for _, w in config.datasets], config, salt, shard or _shard(), block)
 

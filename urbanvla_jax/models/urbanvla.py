@@ -42,14 +42,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from urbanvla_jax.keys import INPUT_KEYS, ROADBOOK_KEY
 from urbanvla_jax.models import heads
 from urbanvla_jax.models.qwen2 import KVCache, Qwen2Config, Qwen2Model, init_cache
 from urbanvla_jax.models.roadbook_token import RoadbookToken
 from urbanvla_jax.models.vision import VisionConfig, VisualTokenizer
 from urbanvla_jax.models.vit import ViTConfig
 
-INPUT_KEYS = ("images", "frame_mask", "frame_time", "azimuth", "camera_mask", "tokens", "token_mask")
-ROADBOOK_KEY = "roadbook"
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,21 +1,20 @@
 """Observation -> model inputs, the one definition shared by the training pipeline and every policy.
 
-Training samples (``data.pipeline``) and deployed policies (checkpoint or exported bundle) build
-their model inputs with these functions from an ``InputSpec`` stored with the run, so what the
-model saw in training is what it sees on the robot (no train/serve skew):
+Training samples (``data.pipeline``) and deployed policies (checkpoint, exported bundle, server)
+build their model inputs with one function, ``model_inputs``, from an ``InputSpec`` stored with
+the run, so what the model saw in training is what it sees on the robot (no train/serve skew;
+``tests/policy/test_transforms.py`` replays a recorded episode through both):
 
 * the frame window: T frames ``frame_stride`` decisions apart, ending at the newest; frames
-  before the episode start are zeros, masked, at the times they would have had;
+  before the episode start are zeros, masked, at the times they would have had (a deployed
+  policy's frames are at their nominal times, a dataset's at their recorded ones);
 * images resized to the model's (H, W) with area interpolation;
 * cameras: their azimuths (radians, CCW from the heading) padded to the model's C with a mask;
 * the roadbook at the (GNSS) pose: its text tokenized and right-padded to L tokens, and its
   R egocentric waypoints (metres, x forward, y left).
 
-An observation batch has ``images`` (B, C, h, w, 3) uint8 (any h, w), ``gnss_pose`` (B, 3)
-world metres / radians, ``nav_route`` (B, M, 2) world metres (padded) and ``nav_route_len``
-(B,) valid points, as attributes (the simulator's ``Observation``) or mapping keys; optionally
-``turns`` (B, K, 3): a navigation app's turns as world x, y metres and +1 left / -1 right, rows
-of NaN padding (they replace corner detection for the next-turn cue).
+Observation fields and model input names: ``urbanvla_jax.keys``. Observations come as
+attributes (the simulator's ``Observation``) or mapping keys.
 """
 from __future__ import annotations
 
@@ -27,17 +26,14 @@ from typing import Any
 import cv2
 import numpy as np
 
+from urbanvla_jax.keys import INPUT_KEYS, OBSERVATION_KEYS, ROADBOOK_KEY, TURNS_KEY
 from urbanvla_jax.route.roadbook import Turn, make_roadbook
 from urbanvla_jax.text import chat
 from urbanvla_jax.text.tokenizer import Tokenizer
 
-OBSERVATION_KEYS = ("images", "gnss_pose", "nav_route", "nav_route_len")
-TURNS_KEY = "turns"
-ROADBOOK_KEY = "roadbook"
 # The paper's roadbook: R = 20 egocentric waypoints every 2 m over the next 40 m of the route.
 ROADBOOK_HORIZON_M = 40.0
 ROADBOOK_STEP_M = 2.0
-MODEL_KEYS = ("images", "frame_mask", "frame_time", "azimuth", "camera_mask", "tokens", "token_mask")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,7 +96,7 @@ class InputSpec:
     @property
     def model_keys(self) -> tuple[str, ...]:
         """Names of the model inputs, in a fixed order."""
-        return MODEL_KEYS + ((ROADBOOK_KEY,) if self.roadbook_token else ())
+        return INPUT_KEYS + ((ROADBOOK_KEY,) if self.roadbook_token else ())
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -266,35 +262,53 @@ class CameraHistory:
         return np.where(mask[:, :, None, None, None, None], picked, 0).astype(np.uint8), mask
 
 
-def policy_inputs(spec: InputSpec, tokenizer: Tokenizer, history: CameraHistory,
-                  arrays: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """The model inputs (``spec.model_keys``, batch first) of a decision: the history's window
-    (the newest frame already pushed) and the roadbook of each episode's nav-app route at its
-    GNSS pose."""
-    images, frame_mask = history.window()
-    b, t = frame_mask.shape
-    padded = np.zeros((b, t, spec.num_cameras, *spec.image_size, 3), np.uint8)
-    padded[:, :, :images.shape[2]] = images
-    azimuth, camera_mask = camera_inputs(spec.azimuths, spec.num_cameras)
-    turns = arrays.get(TURNS_KEY)
-    instructions = [
-        roadbook_inputs(route[: max(int(n), 2)].astype(np.float64), pose.astype(np.float64), tokenizer,
-                        max_tokens=spec.max_tokens, horizon_m=spec.roadbook_horizon_m,
-                        step_m=spec.roadbook_step_m, turns=None if turns is None else app_turns(turns[b]),
-                        chat_format=spec.chat_format)
-        for b, (route, n, pose) in enumerate(zip(arrays["nav_route"], arrays["nav_route_len"], arrays["gnss_pose"]))
-    ]
-    inputs = {
-        "images": padded,
-        "frame_mask": frame_mask,
-        "frame_time": np.broadcast_to(nominal_frame_times(t, spec.frame_stride, spec.decision_dt_s), (b, t)).copy(),
-        "azimuth": np.broadcast_to(azimuth, (b, spec.num_cameras)).copy(),
-        "camera_mask": np.broadcast_to(camera_mask, (b, spec.num_cameras)).copy(),
-    }
-    text_keys = ("tokens", "token_mask") + ((ROADBOOK_KEY,) if spec.roadbook_token else ())
-    inputs.update({k: np.stack([one[k] for one in instructions]) for k in text_keys})
+def model_inputs(spec: InputSpec, tokenizer: Tokenizer, *, images: np.ndarray, frame_mask: np.ndarray,
+                 frame_time: np.ndarray, azimuths: Sequence[float], pose: np.ndarray, route_xy: np.ndarray,
+                 turns: list[Turn] | None = None) -> dict[str, np.ndarray]:
+    """One decision's model inputs (``spec.model_keys``, no batch axis): the function training
+    samples (``data.pipeline``) and every deployed policy (``policy_inputs``) build them with.
+
+    Args:
+      images: (T, C_obs, h, w, 3) uint8 frames of the window, oldest first, any h, w (resized to
+        ``spec.image_size``); frames that do not exist are zeros.
+      frame_mask: (T,) bool, which frames exist.
+      frame_time: (T,) seconds of each frame relative to the newest.
+      azimuths: (C_obs,) radians CCW from the heading of the cameras (padded to ``spec.num_cameras``).
+      pose: (3,) world x, y metres, yaw radians at which the roadbook is made (the GNSS pose).
+      route_xy: (M, 2) world metres, the route the roadbook follows.
+      turns: the navigation app's turns; None: corner detection on the route.
+    """
+    t, c = spec.num_frames, spec.num_cameras
+    images = np.asarray(images)
+    if images.shape[0] != t or images.shape[1] != len(azimuths) or images.dtype != np.uint8:
+        raise ValueError(f"images: expected ({t}, {len(azimuths)}, h, w, 3) uint8 frames, "
+                         f"got {images.shape} {images.dtype}")
+    padded = np.zeros((t, c, *spec.image_size, 3), np.uint8)
+    padded[:, :len(azimuths)] = resize_images(images, spec.image_size)
+    azimuth, camera_mask = camera_inputs(azimuths, c)
+    roadbook = roadbook_inputs(np.asarray(route_xy, np.float64), np.asarray(pose, np.float64), tokenizer,
+                               max_tokens=spec.max_tokens, horizon_m=spec.roadbook_horizon_m,
+                               step_m=spec.roadbook_step_m, turns=turns, chat_format=spec.chat_format)
+    inputs = {"images": padded, "frame_mask": np.asarray(frame_mask, bool),
+              "frame_time": np.asarray(frame_time, np.float32), "azimuth": azimuth, "camera_mask": camera_mask,
+              **roadbook}
     return {k: inputs[k] for k in spec.model_keys}
 
+
+def policy_inputs(spec: InputSpec, tokenizer: Tokenizer, history: CameraHistory,
+                  arrays: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The model inputs (``spec.model_keys``, batch first) of a decision: ``model_inputs`` of each
+    episode's history window (the newest frame already pushed, frames at their nominal times) and
+    the roadbook of its nav-app route at its GNSS pose."""
+    images, frame_mask = history.window()
+    frame_time = nominal_frame_times(spec.num_frames, spec.frame_stride, spec.decision_dt_s)
+    turns = arrays.get(TURNS_KEY)
+    rows = [model_inputs(spec, tokenizer, images=images[b], frame_mask=frame_mask[b], frame_time=frame_time,
+                         azimuths=spec.azimuths, pose=pose, route_xy=route[: max(int(n), 2)],
+                         turns=None if turns is None else app_turns(turns[b]))
+            for b, (route, n, pose) in enumerate(zip(arrays["nav_route"], arrays["nav_route_len"],
+                                                     arrays["gnss_pose"]))]
+    return {k: np.stack([row[k] for row in rows]) for k in spec.model_keys}
 
 
 def decision_inputs(spec: InputSpec, tokenizer: Tokenizer, history: CameraHistory, observation, *,

@@ -134,6 +134,7 @@ class EnvParams:
     nav_route_len () int32; nav_noise_m () the app-noise magnitude (0 for "sim");
     pedestrians: initial Pedestrians; time_limit () int32 decisions; gnss_noise_std (3,) std of
     the GNSS noise on (x, y, yaw) from the config (an array, so changing it needs no recompile);
+    seed () uint32 the episode's seed (what behaviour policies seed their randomness with);
     edge_clearance (Hr, Wr)
     uint8 distance from each raster cell to the nearest non-paved cell in decimetres (privileged,
     for the expert; capped at 25.5 m).
@@ -152,6 +153,7 @@ class EnvParams:
     time_limit: jax.Array
     edge_clearance: jax.Array
     gnss_noise_std: jax.Array
+    seed: jax.Array
     config: EnvConfig = flax.struct.field(pytree_node=False)
 
 
@@ -597,7 +599,7 @@ def make_task_params(config: EnvConfig, world, start_pose, goal_xy, reference_ro
         nav_noise_m=np.float32(magnitude), pedestrians=peds, time_limit=np.int32(time_limit),
         edge_clearance=np.minimum(np.round(clearance * 10.0), 255).astype(np.uint8),
         gnss_noise_std=np.array([config.gnss_noise_m, config.gnss_noise_m, config.gnss_yaw_noise_rad],
-                                np.float32), config=config)
+                                np.float32), seed=np.uint32(seed), config=config)
 
 
 def make_episode(config: EnvConfig, seed: int) -> EnvParams:

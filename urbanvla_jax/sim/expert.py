@@ -142,13 +142,15 @@ def plan(params: env_lib.EnvParams, privileged: env_lib.Privileged,
 
 
 class ExpertPolicy:
-    """Batched privileged expert behind the `policy.Policy` protocol (needs `bind(params)`)."""
+    """Batched privileged expert behind the `policy.Policy` protocol (needs `bind(params)`).
+    ``expert_plan`` is its last plan (B, N, 3) numpy, as for the behaviours built on it."""
 
     def __init__(self, config: ExpertConfig = ExpertConfig(), num_waypoints: int = 8):
         self.config = config
         self.num_waypoints = num_waypoints
         self._params = None
         self._plan = jax.jit(jax.vmap(lambda p, o: plan(p, o, config, num_waypoints)))
+        self.expert_plan: np.ndarray | None = None
 
     def bind(self, params: env_lib.EnvParams) -> None:
         """Give the expert the batch's privileged task (world, reference route)."""
@@ -157,10 +159,11 @@ class ExpertPolicy:
     def reset(self, batch_size: int) -> None:
         del batch_size
 
-    def __call__(self, observation: env_lib.Observation) -> jax.Array:
+    def __call__(self, observation: env_lib.Observation) -> np.ndarray:
         if self._params is None:
             raise ValueError("ExpertPolicy: call bind(params) with the batch's EnvParams first")
-        return self._plan(self._params, observation.privileged)
+        self.expert_plan = np.asarray(self._plan(self._params, observation.privileged), np.float32)
+        return self.expert_plan
 
 
 def perturb_plan(plan: np.ndarray, rng: np.random.Generator, *, prob: float, lateral_m: float,
@@ -179,28 +182,77 @@ def perturb_plan(plan: np.ndarray, rng: np.random.Generator, *, prob: float, lat
 
 
 class NoisyExpertPolicy:
-    """The expert's plans, swerved by `perturb_plan` (the `policy.PrivilegedPolicy` protocol).
+    """The expert's plans, swerved by `perturb_plan` (DART-style; the `policy.PrivilegedPolicy`
+    protocol). ``expert_plan`` is the clean plan of the last decision.
 
-    Each episode slot of a batch has its own generator, seeded by `seed` and the number of
-    episodes started before it, so a run of batches is reproducible."""
+    Each episode has its own generator, seeded by `seed` and the episode's seed (``bind``), so an
+    episode swerves the same whatever batch it runs in. ``expert``: the expert to swerve (one
+    shared instance keeps its compiled planner), by default a new one of ``config``."""
 
     def __init__(self, config: ExpertConfig = ExpertConfig(), num_waypoints: int = 8, *, prob: float = 0.3,
-                 lateral_m: float = 0.6, yaw_rad: float = 0.3, seed: int = 0):
-        self.expert = ExpertPolicy(config, num_waypoints)
+                 lateral_m: float = 0.6, yaw_rad: float = 0.3, seed: int = 0, expert: ExpertPolicy | None = None):
+        self.expert = expert or ExpertPolicy(config, num_waypoints)
         self.prob, self.lateral_m, self.yaw_rad, self.seed = prob, lateral_m, yaw_rad, seed
-        self._started = 0
         self._rngs: list[np.random.Generator] = []
+        self.expert_plan: np.ndarray | None = None
 
     def bind(self, params: env_lib.EnvParams) -> None:
         self.expert.bind(params)
+        self._rngs = [np.random.default_rng([self.seed, int(s), 7]) for s in np.asarray(params.seed)]
 
     def reset(self, batch_size: int) -> None:
-        self._rngs = [np.random.default_rng([self.seed, self._started + b, 7]) for b in range(batch_size)]
-        self._started += batch_size
+        del batch_size
 
     def __call__(self, observation: env_lib.Observation) -> np.ndarray:
-        plans = np.asarray(self.expert(observation), np.float32)
-        if len(self._rngs) != len(plans):
-            raise ValueError(f"NoisyExpertPolicy: call reset({len(plans)}) before a batch of {len(plans)}")
+        self.expert_plan = self.expert(observation)
+        if len(self._rngs) != len(self.expert_plan):
+            raise ValueError(f"NoisyExpertPolicy: call bind(params) for a batch of {len(self.expert_plan)} first")
         return np.stack([perturb_plan(p, r, prob=self.prob, lateral_m=self.lateral_m, yaw_rad=self.yaw_rad)
-                         for p, r in zip(plans, self._rngs)]).astype(np.float32)
+                         for p, r in zip(self.expert_plan, self._rngs)]).astype(np.float32)
+
+
+def next_drifting(drifting: np.ndarray, lateral_m: np.ndarray, rng: np.random.Generator, *, prob: float,
+                  mean_steps: float, max_m: float) -> np.ndarray:
+    """Which episodes drift next decision (B,) bool, from this decision's `drifting` (B,) bool and
+    the agent's distance from the reference route `lateral_m` (B,) metres: a drift ends after a
+    geometric number of decisions (mean `mean_steps`) or at `max_m`; an expert stretch turns into
+    a drift with probability `prob` per decision."""
+    u = rng.random(drifting.shape)
+    stop = (u < 1.0 / mean_steps) | (lateral_m >= max_m)
+    return np.where(drifting, ~stop, u < prob)
+
+
+class DriftingExpertPolicy:
+    """The expert, handing the wheel for random stretches of decisions to a blind ``follower``
+    (the route follower: it drifts along the nav-app route's offset as a policy that trusts the
+    roadbook does); ``expert_plan`` is the expert's plan back to the reference route. Drifts start
+    with probability `prob` per decision and end as `next_drifting` says (``observe`` reads the
+    agent's distance from the route after each decision); a batch's drifts are seeded by `seed`
+    and its first episode's seed."""
+
+    def __init__(self, expert: ExpertPolicy, follower, *, prob: float, mean_steps: float, max_m: float,
+                 seed: int = 0):
+        self.expert, self.follower = expert, follower
+        self.prob, self.mean_steps, self.max_m, self.seed = prob, mean_steps, max_m, seed
+        self.drifting = np.zeros((0,), bool)
+        self._rng = np.random.default_rng()
+        self.expert_plan: np.ndarray | None = None
+
+    def bind(self, params: env_lib.EnvParams) -> None:
+        self.expert.bind(params)
+        seeds = np.asarray(params.seed)
+        self._rng = np.random.default_rng([self.seed, int(seeds[0]), 11])
+        self.drifting = np.zeros(len(seeds), bool)
+
+    def reset(self, batch_size: int) -> None:
+        self.follower.reset(batch_size)
+
+    def __call__(self, observation: env_lib.Observation) -> np.ndarray:
+        self.expert_plan = self.expert(observation)
+        followed = np.asarray(self.follower(observation), np.float32)
+        return np.where(self.drifting[:, None, None], followed, self.expert_plan)
+
+    def observe(self, info: dict) -> None:
+        """After a decision: who drifts next, from ``info["lateral_m"]`` (B,) metres."""
+        self.drifting = next_drifting(self.drifting, np.asarray(info["lateral_m"]), self._rng, prob=self.prob,
+                                      mean_steps=self.mean_steps, max_m=self.max_m)

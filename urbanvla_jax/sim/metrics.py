@@ -48,6 +48,12 @@ class EpisodeRecord:
     min_pedestrian_distance_m: np.ndarray
 
 
+def succeeded(route_completion: float, out_of_corridor: bool) -> bool:
+    """MetaUrban's success: more than ``SUCCESS_COMPLETION`` of the route completed without
+    leaving its corridor."""
+    return bool(route_completion > SUCCESS_COMPLETION and not out_of_corridor)
+
+
 def episode_metrics(record: EpisodeRecord) -> dict[str, float]:
     """Per-episode metrics as a dict of floats: success, spl, cost, stl, psc, sns, rc."""
     contacts = np.asarray(record.contacts)
@@ -62,7 +68,7 @@ def episode_metrics(record: EpisodeRecord) -> dict[str, float]:
     if record.reference_length_m <= 0:
         raise ValueError(f"reference_length_m must be > 0, got {record.reference_length_m}")
     rc = float(np.clip(record.route_completion, 0.0, 1.0))
-    success = float(rc > SUCCESS_COMPLETION and not record.out_of_corridor)
+    success = float(succeeded(rc, record.out_of_corridor))
     spl = success * record.reference_length_m / max(record.driven_length_m, record.reference_length_m)
     cost = float(np.sum(contacts.astype(bool)))
     stl = success * min(1.0, record.expert_steps / record.steps)

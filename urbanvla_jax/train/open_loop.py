@@ -28,7 +28,8 @@ import numpy as np
 from urbanvla_jax.data import collect, pipeline
 from urbanvla_jax.data import episodes as E
 from urbanvla_jax.models import heads
-from urbanvla_jax.models.urbanvla import ROADBOOK_KEY, UrbanVLA, UrbanVLAConfig, navigation_keys
+from urbanvla_jax.keys import ROADBOOK_KEY
+from urbanvla_jax.models.urbanvla import UrbanVLA, UrbanVLAConfig, navigation_keys
 from urbanvla_jax.sim.route_follower import route_follower_trajectory
 
 # Behaviour policies of the held-out episodes: on-route states and two kinds of recovery states.
@@ -122,9 +123,11 @@ def heldout_datasets(tasks: Sequence[str], splits: Sequence[str], behaviours: Se
 
 def check_pipeline(pipe: pipeline.PipelineConfig) -> pipeline.PipelineConfig:
     """The pipeline of a run restricted to what the check reads: its navigation samples in order,
-    once, with the nav-app route as recorded (no HTL, no shift, no VideoQA)."""
-    return dataclasses.replace(pipe, shuffle=False, num_epochs=1, htl_probability=0.0, roadbook_shift_m=0.0,
-                               videoqa_datasets=(), videoqa_batch_size=0)
+    once, with the nav-app route as recorded (no HTL, no shift, no VideoQA), and the roadbook's
+    waypoints (pure pursuit follows them) whether or not the model reads them."""
+    return dataclasses.replace(pipe, inputs=dataclasses.replace(pipe.inputs, roadbook_token=True), shuffle=False,
+                               num_epochs=1, htl_probability=0.0, roadbook_shift_m=0.0, videoqa_datasets=(),
+                               videoqa_batch_size=0)
 
 
 def batches(pipe: pipeline.PipelineConfig, keys: Sequence[str], max_samples: int,

@@ -20,8 +20,9 @@ import optax
 
 from urbanvla_jax import evaluate
 from urbanvla_jax.data import pipeline
+from urbanvla_jax.keys import INPUT_KEYS
 from urbanvla_jax.models import heads, presets
-from urbanvla_jax.models.urbanvla import INPUT_KEYS, UrbanVLA, UrbanVLAConfig, init_params, navigation_keys
+from urbanvla_jax.models.urbanvla import UrbanVLA, UrbanVLAConfig, init_params, navigation_keys
 from urbanvla_jax.parallel import distributed
 from urbanvla_jax.policy.checkpoint import PolicyRecord, abstract_params
 from urbanvla_jax.policy.transforms import ROADBOOK_HORIZON_M, ROADBOOK_STEP_M, InputSpec
@@ -222,25 +223,16 @@ def pipeline_config(config, spec: InputSpec, navigation_datasets, videoqa_datase
         navigation, videoqa = config.batch_size, 0
     d = config.data
     return pipeline.PipelineConfig(
+        inputs=spec,
         datasets=tuple((str(path), 1.0) for path in navigation_datasets),
         videoqa_datasets=tuple((str(path), 1.0) for path in videoqa_datasets),
         mode="sft",
         batch_size=navigation,
         videoqa_batch_size=videoqa,
-        num_frames=spec.num_frames,
-        frame_stride=spec.frame_stride,
-        num_cameras=spec.num_cameras,
-        image_size=spec.image_size,
-        max_tokens=spec.max_tokens,
         videoqa_max_tokens=d.videoqa_max_tokens,
-        num_waypoints=spec.num_waypoints,
-        trajectory_scale=spec.trajectory_scale,
         htl_probability=d.htl_probability,
         roadbook_shift_m=d.get("roadbook_shift_m", 0.0),   # absent in older runs' configs
-        roadbook_horizon_m=spec.roadbook_horizon_m,
-        roadbook_step_m=spec.roadbook_step_m,
         tokenizer_json=tokenizer_json,
-        chat_format=spec.chat_format,
         seed=config.seed,
         shuffle=d.shuffle,
         read_threads=d.read_threads,

@@ -1,0 +1,17 @@
+"""The names of a policy's observation fields and of the model's inputs, spelled here only.
+
+An observation (what the simulator or a robot gives a policy, batch first):
+  images (B, C, h, w, 3) uint8, gnss_pose (B, 3) world metres / radians, nav_route (B, M, 2)
+  world metres (padded), nav_route_len (B,) valid points; optionally turns (B, K, 3): the
+  navigation app's turns as world x, y metres and +1 left / -1 right (rows of NaN padding).
+
+The model's navigation inputs (``policy.transforms.model_inputs`` builds them, batch first):
+  images (B, T, C, H, W, 3) uint8, frame_mask (B, T) bool, frame_time (B, T) seconds,
+  azimuth (B, C) radians, camera_mask (B, C) bool, tokens (B, L) int32, token_mask (B, L) bool;
+  roadbook (B, R, 2) egocentric metres when the model reads the roadbook's waypoints.
+"""
+
+OBSERVATION_KEYS = ("images", "gnss_pose", "nav_route", "nav_route_len")
+TURNS_KEY = "turns"
+INPUT_KEYS = ("images", "frame_mask", "frame_time", "azimuth", "camera_mask", "tokens", "token_mask")
+ROADBOOK_KEY = "roadbook"
