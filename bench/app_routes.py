@@ -6,7 +6,7 @@ without cameras, on the same held-out episodes of every (task, split), nav-app r
 
 Seeds `seed` .. `seed + episodes - 1` (10,000 and up: used by no collection, tuning or model
 selection). Prints one markdown row per (task, split): SR / Cost / RC of the policy, of
-`route_follower`, and of the policy under each ablation (`evaluate.ABLATIONS`), then the SR
+`route_follower`, and of the policy under each ablation (`closed_loop.ABLATIONS`), then the SR
 margin over the follower and the SR drop without cameras, the two numbers the policy is judged by.
 """
 from __future__ import annotations
@@ -15,7 +15,7 @@ import argparse
 import json
 import os
 
-from urbanvla_jax import evaluate
+from urbanvla_jax.evaluation import closed_loop
 from urbanvla_jax.sim import env as env_lib
 
 
@@ -45,7 +45,7 @@ def main(argv=None) -> dict:
             config = env_lib.EnvConfig(task=task, split=split, route_noise="app")
             row = {}
             for policy, ablation in runs:
-                result = evaluate.evaluate(config, policy, args.episodes, seed=args.seed,
+                result = closed_loop.evaluate(config, policy, args.episodes, seed=args.seed,
                                            batch=min(args.batch, args.episodes), ablation=ablation,
                                            show_progress=False)
                 row["route_follower" if policy == "route_follower" else ablation] = result

@@ -20,7 +20,7 @@ from train_step import synthetic_batch
 from urbanvla_jax.models import presets
 from urbanvla_jax.parallel import mesh as mesh_lib
 from urbanvla_jax.train import config as config_lib
-from urbanvla_jax.train import iql, loop, sft
+from urbanvla_jax.train import loop, recipe, rft, sft
 
 
 def time_step(task, batch, steps: int) -> tuple[float, float]:
@@ -56,7 +56,7 @@ def main() -> None:
     config_lib.apply_overrides(sft_config, overrides[:3])
     rft_config = config_lib.load_config(f"rft.py:{args.preset}")
     config_lib.apply_overrides(rft_config, overrides)
-    model = sft.model_config(sft_config)
+    model = recipe.model_config(sft_config)
     navigation = synthetic_batch(model, args.batch, 0, args.tokens)["navigation"]
     rng = np.random.default_rng(1)
     transition = {**navigation, **{f"next_{k}": v for k, v in navigation.items() if k != "trajectory"}}
@@ -66,7 +66,7 @@ def main() -> None:
 
     sft_compile, sft_s = time_step(sft.make_task(sft_config, make_data=lambda: None),
                                    jax.device_put({"navigation": navigation}), args.steps)
-    iql_compile, iql_s = time_step(iql.make_task(rft_config, make_data=lambda: None),
+    iql_compile, iql_s = time_step(rft.make_task(rft_config, make_data=lambda: None),
                                    jax.device_put(transition), args.steps)
     print(json.dumps({
         "preset": args.preset, "batch": args.batch, "tokens": args.tokens,

@@ -24,7 +24,7 @@ from pathlib import Path
 from urbanvla_jax.models.urbanvla import navigation_keys
 from urbanvla_jax.policy import checkpoint as policy_checkpoint
 from urbanvla_jax.train import config as config_lib
-from urbanvla_jax.train import open_loop, sft
+from urbanvla_jax.train import open_loop, recipe
 
 DEFAULT_CACHE = "~/.cache/urbanvla_jax/datasets"
 
@@ -34,7 +34,7 @@ def evaluate_run(run: str, datasets: dict[str, str], max_samples: int) -> dict:
     record, params, step = policy_checkpoint.restore(run, field="--runs")
     config = config_lib.from_json((Path(run) / "config.json").read_text())
     keys = navigation_keys(record.model)
-    cells = {cell: open_loop.batches(sft.pipeline_config(config, record.inputs, [root],
+    cells = {cell: open_loop.batches(recipe.pipeline_config(config, record.inputs, [root],
                                                          tokenizer_json=record.tokenizer_json), keys, max_samples)
              for cell, root in datasets.items()}
     result = open_loop.check(open_loop.errors_fn(record.model), params, cells, keys)

@@ -22,8 +22,8 @@ from pathlib import Path
 
 import jax
 import numpy as np
-
 from untrained_run import write_untrained_run
+
 from urbanvla_jax.policy import bundle, checkpoint, export
 from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import render as render_lib

@@ -24,10 +24,10 @@ from pathlib import Path
 
 import jax
 import numpy as np
-
 from untrained_run import write_untrained_run
-from urbanvla_jax.client import PolicyClient
+
 from urbanvla_jax.policy import checkpoint
+from urbanvla_jax.serving.client import PolicyClient
 from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import render as render_lib
 from urbanvla_jax.train import config as config_lib

@@ -17,8 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from urbanvla_jax.sim import env
-from urbanvla_jax.sim import render
+from urbanvla_jax.sim import env, render
 
 
 def tiled_params(config: env.EnvConfig, batch: int, distinct: int):

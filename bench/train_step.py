@@ -36,7 +36,7 @@ from jax.extend import core as jex_core
 from urbanvla_jax.models import presets
 from urbanvla_jax.parallel import mesh as mesh_lib
 from urbanvla_jax.train import config as config_lib
-from urbanvla_jax.train import flops, loop, sft
+from urbanvla_jax.train import flops, loop, recipe, sft
 
 
 def synthetic_batch(model, navigation: int, videoqa: int, num_tokens: int, seed: int = 0) -> dict:
@@ -151,11 +151,11 @@ def _setup(preset: str, batch_size: int, tokens: int, model_overrides=(), freeze
     frozen = (*config.optimizer.freeze, *freeze)
     config_lib.apply_overrides(config, [("batch_size", str(batch_size)), ("data.max_tokens", str(tokens)),
                                         ("optimizer.freeze", repr(frozen)), *model_overrides])
-    navigation, videoqa = sft.split_batch(config)
+    navigation, videoqa = recipe.split_batch(config)
     task = sft.make_task(config, make_data=lambda: None)
     mesh = mesh_lib.make_mesh({"data": 1}, jax.devices()[:1])
     init, _, _ = loop.create_state(task, mesh, jax.random.key(0))
-    return config, navigation, videoqa, sft.model_config(config), task, mesh, init
+    return config, navigation, videoqa, recipe.model_config(config), task, mesh, init
 
 
 def count_flops(preset: str, batch_size: int, tokens: int, model_overrides=(), freeze=()) -> dict:
@@ -204,7 +204,7 @@ def measure(preset: str, batch_size: int, steps: int, tokens: int, model_overrid
     step_s = float(np.median(times))
     result = {
         "preset": preset, "batch": batch_size, "navigation": navigation, "videoqa": videoqa,
-        "tokens_per_sample": sft.tokens_per_sample(model, tokens), "devices": jax.device_count(),
+        "tokens_per_sample": recipe.tokens_per_sample(model, tokens), "devices": jax.device_count(),
         "compile_plus_first_step_s": round(compile_s, 2), "step_s_median": round(step_s, 4),
         "steps_per_s": round(1 / step_s, 3), "samples_per_s": round(batch_size / step_s, 2),
         "flops_per_step": flops_per_step, "achieved_gflops": round(flops_per_step / step_s / 1e9, 2),

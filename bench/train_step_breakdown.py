@@ -25,7 +25,7 @@ from urbanvla_jax.models import presets, qwen2
 from urbanvla_jax.models.urbanvla import UrbanVLA, init_params
 from urbanvla_jax.parallel import mesh as mesh_lib
 from urbanvla_jax.train import config as config_lib
-from urbanvla_jax.train import loop, sft
+from urbanvla_jax.train import loop, recipe, sft
 
 
 def best_time(fn, *args, repeats: int = 5) -> float:
@@ -48,14 +48,14 @@ def main() -> None:
 
     config = config_lib.load_config(f"sft.py:{args.preset}")
     config_lib.apply_overrides(config, [("data.max_tokens", str(args.tokens))])
-    navigation, videoqa = sft.split_batch(config)
-    model_cfg = sft.model_config(config)
+    navigation, videoqa = recipe.split_batch(config)
+    model_cfg = recipe.model_config(config)
     model = UrbanVLA(model_cfg)
     batch = jax.device_put(synthetic_batch(model_cfg, navigation, videoqa, args.tokens))
     params = nn.unbox(jax.jit(lambda rng: init_params(model, rng))(jax.random.key(0)))
 
     width, mlp = model_cfg.llm.hidden_size, model_cfg.llm.intermediate_size
-    length = sft.tokens_per_sample(model_cfg, args.tokens)
+    length = recipe.tokens_per_sample(model_cfg, args.tokens)
     tokens = config.batch_size * length
     llm = qwen2.Qwen2Model(model_cfg.llm)
     embeds = jnp.full((config.batch_size, length, width), 0.1, jnp.float32)

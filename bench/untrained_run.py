@@ -6,8 +6,8 @@ from pathlib import Path
 
 import jax
 
-from urbanvla_jax.checkpoint import Checkpointer
 from urbanvla_jax.parallel import mesh as mesh_lib
+from urbanvla_jax.runs.checkpointer import Checkpointer
 from urbanvla_jax.train import config as config_lib
 from urbanvla_jax.train import loop, sft
 

@@ -26,9 +26,9 @@ import jax
 import numpy as np
 import pytest
 
-from urbanvla_jax.checkpoint import Checkpointer
 from urbanvla_jax.parallel import mesh as mesh_lib
 from urbanvla_jax.policy.transforms import InputSpec
+from urbanvla_jax.runs.checkpointer import Checkpointer
 from urbanvla_jax.train import config as config_lib
 from urbanvla_jax.train import loop, sft
 

@@ -4,18 +4,19 @@ import io
 import json
 import math
 
-import numpy as np
 import cv2
-import pynmea2
+import numpy as np
 import pymap3d
+import pynmea2
 import pytest
 
-from urbanvla_jax import deploy, evaluate, serve
-from urbanvla_jax.client import PolicyClient
 from urbanvla_jax.data import episodes as E
 from urbanvla_jax.data import pipeline
+from urbanvla_jax.evaluation import closed_loop
 from urbanvla_jax.policy import checkpoint as policy_checkpoint
 from urbanvla_jax.route import geo
+from urbanvla_jax.serving import robot, server
+from urbanvla_jax.serving.client import PolicyClient
 from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import render as render_lib
 
@@ -24,7 +25,7 @@ ORIGIN = (48.1372, 11.5756, 520.0)          # a pavement in Munich
 
 @pytest.fixture(scope="module")
 def served(sft_run):
-    thread = serve.PolicyServer(policy_checkpoint.load_policy(sft_run[0]), name="checkpoint:tiny",
+    thread = server.PolicyServer(policy_checkpoint.load_policy(sft_run[0]), name="checkpoint:tiny",
                                 port=0, max_batch=1).start_in_thread()
     yield thread
     thread.stop()
@@ -33,16 +34,16 @@ def served(sft_run):
 def test_clip_trajectory_by_hand():
     # 1 m straight, then 1 m to the left: cut at 1.5 m, halfway up the second leg.
     trajectory = np.array([[1.0, 0.0, 0.0], [1.0, 1.0, 1.57], [1.0, 2.0, 1.57]])
-    np.testing.assert_allclose(deploy.clip_trajectory(trajectory, 1.5),
+    np.testing.assert_allclose(robot.clip_trajectory(trajectory, 1.5),
                                [[1.0, 0.0, 0.0], [1.0, 0.5, 1.57], [1.0, 0.5, 1.57]], atol=1e-6)
     short = np.array([[0.5, 0.0, 0.0], [1.0, 0.0, 0.0]])
-    np.testing.assert_allclose(deploy.clip_trajectory(short, 1.5), short)
+    np.testing.assert_allclose(robot.clip_trajectory(short, 1.5), short)
 
 
 def _reading(now, **changes):
     values = dict(images=np.zeros((4, 64, 64, 3), np.uint8), image_stamps=np.full(4, now),
                   gnss_pose=np.zeros(3), gnss_stamp=now, route=np.array([[0.0, 0.0], [30.0, 0.0]]))
-    return deploy.Reading(**{**values, **changes})
+    return robot.Reading(**{**values, **changes})
 
 
 class _Recording:
@@ -59,7 +60,7 @@ class _Recording:
 def test_stale_or_missing_sensors_stop_the_robot_before_asking_the_server():
     actuator = _Recording()
     nowhere = PolicyClient("ws://127.0.0.1:9", timeout_s=0.2)       # never reached
-    driver = deploy.Driver(nowhere, actuator, period_s=0.5)
+    driver = robot.Driver(nowhere, actuator, period_s=0.5)
     stamps = np.array([10.0, 10.0, 9.2, 10.0])
     cases = [(_reading(10.0, image_stamps=stamps), "camera right: frame 0.80 s old"),
              (_reading(10.0, gnss_pose=None), "gnss: no fix"),
@@ -72,18 +73,18 @@ def test_stale_or_missing_sensors_stop_the_robot_before_asking_the_server():
 
 
 def test_a_server_killed_mid_drive_stops_the_robot_within_a_decision_and_it_resumes(sft_run):
-    thread = serve.PolicyServer(policy_checkpoint.load_policy(sft_run[0]), port=0, max_batch=1).start_in_thread()
+    thread = server.PolicyServer(policy_checkpoint.load_policy(sft_run[0]), port=0, max_batch=1).start_in_thread()
     port = thread.server.port
     client = PolicyClient(thread.url, timeout_s=30.0, backoff_s=(0.05, 0.1))
     client.reset()
     actuator = _Recording()
-    driver = deploy.Driver(client, actuator, period_s=0.5)
+    driver = robot.Driver(client, actuator, period_s=0.5)
     assert driver.step(_reading(0.0), 0.0).stop is None                    # compiled, commanded
     client.timeout_s = 0.5
     thread.stop()
     decision = driver.step(_reading(0.5), 0.5)
     assert decision.stop.startswith("server:") and actuator.events[-1][0] == "stop"
-    thread = serve.PolicyServer(policy_checkpoint.load_policy(sft_run[0]), port=port, max_batch=1).start_in_thread()
+    thread = server.PolicyServer(policy_checkpoint.load_policy(sft_run[0]), port=port, max_batch=1).start_in_thread()
     client.timeout_s = 30.0
     resumed = None
     for tick in range(2, 40):
@@ -101,14 +102,14 @@ def test_sim_through_the_server_equals_in_process_evaluate(served, sft_run):
     # A 20 s reply budget (the sim's clock is simulated). The untrained policy's paths are longer
     # than 1.5 m and the env executes only 1.5 m of them; cutting them (the default) changes that
     # motion by ~1e-6 m, which an untrained policy's zigzag amplifies, so the cut is lifted here.
-    records = deploy.main(["--server", served.url, "--robot", "sim", "--seed", "10", "--episodes", "3",
+    records = robot.main(["--server", served.url, "--robot", "sim", "--seed", "10", "--episodes", "3",
                            "--rate-hz", "0.05", "--max-step-m", "1000"])
     env = env_lib.EnvConfig(task="pointnav", split="test", route_noise="app",
                             camera=render_lib.CameraConfig(height=64, width=64))
     # The server computes each robot at batch 1; XLA's CPU matmuls round differently at other batch
     # sizes, so the in-process reference runs each episode at batch 1 too.
     reference = policy_checkpoint.load_policy(sft_run[0])
-    expected = [evaluate.rollout(env, [seed], reference)[0] for seed in seeds]
+    expected = [closed_loop.rollout(env, [seed], reference)[0] for seed in seeds]
     for got, want in zip(records, expected):
         assert got["seed"] == want["seed"] and got["steps"] == want["steps"] and got["stops"] == 0
         assert got["route_completion"] == pytest.approx(want["route_completion"], abs=1e-6)
@@ -167,7 +168,7 @@ def test_geo_frames_by_hand(tmp_path):
 def test_nmea_fixes_give_enu_poses_with_heading_from_the_course(tmp_path):
     _nmea_walk(tmp_path / "walk.nmea", ORIGIN)
     assert geo.parse_fix("$GPGGA,garbage*00") is None
-    gnss = deploy.NmeaGnss(str(tmp_path / "walk.nmea"), geo.Origin(*ORIGIN), lambda: 0.0, replay=True)
+    gnss = robot.NmeaGnss(str(tmp_path / "walk.nmea"), geo.Origin(*ORIGIN), lambda: 0.0, replay=True)
     pose, stamp = gnss.latest(2.0)
     assert stamp == pytest.approx(2.0)
     np.testing.assert_allclose(pose, [0.0, 2.4, math.pi / 2], atol=0.02)      # 2 s north at 1.2 m/s
@@ -177,7 +178,7 @@ def test_nmea_fixes_give_enu_poses_with_heading_from_the_course(tmp_path):
 def test_gpx_route_and_nmea_log_drive_the_sim_robot_dry_run(served, tmp_path, capsys):
     _gpx(tmp_path / "r.gpx", ORIGIN)
     _nmea_walk(tmp_path / "walk.nmea", ORIGIN, seconds=2.0)
-    records = deploy.main(["--server", served.url, "--robot", "sim", "--route", str(tmp_path / "r.gpx"),
+    records = robot.main(["--server", served.url, "--robot", "sim", "--route", str(tmp_path / "r.gpx"),
                            "--gnss", str(tmp_path / "walk.nmea"), "--dry-run", "--max-decisions", "8",
                            "--rate-hz", "0.05"])
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
@@ -192,7 +193,7 @@ def test_gpx_route_and_nmea_log_drive_the_sim_robot_dry_run(served, tmp_path, ca
 
 def test_a_recorded_drive_is_a_valid_teleop_dataset_the_rft_pipeline_reads(served, tmp_path, input_spec):
     root = tmp_path / "drive"
-    deploy.main(["--server", served.url, "--robot", "sim", "--seed", "20", "--max-decisions", "6",
+    robot.main(["--server", served.url, "--robot", "sim", "--seed", "20", "--max-decisions", "6",
                  "--rate-hz", "0.05", "--record", str(root)])
     E.validate(str(root))
     dataset = E.open_dataset(str(root))
@@ -210,7 +211,7 @@ def test_a_recorded_drive_is_a_valid_teleop_dataset_the_rft_pipeline_reads(serve
 
 def test_the_logging_actuator_prints_json():
     out = io.StringIO()
-    deploy.LoggingActuator(out).stop("gnss: no fix")
+    robot.LoggingActuator(out).stop("gnss: no fix")
     assert json.loads(out.getvalue()) == {"stop": "gnss: no fix"}
 
 
@@ -225,7 +226,7 @@ def test_video_files_nmea_and_gpx_drive_the_camera_robot_dry_run(served, tmp_pat
         videos.append(str(path))
     _gpx(tmp_path / "r.gpx", ORIGIN)
     _nmea_walk(tmp_path / "walk.nmea", ORIGIN, seconds=4.0)
-    deploy.main(["--server", served.url, "--robot", "cameras", "--cameras", ",".join(videos),
+    robot.main(["--server", served.url, "--robot", "cameras", "--cameras", ",".join(videos),
                  "--gnss", str(tmp_path / "walk.nmea"), "--route", str(tmp_path / "r.gpx"), "--dry-run",
                  "--max-decisions", "4"])
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]

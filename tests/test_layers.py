@@ -8,14 +8,17 @@ PACKAGE = Path(__file__).resolve().parents[1] / "urbanvla_jax"
 
 # Module (path prefix under urbanvla_jax/) -> package prefixes it must never import.
 FORBIDDEN = {
-    "data/": ("urbanvla_jax.train", "urbanvla_jax.evaluate", "urbanvla_jax.export"),
-    "evaluate.py": ("urbanvla_jax.train", "urbanvla_jax.data", "urbanvla_jax.export"),
-    "policy/": ("urbanvla_jax.train", "urbanvla_jax.data", "urbanvla_jax.evaluate", "urbanvla_jax.export"),
-    "sim/": ("urbanvla_jax.train", "urbanvla_jax.data", "urbanvla_jax.policy", "urbanvla_jax.evaluate"),
+    "data/": ("urbanvla_jax.train", "urbanvla_jax.evaluation", "urbanvla_jax.serving", "urbanvla_jax.export"),
+    "evaluation/": ("urbanvla_jax.train", "urbanvla_jax.data", "urbanvla_jax.export", "urbanvla_jax.serving"),
+    "policy/": ("urbanvla_jax.train", "urbanvla_jax.data", "urbanvla_jax.evaluation", "urbanvla_jax.export",
+                "urbanvla_jax.serving.server", "urbanvla_jax.serving.robot"),
+    "sim/": ("urbanvla_jax.train", "urbanvla_jax.data", "urbanvla_jax.policy", "urbanvla_jax.evaluation"),
     "models/": ("urbanvla_jax.train", "urbanvla_jax.data", "urbanvla_jax.policy", "urbanvla_jax.sim"),
     "route/": ("urbanvla_jax.train", "urbanvla_jax.data", "urbanvla_jax.policy", "urbanvla_jax.models"),
     "text/": ("urbanvla_jax.train", "urbanvla_jax.data", "urbanvla_jax.policy", "urbanvla_jax.models"),
-    "checkpoint.py": ("urbanvla_jax.train", "urbanvla_jax.policy", "urbanvla_jax.data"),
+    "runs/": ("urbanvla_jax.train", "urbanvla_jax.policy", "urbanvla_jax.data"),
+    "serving/": ("urbanvla_jax.train", "urbanvla_jax.evaluation"),
+    "keys.py": ("urbanvla_jax",),
 }
 # What a robot or server loads to run a bundle: no model code, no flax, no training code.
 LIGHT = ("policy/__init__.py", "policy/bundle.py", "policy/runtime.py", "policy/transforms.py",
@@ -55,11 +58,12 @@ def test_the_bundle_runtime_imports_no_model_or_training_code():
 
 
 def test_the_robot_side_client_needs_no_jax():
-    for name in ("client.py", "wire.py"):
+    for name in ("serving/client.py", "serving/wire.py"):
         imported = [m for m, _ in _imports(PACKAGE / name)]
         assert not [m for m in imported if m.startswith(("jax", "flax", "urbanvla_jax.policy", "urbanvla_jax.models"))]
-        assert all(m.startswith(("numpy", "msgpack", "websockets", "urbanvla_jax.wire", "urbanvla_jax.keys", "concurrent", "contextlib",
-                                 "itertools", "time", "__future__", "typing")) for m in imported), imported
+        assert all(m.startswith(("numpy", "msgpack", "websockets", "urbanvla_jax.serving.wire", "urbanvla_jax.keys",
+                                 "concurrent", "contextlib", "itertools", "time", "__future__", "typing"))
+                   for m in imported), imported
 
 
 def test_the_package_imports_its_own_modules_at_module_level_only():

@@ -15,7 +15,7 @@ import pytest
 from urbanvla_jax.data import pipeline
 from urbanvla_jax.policy.checkpoint import read_record
 from urbanvla_jax.train import config as config_lib
-from urbanvla_jax.train import datasets, sft
+from urbanvla_jax.train import datasets, recipe
 
 ROOT = Path(__file__).resolve().parents[1]
 LAUNCH = ROOT / "launch" / "local_multiprocess.sh"
@@ -85,10 +85,10 @@ def test_two_processes_of_four_devices_train_like_one_of_eight(runs):
 def test_the_two_processes_read_disjoint_halves_of_each_global_batch(runs):
     root, cache = runs
     config = config_lib.from_json((root / "two" / "config.json").read_text())
-    model = sft.model_config(config)
+    model = recipe.model_config(config)
     record, _ = read_record(root / "two")
     navigation, videoqa = datasets.ensure_sft_datasets(config, model)          # cached by the runs
-    pipe = sft.pipeline_config(config, record.inputs, navigation, videoqa, tokenizer_json=record.tokenizer_json)
+    pipe = recipe.pipeline_config(config, record.inputs, navigation, videoqa, tokenizer_json=record.tokenizer_json)
 
     def rows(shard, batches=2):
         it = iter(pipeline.make_pipeline(pipe, shard=shard))

@@ -6,9 +6,10 @@ import pytest
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-from urbanvla_jax import client as client_lib
-from urbanvla_jax import serve, wire
 from urbanvla_jax.policy import checkpoint as policy_checkpoint
+from urbanvla_jax.serving import client as client_lib
+from urbanvla_jax.serving import server as server_lib
+from urbanvla_jax.serving import wire
 
 
 @pytest.fixture(scope="module")
@@ -20,7 +21,7 @@ def checkpoint_policy(sft_run):
 def server(checkpoint_policy):
     def start(**options):
         options = {"port": 0, "max_batch": 1, **options}
-        thread = serve.PolicyServer(checkpoint_policy, name="checkpoint:tiny", **options).start_in_thread()
+        thread = server_lib.PolicyServer(checkpoint_policy, name="checkpoint:tiny", **options).start_in_thread()
         started.append(thread)
         return thread
 

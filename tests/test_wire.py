@@ -3,7 +3,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from urbanvla_jax import wire
+from urbanvla_jax.serving import wire
 
 
 def test_arrays_round_trip_with_their_dtype_and_shape():

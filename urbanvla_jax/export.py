@@ -1,4 +1,4 @@
-"""``python -m urbanvla_jax.export``: a training run's policy as a self-describing bundle.
+"""``python -m urbanvla_jax.export`` (``urbanvla-export``): a training run's policy as a self-describing bundle.
 
     python -m urbanvla_jax.export --workdir RUN --out DIR [--batch B] [--dtype float32|bfloat16] \\
         [--platforms cpu,cuda,tpu]
@@ -20,7 +20,7 @@ from collections.abc import Sequence
 
 from urbanvla_jax.policy import checkpoint, export
 from urbanvla_jax.train import config as config_lib
-from urbanvla_jax.train import sft
+from urbanvla_jax.train import recipe
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -37,7 +37,7 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> dict:
+def main(argv: Sequence[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
     platforms = tuple(p.strip() for p in args.platforms.split(",") if p.strip())
@@ -52,20 +52,20 @@ def main(argv: Sequence[str] | None = None) -> dict:
     if args.dry_run:
         if args.config:
             config = config_lib.load_config(args.config)
-            record = sft.run_record(config)
+            record = recipe.run_record(config)
         else:
             record, _ = checkpoint.read_record(args.workdir)
         report = export.dry_run(record, batch=args.batch, dtype=args.dtype, platforms=platforms)
         print(json.dumps(report, indent=1))
-        return report
+        return 0
     record, params, step = checkpoint.restore(args.workdir)
     out = export.export_bundle(args.out, record, params, batch=args.batch, dtype=args.dtype,
                                platforms=platforms, source={"workdir": str(args.workdir), "step": step})
     result = {"bundle": str(out), "step": step, "platforms": list(platforms), "batch": args.batch,
               "dtype": args.dtype}
     print(json.dumps(result))
-    return result
+    return 0
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    sys.exit(main())

@@ -1,6 +1,6 @@
 """SE(2) poses, frame changes and polyline operations shared by route, sim and data code.
 
-Frames (DESIGN §3): the world frame is ENU (x east, y north, metres); a pose is
+Frames: the world frame is ENU (x east, y north, metres); a pose is
 ``(x, y, yaw)`` with yaw counter-clockwise from the world x axis, radians in
 (-pi, pi]. A point's egocentric coordinates in a pose's frame have x forward and
 y left. Polylines are (M, 2) float arrays of world points in metres, visited in

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
-from urbanvla_jax.sim.world import OBJECT_CATEGORIES, SEMANTIC_RGB, BOX, Semantic, World, unpack_rgb
+from urbanvla_jax.sim.world import BOX, OBJECT_CATEGORIES, SEMANTIC_RGB, Semantic, World, unpack_rgb
 
 AGENT_LENGTH_M, AGENT_WIDTH_M = 1.5, 1.0
 # RGB per object category (index = category id).

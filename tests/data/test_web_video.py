@@ -171,7 +171,8 @@ def test_ingest_simulator_rendered_walk(tmp_path):
     import jax
 
     from urbanvla_jax import geometry
-    from urbanvla_jax.sim import render, world as world_lib
+    from urbanvla_jax.sim import render
+    from urbanvla_jax.sim import world as world_lib
 
     world, info = world_lib.generate_world(3, "train")
     _, _, route = world_lib.sample_task(world, info, np.random.default_rng(0))

@@ -9,15 +9,15 @@ import jax
 import numpy as np
 import pytest
 
-from urbanvla_jax import evaluate
 from urbanvla_jax import export as export_cli
+from urbanvla_jax.evaluation import closed_loop
 from urbanvla_jax.policy import bundle as bundle_lib
 from urbanvla_jax.policy import checkpoint as policy_checkpoint
 from urbanvla_jax.policy import export, registry
 from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import render as render_lib
 from urbanvla_jax.train import config as config_lib
-from urbanvla_jax.train import sft
+from urbanvla_jax.train import recipe
 
 
 @pytest.fixture(scope="package")
@@ -67,8 +67,8 @@ def test_bundle_describes_itself_and_reproduces_its_example(sft_run, bundle_dir)
     manifest = policy.manifest
     assert manifest["batch_size"] == 2 and manifest["platforms"] == ["cpu"] and manifest["jax_version"] == jax.__version__
     assert manifest["source"]["step"] == 2
-    assert policy.spec == sft.input_spec(config, sft.model_config(config))
-    assert manifest["output_shape"] == [2, sft.model_config(config).num_waypoints, 3]
+    assert policy.spec == recipe.input_spec(config, recipe.model_config(config))
+    assert manifest["output_shape"] == [2, recipe.model_config(config).num_waypoints, 3]
     example, trajectory = policy.example()
     policy.reset(2)
     np.testing.assert_allclose(policy(example), trajectory, atol=manifest["example_tolerance"])
@@ -148,7 +148,7 @@ def test_export_refuses_an_existing_folder_and_bad_options(sft_run, tmp_path):
 
 def test_navfom7b_export_lowers_from_shapes_alone():
     config = config_lib.load_config("configs/sft.py:navfom7b")
-    record = sft.policy_record(config, sft.model_config(config))
+    record = recipe.policy_record(config, recipe.model_config(config))
     report = export.dry_run(record, batch=1, dtype="bfloat16", platforms=("cpu", "cuda", "tpu"))
     assert set(report["platforms"]) == {"cpu", "cuda", "tpu"}
     assert all(p["act_bytes"] > 10_000 for p in report["platforms"].values())
@@ -165,7 +165,7 @@ def test_evaluate_drives_the_bundle_episode_for_episode_as_the_checkpoint(sft_ru
                             camera=render_lib.CameraConfig(height=64, width=64))
     seeds = list(range(10, 15))
     checkpoint_episodes, bundle_episodes = (
-        evaluate.rollout(env, seeds, registry.make_policy(spec))
+        closed_loop.rollout(env, seeds, registry.make_policy(spec))
         for spec in (f"checkpoint:{workdir}", f"bundle:{bundle_dir}"))
     assert [e["seed"] for e in bundle_episodes] == seeds
     for a, b in zip(checkpoint_episodes, bundle_episodes):

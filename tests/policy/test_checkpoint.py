@@ -3,17 +3,17 @@ import jax
 import numpy as np
 import pytest
 
-from urbanvla_jax.checkpoint import Checkpointer
 from urbanvla_jax.parallel import mesh as mesh_lib
 from urbanvla_jax.policy import checkpoint as policy_checkpoint
+from urbanvla_jax.runs.checkpointer import Checkpointer
 from urbanvla_jax.train import config as config_lib
-from urbanvla_jax.train import iql, loop, sft
+from urbanvla_jax.train import iql, loop, recipe, rft, sft
 
 
 def test_sft_checkpoint_gives_its_params_record_and_a_trajectory(sft_run, observation):
     workdir, config, state = sft_run
     policy = policy_checkpoint.load_policy(workdir)
-    assert policy.record == sft.policy_record(config, sft.model_config(config))
+    assert policy.record == recipe.policy_record(config, recipe.model_config(config))
     spec = policy.spec
     assert (spec.max_tokens, spec.frame_stride) == (config.data.max_tokens, config.data.frame_stride)
     assert spec.azimuths == pytest.approx((0.0, np.pi / 2, -np.pi / 2, np.pi))
@@ -35,7 +35,7 @@ def test_rft_checkpoint_drives_with_its_policy_params_only(sft_run, save_run, tm
     sft_dir, _, sft_state = sft_run
     config = config_lib.load_config("configs/rft.py:tiny")
     config_lib.apply_overrides(config, [("init_from", str(sft_dir))])
-    task = iql.make_task(config, make_data=lambda: None)
+    task = rft.make_task(config, make_data=lambda: None)
     save_run(tmp_path, config, task, rng_seed=7, params_fn=task.warm_start)
     policy = policy_checkpoint.load_policy(tmp_path)
     assert iql.TARGET_Q not in policy.params
@@ -67,7 +67,7 @@ def test_checkpoint_without_a_policy_item_names_the_cause(tmp_path):
 
 def test_record_round_trips_through_json_and_rejects_a_mismatched_spec(sft_run):
     _, config, _ = sft_run
-    record = sft.policy_record(config, sft.model_config(config))
+    record = recipe.policy_record(config, recipe.model_config(config))
     again = policy_checkpoint.PolicyRecord.from_json(record.to_json())
     assert again == record
     assert again.tokenizer().encode("turn left in 30 meters") == record.tokenizer().encode("turn left in 30 meters")

@@ -10,18 +10,18 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from urbanvla_jax.checkpoint import Checkpointer
 from urbanvla_jax.models import presets
 from urbanvla_jax.policy import checkpoint as policy_checkpoint
+from urbanvla_jax.runs.checkpointer import Checkpointer
 from urbanvla_jax.train import config as config_lib
-from urbanvla_jax.train import sft
+from urbanvla_jax.train import recipe
 
 VOCAB = 393_216          # tiny preset with a 100 MB embedding table: the params are mostly it
 
 MEASURE = textwrap.dedent("""
     import json, sys
     import jax
-    from urbanvla_jax.checkpoint import Checkpointer
+    from urbanvla_jax.runs.checkpointer import Checkpointer
     from urbanvla_jax.policy import checkpoint as policy_checkpoint
 
     def rss_kib(field):
@@ -50,8 +50,8 @@ def big_run(tmp_path_factory):
     tiny = presets.tiny()
     model = dataclasses.replace(tiny, llm=dataclasses.replace(tiny.llm, vocab_size=VOCAB))
     config = config_lib.load_config("configs/sft.py:tiny")
-    record = policy_checkpoint.PolicyRecord.create(model, sft.input_spec(config, model),
-                                                  sft.policy_record(config, model).tokenizer())
+    record = policy_checkpoint.PolicyRecord.create(model, recipe.input_spec(config, model),
+                                                  recipe.policy_record(config, model).tokenizer())
     params = jax.tree.map(lambda a: jnp.full(a.shape, 0.5, a.dtype), policy_checkpoint.abstract_params(model))
     moments = {"mu": jax.tree.map(jnp.copy, params), "nu": jax.tree.map(jnp.copy, params)}
     checkpointer = Checkpointer(workdir, async_save=False)

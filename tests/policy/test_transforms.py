@@ -10,7 +10,7 @@ from urbanvla_jax.data import pipeline as P
 from urbanvla_jax.policy.runtime import RuntimePolicy
 from urbanvla_jax.text.tokenizer import Tokenizer
 from urbanvla_jax.train import config as config_lib
-from urbanvla_jax.train import sft
+from urbanvla_jax.train import recipe
 
 STEPS, DT = 9, 0.5
 # A nav-app route with a right turn 12 m ahead (the roadbook's text then holds a turn cue).
@@ -43,8 +43,8 @@ def _write_episode(root, num_waypoints, azimuths, rng):
 @pytest.mark.parametrize("roadbook_token", [False, True])
 def test_a_training_sample_is_what_the_runtime_policy_builds(preset, roadbook_token, tmp_path):
     config = config_lib.load_config(f"configs/sft.py:{preset}")
-    tokenizer, chat_format = sft.text_setup(config)
-    spec = dataclasses.replace(sft.input_spec(config, sft.model_config(config), chat_format),
+    tokenizer, chat_format = recipe.text_setup(config)
+    spec = dataclasses.replace(recipe.input_spec(config, recipe.model_config(config), chat_format),
                                roadbook_token=roadbook_token, frame_stride=2)
     dataset, records = _write_episode(tmp_path / "ds", spec.num_waypoints, spec.azimuths, np.random.default_rng(0))
     pipe = P.PipelineConfig(inputs=spec, datasets=((dataset.root, 1.0),), htl_probability=0.0, shuffle=False,

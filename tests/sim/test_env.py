@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from urbanvla_jax import geometry
-from urbanvla_jax.sim import env, world as world_lib
-from urbanvla_jax.sim import render
+from urbanvla_jax.sim import env, render
+from urbanvla_jax.sim import world as world_lib
 
 S = world_lib.Semantic
 RES = 0.25

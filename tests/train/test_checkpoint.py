@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from urbanvla_jax.checkpoint import Checkpointer
+from urbanvla_jax.runs.checkpointer import Checkpointer
 from urbanvla_jax.train.state import TrainState
 
 

@@ -7,7 +7,7 @@ from urbanvla_jax import geometry
 from urbanvla_jax.data import collect, episodes, videoqa
 from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.train import config as config_lib
-from urbanvla_jax.train import datasets, sft
+from urbanvla_jax.train import datasets, recipe, sft
 
 
 def _requested_collections(monkeypatch, tmp_path, config) -> list:
@@ -22,7 +22,7 @@ def _requested_collections(monkeypatch, tmp_path, config) -> list:
     monkeypatch.setattr(episodes, "validate", lambda root: None)
     with config.unlocked():
         config.loss.videoqa_ratio = 0.0
-    navigation, videoqa = datasets.ensure_sft_datasets(config, sft.model_config(config))
+    navigation, videoqa = datasets.ensure_sft_datasets(config, recipe.model_config(config))
     assert len(navigation) == len(requested) and videoqa == []
     return requested
 
@@ -51,7 +51,7 @@ def test_route_noise_changes_the_collected_routes(tmp_path):
     # data.route_noise reaches the collected episodes: "sim" shows the reference route itself
     # (within the 5 cm Douglas-Peucker fit), "app" a route metres off it.
     config = config_lib.load_config("sft.py:tiny")
-    model = sft.model_config(config)
+    model = recipe.model_config(config)
     gaps = {}
     for noise in ("sim", "app"):
         config.data.route_noise = noise
@@ -75,7 +75,7 @@ def test_a_corrupt_videoqa_cache_is_an_error_before_training(monkeypatch, tmp_pa
     monkeypatch.setattr(videoqa, "cached_sim_videoqa", lambda *a, **k: root)
     config = config_lib.load_config("sft.py:tiny")
     with pytest.raises(episodes.DatasetError, match=r"\[1\]: bad example record"):
-        datasets.videoqa_dataset(config, sft.model_config(config), 2)
+        datasets.cached_videoqa(config, recipe.model_config(config), 2)
 
 
 def test_dagger_episodes_are_driven_by_the_learner_and_keyed_by_its_params(monkeypatch, tmp_path, save_run):
@@ -92,20 +92,20 @@ def test_dagger_episodes_are_driven_by_the_learner_and_keyed_by_its_params(monke
         config.data.cache_dir = str(tmp_path / "cache")
         config.data.dagger.policy = f"checkpoint:{run}"
         config.data.dagger.episodes.pointnav = 3
-    model = sft.model_config(config)
-    first = datasets.dagger_dataset(config, model, "pointnav", 3)
+    model = recipe.model_config(config)
+    first = datasets.cached_dagger(config, model, "pointnav", 3)
     (c,) = collected
     assert (c.policy, c.task, c.split, c.episodes, c.seed) == (f"checkpoint:{run}", "pointnav", "train", 3, 4)
     assert first.name.startswith(collect.cache_key(c)) and c.out == str(first)
-    assert datasets.dagger_dataset(config, model, "pointnav", 3) == first        # same params, same folder
+    assert datasets.cached_dagger(config, model, "pointnav", 3) == first        # same params, same folder
     save_run(run, config, task, rng_seed=2, step=4)                               # the run trained on
-    assert datasets.dagger_dataset(config, model, "pointnav", 3) != first
+    assert datasets.cached_dagger(config, model, "pointnav", 3) != first
     monkeypatch.setattr(collect, "cached", lambda c, cache_dir, **_: str(tmp_path / collect.cache_key(c)))
     with config.unlocked():
         config.loss.videoqa_ratio = 0.0
     navigation, _ = datasets.ensure_sft_datasets(config, model)
-    assert len(navigation) == 5 and navigation[-1] == datasets.dagger_dataset(config, model, "pointnav", 3)
+    assert len(navigation) == 5 and navigation[-1] == datasets.cached_dagger(config, model, "pointnav", 3)
     with config.unlocked():
         config.data.dagger.policy = "route_follower"
     with pytest.raises(ValueError, match="data.dagger.policy"):
-        datasets.dagger_dataset(config, model, "pointnav", 3)
+        datasets.cached_dagger(config, model, "pointnav", 3)

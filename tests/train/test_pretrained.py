@@ -22,7 +22,7 @@ from urbanvla_jax.policy.checkpoint import read_record, restore
 from urbanvla_jax.text import chat
 from urbanvla_jax.text.tokenizer import Tokenizer
 from urbanvla_jax.train import config as config_lib
-from urbanvla_jax.train import loop, sft
+from urbanvla_jax.train import loop, recipe, sft
 
 FIXTURES = os.path.join(os.path.dirname(__file__), os.pardir, "fixtures", "pretrained_tiny")
 PARTS = ("qwen2", "dinov2", "siglip")
@@ -90,9 +90,9 @@ def test_everything_else_keeps_its_fresh_initialisation(initialised):
 def test_the_tokenizer_and_chat_format_are_the_llms(initialised):
     config, _, _, _ = initialised
     ref = reference("qwen2")
-    tokenizer, chat_format = sft.text_setup(config)
+    tokenizer, chat_format = recipe.text_setup(config)
     assert chat_format == "chatml"
-    model = sft.model_config(config)
+    model = recipe.model_config(config)
     instruction = str(ref["instruction"])
     ids = tokenizer.encode(instruction)
     assert tokenizer.decode(ids) == instruction
@@ -428,8 +428,8 @@ def test_init_urbanvla_takes_all_params_and_the_tokenizer_of_another_run(tmp_pat
     source_config = tiny_config(llm=fixture("qwen2"))
     saved = save_run(tmp_path / "a", source_config, sft.make_task(source_config, make_data=lambda: None), rng_seed=7)
     config = tiny_config(urbanvla=str(tmp_path / "a"))
-    assert sft.text_setup(config)[1] == "chatml"
-    assert sft.policy_record(config, sft.model_config(config)) == read_record(tmp_path / "a")[0]
+    assert recipe.text_setup(config)[1] == "chatml"
+    assert recipe.policy_record(config, recipe.model_config(config)) == read_record(tmp_path / "a")[0]
     task = sft.make_task(config, make_data=lambda: None)
     mesh = mesh_lib.make_mesh({"data": 1}, jax.devices()[:1])
     init, _, _ = loop.create_state(task, mesh, jax.random.key(0))

@@ -3,10 +3,10 @@ import jax
 import numpy as np
 import pytest
 
-from urbanvla_jax.checkpoint import Checkpointer
 from urbanvla_jax.parallel import mesh as mesh_lib
+from urbanvla_jax.runs.checkpointer import Checkpointer
 from urbanvla_jax.train import config as config_lib
-from urbanvla_jax.train import iql, loop, sft
+from urbanvla_jax.train import iql, loop, rft, sft
 
 
 @pytest.mark.parametrize("size", ["tiny", "small", "navfom7b"])
@@ -31,7 +31,7 @@ def test_rft_task_requires_a_frozen_target_critic():
     with config.unlocked():
         config.optimizer.freeze = ()
     with pytest.raises(ValueError, match="must freeze"):
-        iql.make_task(config, make_data=lambda: None)
+        rft.make_task(config, make_data=lambda: None)
 
 
 def test_warm_start_loads_the_sft_params_and_copies_q_into_the_target(tmp_path):
@@ -46,7 +46,7 @@ def test_warm_start_loads_the_sft_params_and_copies_q_into_the_target(tmp_path):
 
     rft_config = config_lib.load_config("configs/rft.py:tiny")
     config_lib.apply_overrides(rft_config, [("init_from", str(tmp_path))])
-    rft_task = iql.make_task(rft_config, make_data=lambda: None)
+    rft_task = rft.make_task(rft_config, make_data=lambda: None)
     rft_init, _, _ = loop.create_state(rft_task, mesh, jax.random.key(0))
     fresh = rft_init(jax.random.key(0)).params
     warm = rft_task.warm_start(fresh, mesh)
@@ -60,7 +60,7 @@ def test_warm_start_loads_the_sft_params_and_copies_q_into_the_target(tmp_path):
 def test_warm_start_without_checkpoint_names_the_directory(tmp_path):
     rft_config = config_lib.load_config("configs/rft.py:tiny")
     config_lib.apply_overrides(rft_config, [("init_from", str(tmp_path))])
-    task = iql.make_task(rft_config, make_data=lambda: None)
+    task = rft.make_task(rft_config, make_data=lambda: None)
     with pytest.raises(ValueError, match="init_from: no checkpoint"):
         task.warm_start({}, None)
 

@@ -6,9 +6,9 @@ import socket
 import jax
 import pytest
 
-from urbanvla_jax import rundir
-from urbanvla_jax.train import config as config_lib
+from urbanvla_jax.runs import run_dir
 from urbanvla_jax.train import __main__ as train_main
+from urbanvla_jax.train import config as config_lib
 from urbanvla_jax.train import loop, sft
 
 
@@ -49,18 +49,18 @@ def test_bad_config_values_name_the_key_before_any_compute(tmp_path, capsys, key
 def test_one_trainer_per_workdir_and_stale_locks_are_taken_over(tmp_path, make_synthetic_data):
     workdir = tmp_path / "run"
     workdir.mkdir()
-    with rundir.RunLock(workdir):
+    with run_dir.RunLock(workdir):
         with pytest.raises(ValueError, match=rf"is in use by pid {os.getpid()} on host"):
             _train(tiny(), workdir, make_synthetic_data("tiny", 2, 0))
-    assert not (workdir / "checkpoints").exists() and not (workdir / rundir.LOCK).exists()
+    assert not (workdir / "checkpoints").exists() and not (workdir / run_dir.LOCK).exists()
     # A lock left by a process that is gone (same host, no such pid) is stale: taken over.
-    (workdir / rundir.LOCK).write_text(json.dumps({"pid": 2**22 + 12345, "host": socket.gethostname(), "since": "x"}))
-    with rundir.RunLock(workdir):
-        assert json.loads((workdir / rundir.LOCK).read_text())["pid"] == os.getpid()
+    (workdir / run_dir.LOCK).write_text(json.dumps({"pid": 2**22 + 12345, "host": socket.gethostname(), "since": "x"}))
+    with run_dir.RunLock(workdir):
+        assert json.loads((workdir / run_dir.LOCK).read_text())["pid"] == os.getpid()
     # One held on another host cannot be judged from here: refused.
-    (workdir / rundir.LOCK).write_text(json.dumps({"pid": 1, "host": "robot-7", "since": "x"}))
+    (workdir / run_dir.LOCK).write_text(json.dumps({"pid": 1, "host": "robot-7", "since": "x"}))
     with pytest.raises(ValueError, match="in use by pid 1 on host robot-7"):
-        rundir.RunLock(workdir).acquire()
+        run_dir.RunLock(workdir).acquire()
 
 
 def test_resume_refuses_changed_hyperparameters_and_accepts_more_steps(tmp_path, make_synthetic_data):

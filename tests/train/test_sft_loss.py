@@ -4,7 +4,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from urbanvla_jax.train import sft
+from urbanvla_jax.train import recipe, sft
 
 
 def test_answer_cross_entropy_masks_the_prompt():
@@ -40,7 +40,7 @@ def test_split_batch_by_videoqa_ratio():
     from urbanvla_jax.train import config as config_lib
 
     config = config_lib.load_config("sft.py:small")
-    assert sft.split_batch(config) == (12, 4)          # 16 samples, ratio 0.25
+    assert recipe.split_batch(config) == (12, 4)          # 16 samples, ratio 0.25
 
 
 def test_model_config_applies_scale_and_dtype_overrides():
@@ -48,12 +48,12 @@ def test_model_config_applies_scale_and_dtype_overrides():
     from urbanvla_jax.train import config as config_lib
 
     small = config_lib.load_config("sft.py:small")
-    assert sft.model_config(small).trajectory_scale == (1.5, 0.4, 0.85)
+    assert recipe.model_config(small).trajectory_scale == (1.5, 0.4, 0.85)
     config_lib.apply_overrides(small, [("model.dtype", "bfloat16")])
-    model = sft.model_config(small)
+    model = recipe.model_config(small)
     assert model.llm.dtype == model.vision.dinov2.dtype == model.vision.siglip.dtype == "bfloat16"
     big = config_lib.load_config("sft.py:navfom7b")
-    assert sft.model_config(big).trajectory_scale == presets.navfom7b().trajectory_scale
+    assert recipe.model_config(big).trajectory_scale == presets.navfom7b().trajectory_scale
 
 
 def test_frozen_vision_encoders_cost_no_backward_pass(make_synthetic_data):

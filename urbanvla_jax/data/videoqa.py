@@ -19,9 +19,8 @@ import numpy as np
 from array_record.python.array_record_module import ArrayRecordReader
 
 from urbanvla_jax import geometry
-from urbanvla_jax.data import collect
+from urbanvla_jax.data import collect, video
 from urbanvla_jax.data import episodes as E
-from urbanvla_jax.data import video
 from urbanvla_jax.policy.transforms import pad_tokens, resize_images
 from urbanvla_jax.route import corners as corners_lib
 from urbanvla_jax.text import chat

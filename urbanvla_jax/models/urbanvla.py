@@ -50,7 +50,6 @@ from urbanvla_jax.models.vision import VisionConfig, VisualTokenizer
 from urbanvla_jax.models.vit import ViTConfig
 
 
-
 @dataclasses.dataclass(frozen=True)
 class UrbanVLAConfig:
     """Whole-model hyper-parameters (data; JSON round-trip with ``to_dict`` / ``from_dict``).

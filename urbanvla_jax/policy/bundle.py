@@ -1,4 +1,5 @@
-"""An exported policy bundle, run with jax, numpy and tokenizers only: ``load_bundle(DIR)``.
+"""An exported policy bundle, run without the model code, flax or training code: ``load_bundle(DIR)``
+(its imports: jax, numpy, opencv, safetensors and tokenizers).
 
 A bundle (written by ``python -m urbanvla_jax.export``) describes itself:
 

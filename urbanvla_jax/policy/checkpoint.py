@@ -16,12 +16,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from urbanvla_jax.checkpoint import Checkpointer
 from urbanvla_jax.models import heads
 from urbanvla_jax.models.urbanvla import UrbanVLA, UrbanVLAConfig, init_params
 from urbanvla_jax.parallel import mesh as mesh_lib
 from urbanvla_jax.policy.runtime import RuntimePolicy
 from urbanvla_jax.policy.transforms import InputSpec
+from urbanvla_jax.runs.checkpointer import Checkpointer
 from urbanvla_jax.text.tokenizer import Tokenizer
 
 RECORD_FORMAT = "urbanvla_jax.policy/1"

@@ -6,7 +6,7 @@ and runs once per episode *outside* jit: `make_params(config, seeds)` returns a 
 `step(params, state, trajectory)` are pure, so `jax.jit(jax.vmap(step))` steps a batch of
 episodes at once.
 
-Dynamics (DESIGN §5): the policy acts at 2 Hz with a trajectory of N egocentric waypoints
+Dynamics: the policy acts at 2 Hz with a trajectory of N egocentric waypoints
 (x forward, y left, yaw; metres, radians) from the current pose; the wheelchair (1.5 m x 1.0 m
 footprint, centred on the pose) drives along the polyline origin -> waypoints at a constant
 speed for 5 substeps of 0.1 s, at most 1.5 m per decision, its heading following the polyline's

@@ -26,8 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from urbanvla_jax.sim.world import (BOX, OBJECT_CATEGORIES, SEMANTIC_RGB, Semantic, World,
-                                    pack_rgb)
+from urbanvla_jax.sim.world import BOX, OBJECT_CATEGORIES, SEMANTIC_RGB, Semantic, World, pack_rgb
 
 
 @dataclasses.dataclass(frozen=True)

@@ -5,7 +5,7 @@
 
 The workdir defaults to ``runs/<config.name>``. A workdir holding checkpoints resumes.
 ``config.task`` picks the job (``loop.TASK_MODULES``): ``sft`` (``urbanvla_jax.train.sft``)
-or ``rft`` (``urbanvla_jax.train.iql``).
+or ``rft`` (``urbanvla_jax.train.rft``).
 """
 from __future__ import annotations
 

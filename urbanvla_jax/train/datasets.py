@@ -12,12 +12,12 @@ import hashlib
 import json
 from pathlib import Path
 
-from urbanvla_jax import checkpoint as run_checkpoint
 from urbanvla_jax.data import collect, videoqa
 from urbanvla_jax.data import episodes as E
 from urbanvla_jax.models.urbanvla import UrbanVLAConfig
 from urbanvla_jax.policy import bundle
 from urbanvla_jax.policy import checkpoint as policy_checkpoint
+from urbanvla_jax.runs import checkpointer as run_checkpoint
 
 
 def _image_size(model: UrbanVLAConfig) -> int:
@@ -68,7 +68,7 @@ def policy_identity(spec: str) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:10]
 
 
-def dagger_dataset(config, model: UrbanVLAConfig, task: str, episodes: int) -> Path:
+def cached_dagger(config, model: UrbanVLAConfig, task: str, episodes: int) -> Path:
     """Directory of the DAgger (Ross et al. 2011) dataset of ``task``: train-split episodes driven by
     the learned policy ``data.dagger.policy``, every step labelled with the expert's plan (the states
     its own errors lead to), collected if missing; the folder name carries ``policy_identity``."""
@@ -80,7 +80,7 @@ def dagger_dataset(config, model: UrbanVLAConfig, task: str, episodes: int) -> P
     return Path(root)
 
 
-def navigation_dataset(config, model: UrbanVLAConfig, task: str, episodes: int,
+def cached_navigation(config, model: UrbanVLAConfig, task: str, episodes: int,
                        policy: str = "expert") -> Path:
     """Directory of the ``task`` dataset of the train split driven by ``policy`` (a key of
     ``BEHAVIOURS``; the target is the expert's plan always), collected if missing."""
@@ -91,7 +91,7 @@ def navigation_dataset(config, model: UrbanVLAConfig, task: str, episodes: int,
     return Path(root)
 
 
-def videoqa_dataset(config, model: UrbanVLAConfig, episodes: int) -> Path:
+def cached_videoqa(config, model: UrbanVLAConfig, episodes: int) -> Path:
     """Directory of the simulator VideoQA dataset, generated if missing: SocialNav rollouts of the
     drifting expert, so that the agent is often off the walking path and "where is the path"
     questions have every answer."""
@@ -106,16 +106,16 @@ def videoqa_dataset(config, model: UrbanVLAConfig, episodes: int) -> Path:
 def ensure_sft_datasets(config, model: UrbanVLAConfig) -> tuple[list[Path], list[Path]]:
     """(navigation dataset dirs, VideoQA dataset dirs) of an SFT config, collected if missing."""
     navigation = [
-        navigation_dataset(config, model, task, int(n), policy)
+        cached_navigation(config, model, task, int(n), policy)
         for policy, (key, _) in BEHAVIOURS.items()
         for task, n in config.data[key].items() if int(n) > 0
     ]
     dagger = config.data.get("dagger")                  # absent in older runs' configs
     if dagger is not None and dagger.policy:
-        navigation += [dagger_dataset(config, model, task, int(n)) for task, n in dagger.episodes.items() if int(n) > 0]
+        navigation += [cached_dagger(config, model, task, int(n)) for task, n in dagger.episodes.items() if int(n) > 0]
     if not navigation:
         raise ValueError(f"data.episodes: expected at least one task with episodes > 0, got {dict(config.data.episodes)}")
     videoqa = []
     if config.loss.videoqa_ratio > 0 and config.data.videoqa_episodes > 0:
-        videoqa.append(videoqa_dataset(config, model, int(config.data.videoqa_episodes)))
+        videoqa.append(cached_videoqa(config, model, int(config.data.videoqa_episodes)))
     return navigation, videoqa

@@ -34,11 +34,12 @@ import numpy as np
 import optax
 from jax.sharding import AbstractMesh, AxisType, NamedSharding, PartitionSpec
 
-from urbanvla_jax import pytree, rundir
-from urbanvla_jax.checkpoint import Checkpointer, StopRequest
+from urbanvla_jax import pytree
 from urbanvla_jax.parallel import distributed
 from urbanvla_jax.parallel import mesh as mesh_lib
 from urbanvla_jax.pytree import path_to_str
+from urbanvla_jax.runs import run_dir
+from urbanvla_jax.runs.checkpointer import Checkpointer, StopRequest
 from urbanvla_jax.train import config as config_lib
 from urbanvla_jax.train import flops, optim
 from urbanvla_jax.train.state import TrainState
@@ -51,7 +52,7 @@ Metrics = dict[str, Any]
 
 # config.task -> module providing ``make_task(config) -> Task`` and
 # ``make_evaluation(config) -> (workdir -> dict) | None``.
-TASK_MODULES = {"sft": "urbanvla_jax.train.sft", "rft": "urbanvla_jax.train.iql",
+TASK_MODULES = {"sft": "urbanvla_jax.train.sft", "rft": "urbanvla_jax.train.rft",
                 "perception": "urbanvla_jax.train.perception"}
 CURVES = ("loss", "trajectory_mse", "videoqa_ce", "ade_m", "fde_m")
 
@@ -335,8 +336,8 @@ def train(
     Returns ``{"step", "last_metrics", "stopped_by", "evaluation"}``. With ``evaluate``
     (called on the workdir after the final checkpoint when ``config.eval.at_end``), its
     result is also written to ``<workdir>/evaluation.json``. The workdir must be new, empty or
-    a run of this project (``rundir``); it is locked while training; a resume refuses config
-    changes beyond ``rundir.RESUMABLE``.
+    a run of this project (``runs.run_dir``); it is locked while training; a resume refuses config
+    changes beyond ``run_dir.RESUMABLE``.
 
     With several JAX processes (``parallel.distributed``) every process calls this: process 0
     alone checks, locks and marks the workdir, writes the logs, plots and the evaluation; the
@@ -353,10 +354,10 @@ def train(
         task.prepare()
     primary = distributed.is_primary()
     if primary:
-        rundir.check_workdir(workdir)
+        run_dir.check_workdir(workdir)
         workdir.mkdir(parents=True, exist_ok=True)
     distributed.barrier("workdir")
-    with rundir.RunLock(workdir) if primary else contextlib.nullcontext():
+    with run_dir.RunLock(workdir) if primary else contextlib.nullcontext():
         result = _train(config, workdir, task, progress=progress and primary, devices=devices)
     if jax.process_count() > 1:
         if disconnect:
@@ -397,15 +398,15 @@ def _train(config, workdir: Path, task: Task, *, progress: bool, devices) -> dic
     checkpointer = Checkpointer(workdir, keep=config.keep_checkpoints)
     if checkpointer.steps():
         stored, step = checkpointer.latest_json("config")
-        changes = rundir.config_changes(stored, json.loads(config_json))
+        changes = run_dir.config_changes(stored, json.loads(config_json))
         if changes:
             checkpointer.close()
             raise ValueError(
                 f"workdir {workdir}: resuming checkpoint {step} with another config ({'; '.join(changes)}); only "
-                f"{', '.join(rundir.RESUMABLE)} may change on resume: use a new --workdir for a new run")
+                f"{', '.join(run_dir.RESUMABLE)} may change on resume: use a new --workdir for a new run")
         _check_policy_unchanged(checkpointer, task, workdir)
     if distributed.is_primary():
-        rundir.mark(workdir)
+        run_dir.mark(workdir)
         checkpointer.write_config(config_json)
     total = int(config.steps)
     # Outside the mesh: making the data may run other programs (a DAgger collection drives a

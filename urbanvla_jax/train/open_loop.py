@@ -27,8 +27,8 @@ import numpy as np
 
 from urbanvla_jax.data import collect, pipeline
 from urbanvla_jax.data import episodes as E
-from urbanvla_jax.models import heads
 from urbanvla_jax.keys import ROADBOOK_KEY
+from urbanvla_jax.models import heads
 from urbanvla_jax.models.urbanvla import UrbanVLA, UrbanVLAConfig, navigation_keys
 from urbanvla_jax.sim.route_follower import route_follower_trajectory
 

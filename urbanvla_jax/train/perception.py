@@ -28,11 +28,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from urbanvla_jax.checkpoint import Checkpointer
 from urbanvla_jax.data import perception as frames_lib
 from urbanvla_jax.models import presets
 from urbanvla_jax.models.perception import PerceptionModel, init_params
 from urbanvla_jax.models.urbanvla import UrbanVLAConfig
+from urbanvla_jax.runs.checkpointer import Checkpointer
 from urbanvla_jax.sim import render as render_lib
 from urbanvla_jax.sim import walkway as walkway_lib
 from urbanvla_jax.train import config as config_lib

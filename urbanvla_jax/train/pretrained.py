@@ -32,12 +32,12 @@ import jax
 import numpy as np
 
 from urbanvla_jax import pytree
-from urbanvla_jax.checkpoint import Checkpointer
 from urbanvla_jax.models import converted, hf
 from urbanvla_jax.models.qwen2 import Qwen2ForCausalLM
 from urbanvla_jax.models.urbanvla import UrbanVLAConfig
 from urbanvla_jax.models.vit import ViT
 from urbanvla_jax.policy import checkpoint as policy_checkpoint
+from urbanvla_jax.runs.checkpointer import Checkpointer
 from urbanvla_jax.text.tokenizer import Tokenizer
 from urbanvla_jax.train import perception
 

@@ -7,7 +7,6 @@ only (``loss_mask``), the prompt being context.
 """
 from __future__ import annotations
 
-import dataclasses
 import logging
 import re
 from collections.abc import Callable, Sequence
@@ -18,19 +17,14 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from urbanvla_jax import evaluate
 from urbanvla_jax.data import pipeline
+from urbanvla_jax.evaluation import grid
 from urbanvla_jax.keys import INPUT_KEYS
 from urbanvla_jax.models import heads, presets
 from urbanvla_jax.models.urbanvla import UrbanVLA, UrbanVLAConfig, init_params, navigation_keys
 from urbanvla_jax.parallel import distributed
 from urbanvla_jax.policy.checkpoint import PolicyRecord, abstract_params
-from urbanvla_jax.policy.transforms import ROADBOOK_HORIZON_M, ROADBOOK_STEP_M, InputSpec
-from urbanvla_jax.sim import env as env_lib
-from urbanvla_jax.sim import render as render_lib
-from urbanvla_jax.text import chat
-from urbanvla_jax.text.tokenizer import IM_END_TOKEN, IM_START_TOKEN, Tokenizer
-from urbanvla_jax.train import datasets, flops, loop, open_loop, optim, perception, pretrained
+from urbanvla_jax.train import datasets, flops, loop, open_loop, optim, perception, pretrained, recipe
 from urbanvla_jax.train.state import TrainState
 
 log = logging.getLogger(__name__)
@@ -127,119 +121,6 @@ def make_sft_step(
 # ----------------------------------------------------------------------------- the SFT job
 
 
-def init_paths(config) -> dict[str, str]:
-    """The ``init`` section of a run config (``train.pretrained``): key -> directory, "" = unused."""
-    init = config.get("init")                      # absent in older runs' configs
-    return {k: str(v) for k, v in (init.to_dict() if init is not None else {}).items()}
-
-
-def text_setup(config) -> tuple[Tokenizer, str]:
-    """(tokenizer, chat format name) of a run: the tokenizer follows the LLM (``init.llm``'s
-    ``tokenizer.json``), else the run of ``init.urbanvla``, else the bundled one. ``model.chat_format``
-    "" picks ChatML for an LLM whose tokenizer defines its tokens, the run's format for
-    ``init.urbanvla``, and no format for the bundled tokenizer."""
-    init = init_paths(config)
-    if init.get("llm"):
-        tokenizer = pretrained.llm_tokenizer(init["llm"])
-        chatml = tokenizer.defines(IM_START_TOKEN) and tokenizer.defines(IM_END_TOKEN)
-        default = "chatml" if chatml else None
-    elif init.get("urbanvla"):
-        record = pretrained.run_record(init["urbanvla"])
-        tokenizer, default = record.tokenizer(), record.inputs.chat_format
-    else:
-        tokenizer, default = Tokenizer.default(), "none"
-    name = config.model.get("chat_format", "")       # absent in older runs' configs
-    if not name:
-        if default is None:
-            raise ValueError(f"model.chat_format: the tokenizer of init.llm ({init['llm']}) has no {IM_START_TOKEN} / "
-                             f"{IM_END_TOKEN} tokens, so its chat format is not known; set one of {sorted(chat.CHAT_FORMATS)}")
-        name = default
-    return tokenizer, chat.get(name).name
-
-
-def model_config(config, text: tuple[Tokenizer, str] | None = None) -> UrbanVLAConfig:
-    """The model of a run ``config``: ``presets.from_config`` of its ``model`` section, with the
-    chat format's prefix (``text_setup``, or ``text`` when given) as its text prefix."""
-    model = presets.from_config(config.model)
-    tokenizer, chat_format = text or text_setup(config)
-    prefix = chat.get(chat_format).prefix
-    return dataclasses.replace(model, text_prefix=tuple(tokenizer.encode(prefix)) if prefix else ())
-
-
-def tokens_per_sample(model: UrbanVLAConfig, max_tokens: int) -> int:
-    """Decoder sequence length of a navigation sample with all frames and cameras.
-
-    The text prefix, then history frames give ``1 + coarse_grid²`` tokens per camera, the newest
-    frame ``1 + fine_grid²`` (one indicator token each), then the instruction and the action token.
-    """
-    v = model.vision
-    visual = model.num_cameras * ((model.max_frames - 1) * (1 + v.coarse_grid**2) + 1 + v.fine_grid**2)
-    return len(model.text_prefix) + visual + max_tokens + 1
-
-
-def split_batch(config) -> tuple[int, int]:
-    """(navigation, VideoQA) samples per step from ``batch_size`` and ``loss.videoqa_ratio``."""
-    ratio = config.loss.videoqa_ratio
-    if not 0.0 <= ratio < 1.0:
-        raise ValueError(f"loss.videoqa_ratio: expected in [0, 1), got {ratio}")
-    videoqa = int(round(ratio * config.batch_size))
-    return config.batch_size - videoqa, videoqa
-
-
-def input_spec(config, model: UrbanVLAConfig, chat_format: str = "none") -> InputSpec:
-    """How the run's policy builds its inputs: the model's frames, cameras, image size and
-    waypoints, ``data.frame_stride`` and ``data.max_tokens``, the paper's roadbook, and the
-    simulator's camera rig and decision rate (where its data and evaluation come from)."""
-    return InputSpec(
-        num_frames=model.max_frames, frame_stride=config.data.frame_stride,
-        decision_dt_s=1.0 / env_lib.EnvConfig().decision_hz, image_size=tuple(model.image_size),
-        azimuths=render_lib.CameraConfig().azimuths, num_cameras=model.num_cameras,
-        max_tokens=config.data.max_tokens, roadbook_horizon_m=ROADBOOK_HORIZON_M, roadbook_step_m=ROADBOOK_STEP_M,
-        roadbook_token=bool(model.roadbook_waypoints), num_waypoints=model.num_waypoints,
-        trajectory_scale=tuple(model.trajectory_scale), chat_format=chat_format,
-    )
-
-
-def policy_record(config, model: UrbanVLAConfig, text: tuple[Tokenizer, str] | None = None) -> PolicyRecord:
-    """The policy a run of ``config`` saves with its checkpoints (model, inputs, tokenizer);
-    ``text``: its ``text_setup`` when already known."""
-    tokenizer, chat_format = text or text_setup(config)
-    return PolicyRecord.create(model, input_spec(config, model, chat_format), tokenizer)
-
-
-def run_record(config) -> PolicyRecord:
-    """The policy record of a run ``config`` (``record.model`` is its model), from one ``text_setup``."""
-    text = text_setup(config)
-    return policy_record(config, model_config(config, text), text)
-
-
-def pipeline_config(config, spec: InputSpec, navigation_datasets, videoqa_datasets=(), *,
-                    tokenizer_json: str = "") -> pipeline.PipelineConfig:
-    """The grain ``PipelineConfig`` of an SFT run on the given dataset directories, its samples
-    built as the policy's inputs (``spec``) with the run's tokenizer (``tokenizer.json`` text,
-    "" = the bundled one)."""
-    navigation, videoqa = split_batch(config)
-    if not videoqa_datasets:
-        navigation, videoqa = config.batch_size, 0
-    d = config.data
-    return pipeline.PipelineConfig(
-        inputs=spec,
-        datasets=tuple((str(path), 1.0) for path in navigation_datasets),
-        videoqa_datasets=tuple((str(path), 1.0) for path in videoqa_datasets),
-        mode="sft",
-        batch_size=navigation,
-        videoqa_batch_size=videoqa,
-        videoqa_max_tokens=d.videoqa_max_tokens,
-        htl_probability=d.htl_probability,
-        roadbook_shift_m=d.get("roadbook_shift_m", 0.0),   # absent in older runs' configs
-        tokenizer_json=tokenizer_json,
-        seed=config.seed,
-        shuffle=d.shuffle,
-        read_threads=d.read_threads,
-        prefetch_buffer=d.prefetch_buffer,
-    )
-
-
 def as_sft_batches(dataset: grain.IterDataset) -> grain.IterDataset:
     """Pipeline batches -> ``{"navigation": ..., ["videoqa": ...]}`` (a bare batch is navigation)."""
     return dataset.map(lambda b: b if "navigation" in b else {"navigation": b})
@@ -251,14 +132,14 @@ def make_task(config, make_data: Callable[[], Any] | None = None) -> loop.Task:
     ``make_data`` replaces the default data (simulator datasets collected or reused from
     ``config.data.cache_dir``) with any iterator factory of SFT batches.
     """
-    record = run_record(config)
+    record = recipe.run_record(config)
     model_cfg = record.model
     model = UrbanVLA(model_cfg)
-    tokens = tokens_per_sample(model_cfg, config.data.max_tokens)
+    tokens = recipe.tokens_per_sample(model_cfg, config.data.max_tokens)
     paths, prepare = vision_stage(config, model_cfg)
     if prepare is not None:            # the plan is made once the stage it reads is trained
         start = deferred_warm_start(config, model_cfg, paths)
-        report = (f"init.vision = {init_paths(config)['vision']}: the perception stage in {paths['vision']} is "
+        report = (f"init.vision = {recipe.init_paths(config)['vision']}: the perception stage in {paths['vision']} is "
                   "trained before SFT (it is not in the cache yet)")
         replaced = tuple(p for p in pretrained.describe_paths(abstract_params(model_cfg))
                          if p.startswith(pretrained.VISION))
@@ -272,7 +153,7 @@ def make_task(config, make_data: Callable[[], Any] | None = None) -> loop.Task:
     if make_data is None:
         def make_data():
             navigation, videoqa = distributed.primary_first(lambda: datasets.ensure_sft_datasets(config, model_cfg))
-            pipe = pipeline_config(config, record.inputs, navigation, videoqa, tokenizer_json=record.tokenizer_json)
+            pipe = recipe.pipeline_config(config, record.inputs, navigation, videoqa, tokenizer_json=record.tokenizer_json)
             return iter(as_sft_batches(pipeline.make_pipeline(pipe)))
 
     return loop.Task(
@@ -312,7 +193,7 @@ def open_loop_validation(config, record: PolicyRecord):
             check.tasks, ("test",), check.behaviours, episodes=int(check.episodes), collect_seed=0,
             image_size=int(record.model.image_size[0]), num_waypoints=record.model.num_waypoints,
             cache_dir=config.data.cache_dir, max_steps=int(config.data.max_steps)))
-        return {cell: pipeline_config(config, record.inputs, [root], tokenizer_json=record.tokenizer_json)
+        return {cell: recipe.pipeline_config(config, record.inputs, [root], tokenizer_json=record.tokenizer_json)
                 for cell, root in roots.items()}
 
     return open_loop.make_validation(record.model, pipes, int(check.max_samples))
@@ -328,7 +209,7 @@ def init_plan(config, model: UrbanVLAConfig, paths: dict[str, str] | None = None
     """The ``train.pretrained`` plan of the run's ``init`` keys (``paths``: them resolved by
     ``vision_stage``; None when all are empty): configs, headers and metadata are read and checked
     against the model's param shapes now, before any compute."""
-    init = init_paths(config) if paths is None else paths
+    init = recipe.init_paths(config) if paths is None else paths
     if not any(init.values()):
         return None
     return pretrained.plan(model, init, pretrained.describe_paths(abstract_params(model)))
@@ -340,7 +221,7 @@ def vision_stage(config, model: UrbanVLAConfig) -> tuple[dict[str, str], Callabl
     An ``init.vision`` that names a perception config (``perception.py:small``) becomes its cached
     run (``train.perception.stage_dir``), checked now to hold this model's encoders; while that run
     is unfinished, the returned callable trains (or resumes) it."""
-    paths = init_paths(config)
+    paths = recipe.init_paths(config)
     spec = paths.get("vision", "")
     if not spec or not perception.is_config_spec(spec):
         return paths, None
@@ -371,41 +252,6 @@ def warm_start(init: pretrained.InitPlan):
 
 
 def make_evaluation(config) -> Callable[[Any], dict]:
-    """Closed-loop evaluation of a finished run: ``workdir -> results``.
-
-    Runs ``urbanvla_jax.evaluate`` for the run's checkpoint policy, the same policy under each of
-    ``eval.ablations`` (``evaluate.ABLATIONS``; nav-app route cells only) and ``eval.baselines`` on
-    every (task, split, route noise) of ``config.eval``, prints Table I style rows, and returns
-    ``{"<policy>[-<ablation>]/<task>/<split>/<noise>": result}`` (without per-episode lists).
-    """
-    e = config.eval
+    """The run's final closed-loop evaluation, ``workdir -> results`` (``evaluation.grid``)."""
     size = presets.from_config(config.model).image_size[0]      # no tokenizer needed for it
-    ablations = tuple(e.get("ablations", ()))          # absent in older runs' configs
-    unknown = [a for a in ablations if a not in evaluate.ABLATIONS[1:]]
-    if unknown:
-        raise ValueError(f"eval.ablations: expected names from {evaluate.ABLATIONS[1:]}, got {unknown}")
-
-    def run(workdir) -> dict:
-        camera = render_lib.CameraConfig(height=size, width=size)
-        results = {}
-        trained = f"checkpoint:{workdir}"
-        runs = [(trained, "none"), *((trained, a) for a in ablations), *((b, "none") for b in e.baselines)]
-        for policy, ablation in runs:
-            for task in e.tasks:
-                for split in e.splits:
-                    for noise in e.route_noise:
-                        if ablation != "none" and noise != "app":
-                            continue            # ablations answer how nav-app routes are corrected
-                        env = env_lib.EnvConfig(task=task, split=split, route_noise=noise, camera=camera)
-                        result = evaluate.evaluate(env, policy, e.episodes, seed=e.seed,
-                                                   batch=min(e.batch, e.episodes), ablation=ablation)
-                        print(evaluate.format_row(result), flush=True)
-                        name = config.task if policy == trained else policy
-                        if ablation != "none":
-                            name = f"{name}-{ablation}"
-                        results[f"{name}/{task}/{split}/{noise}"] = {
-                            k: v for k, v in result.items() if k != "per_episode"
-                        }
-        return results
-
-    return run
+    return grid.make_evaluation(config.eval, task=config.task, image_size=size)

@@ -21,8 +21,8 @@ import numpy as np
 from websockets.exceptions import WebSocketException
 from websockets.sync.client import ClientConnection, connect
 
-from urbanvla_jax import wire
 from urbanvla_jax.keys import OBSERVATION_KEYS, TURNS_KEY
+from urbanvla_jax.serving import wire
 
 
 class ServerError(RuntimeError):

@@ -1,0 +1,284 @@
+"""``python -m urbanvla_jax.serve``: a policy behind a websocket, for robots that drive remotely.
+
+    python -m urbanvla_jax.serve --policy bundle:DIR|checkpoint:RUN [--host 127.0.0.1] [--port 8000] \\
+        [--token SECRET | env URBANVLA_SERVE_TOKEN] [--max-batch 8] [--batch-wait-ms 5] [--max-message-mb 16]
+
+Protocol (messages in ``serving.wire``, msgpack with raw numpy arrays). A connection is one
+robot, with its own camera history. On connect the server sends
+``{"type": "metadata", ...}``: the policy spec, camera azimuths, image size, frames, stride,
+decision rate, waypoints. Then each request gets one reply:
+
+    {"type": "infer", "id": ID, "timeout_ms": T (optional: drop the request if not computed by
+     then), "observation": {images (1, C, H, W, 3) uint8, gnss_pose (1, 3), nav_route (1, M, 2),
+     nav_route_len (1,), turns (1, K, 3) optional}}  ->  {"type": "trajectory", "id": ID,
+     "trajectory": (N, 3) float32 (egocentric x, y metres, yaw radians), "batch": k,
+     "timings_ms": {decode, inputs, queue, compute, encode}}
+    {"type": "reset", "id": ID}  ->  {"type": "reset", "id": ID}     (a new episode: history cleared)
+
+A request that is malformed or of the wrong shape gets ``{"type": "error", "id", "field", "message"}``
+and the connection goes on; other robots never notice. A message over ``--max-message-mb`` closes
+that connection only (websocket code 1009). Requests from several robots that arrive together
+are stacked into one call of the compiled act (up to ``--max-batch``, waiting at most
+``--batch-wait-ms`` for company), padded to the next power of two so that only log2(max batch)
+programs exist, each compiled before the server accepts its first robot; inputs are built and
+the act runs in worker threads, so the event loop only moves bytes. With ``--token`` (or ``URBANVLA_SERVE_TOKEN``) a client must send
+``Authorization: Bearer <token>``. The server binds to localhost unless ``--host`` says otherwise.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import concurrent.futures
+import dataclasses
+import hmac
+import http
+import logging
+import os
+import threading
+import time
+from collections.abc import Sequence
+
+import numpy as np
+from websockets.asyncio.server import ServerConnection, serve
+
+from urbanvla_jax.policy import registry, transforms
+from urbanvla_jax.policy.runtime import RuntimePolicy
+from urbanvla_jax.policy.transforms import CameraHistory
+from urbanvla_jax.serving import wire
+
+log = logging.getLogger(__name__)
+TOKEN_ENV = "URBANVLA_SERVE_TOKEN"
+PROTOCOL = 1
+
+
+@dataclasses.dataclass
+class _Request:
+    inputs: dict
+    future: asyncio.Future
+    queued: float
+    deadline: float          # perf_counter time after which the robot no longer waits
+
+
+class PolicyServer:
+    """Serves ``policy`` (a learned ``RuntimePolicy``: checkpoint or bundle) over websockets.
+
+    Args:
+      policy: the policy; its ``spec`` and ``tokenizer`` build each robot's inputs, its ``run``
+        (batch padding / splitting included) computes stacked batches.
+      name: the policy spec, reported in the metadata.
+      host, port: where to listen (port 0: any free port, see ``port`` once started).
+      token: required bearer token, or None.
+      max_batch: most requests stacked into one compiled call.
+      batch_wait_s: longest a request waits for others to join its batch.
+      max_message_bytes: largest accepted message.
+    """
+
+    def __init__(self, policy: RuntimePolicy, *, name: str = "", host: str = "127.0.0.1", port: int = 8000,
+                 token: str | None = None, max_batch: int = 8, batch_wait_s: float = 0.005,
+                 max_message_bytes: int = 16 << 20):
+        if max_batch < 1 or batch_wait_s < 0 or max_message_bytes < 1:
+            raise ValueError(f"max_batch >= 1, batch_wait_s >= 0, max_message_bytes >= 1 expected, got "
+                             f"{max_batch}, {batch_wait_s}, {max_message_bytes}")
+        self.policy, self.name, self.host, self.port = policy, name, host, port
+        self.token, self.max_batch, self.batch_wait_s = token, max_batch, batch_wait_s
+        self.max_message_bytes = max_message_bytes
+        self._compute = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="act")
+        self._inputs = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="inputs")
+        self._queue: asyncio.Queue | None = None
+        self._server = None
+        self._started = threading.Event()
+        self.batch_sizes: list[int] = []
+
+    def buckets(self) -> list[int]:
+        """The batch sizes the act is called with: powers of two up to ``max_batch`` (and it)."""
+        sizes = [1 << i for i in range(self.max_batch.bit_length()) if 1 << i < self.max_batch]
+        return sizes + [self.max_batch]
+
+    def warm_up(self) -> None:
+        """Compiles the act for every bucket (on blank inputs), so no robot waits for a compile."""
+        shapes = self.policy.spec.input_shapes(1)
+        blank = {k: np.zeros(shape, dtype) for k, (shape, dtype) in shapes.items()}
+        for size in self.buckets():
+            self.policy.run({k: np.repeat(v, size, axis=0) for k, v in blank.items()})
+
+    def metadata(self) -> dict:
+        spec = self.policy.spec
+        return {"type": "metadata", "protocol": PROTOCOL, "policy": self.name,
+                "azimuths": list(spec.azimuths), "cameras": len(spec.azimuths), "image_size": list(spec.image_size),
+                "frames": spec.num_frames, "frame_stride": spec.frame_stride, "decision_hz": 1.0 / spec.decision_dt_s,
+                "num_waypoints": spec.num_waypoints, "max_batch": self.max_batch}
+
+    # ------------------------------------------------------------------ connections
+
+    def _authorize(self, connection: ServerConnection, request):
+        if self.token is None:
+            return None
+        given = request.headers.get("Authorization", "")
+        if not hmac.compare_digest(given.encode(), f"Bearer {self.token}".encode()):
+            return connection.respond(http.HTTPStatus.UNAUTHORIZED, "a valid 'Authorization: Bearer <token>' is required\n")
+        return None
+
+    async def _handle(self, connection: ServerConnection) -> None:
+        history = CameraHistory(self.policy.spec)
+        history.reset(1)
+        await connection.send(wire.pack(self.metadata()))
+        async for message in connection:
+            reply = await self._reply(message, history)
+            await connection.send(reply)
+
+    async def _reply(self, message, history: CameraHistory) -> bytes:
+        start = time.perf_counter()
+        request_id = None
+        try:
+            request = wire.unpack(message)
+            if not isinstance(request, dict) or request.get("type") not in ("infer", "reset"):
+                raise wire.WireError("expected a map with type 'infer' or 'reset'", "type")
+            request_id = request.get("id")
+            if request["type"] == "reset":
+                history.reset(1)
+                return wire.pack({"type": "reset", "id": request_id})
+            observation = request.get("observation")
+            if not isinstance(observation, dict):
+                raise wire.WireError("expected a map of arrays", "observation")
+            decoded = time.perf_counter()
+            loop = asyncio.get_running_loop()
+            inputs = await loop.run_in_executor(self._inputs, self._build_inputs, history, observation)
+            built = time.perf_counter()
+            future = loop.create_future()
+            budget = request.get("timeout_ms")
+            deadline = start + float(budget) / 1e3 if isinstance(budget, (int, float)) and budget > 0 else float("inf")
+            await self._queue.put(_Request(inputs, future, built, deadline))
+            trajectory, batch, queue_s, compute_s = await future
+            body = {"type": "trajectory", "id": request_id, "trajectory": trajectory, "batch": batch}
+            encode_start = time.perf_counter()
+            wire.pack(body)
+            encode_s = time.perf_counter() - encode_start
+            timings = {"decode": decoded - start, "inputs": built - decoded, "queue": queue_s, "compute": compute_s,
+                       "encode": encode_s}
+            return wire.pack({**body, "timings_ms": {k: round(1e3 * v, 3) for k, v in timings.items()}})
+        except (wire.WireError, ValueError) as e:
+            field = getattr(e, "field", "") or _field_of(str(e))
+            return wire.pack({"type": "error", "id": request_id, "field": field, "message": str(e)})
+
+    def _build_inputs(self, history: CameraHistory, observation: dict) -> dict:
+        """One robot's inputs (one robot per connection: a batch of 1)."""
+        return transforms.decision_inputs(self.policy.spec, self.policy.tokenizer, history, observation, batch_size=1)
+
+    # ------------------------------------------------------------------ batching
+
+    async def _batcher(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            batch = [await self._queue.get()]
+            deadline = loop.time() + self.batch_wait_s
+            while len(batch) < self.max_batch:
+                remaining = deadline - loop.time()
+                if remaining <= 0 and self._queue.empty():
+                    break
+                try:
+                    batch.append(await asyncio.wait_for(self._queue.get(), max(remaining, 0.0)))
+                except asyncio.TimeoutError:
+                    break
+            started = time.perf_counter()
+            for r in batch:                      # shed what nobody waits for any more
+                if r.deadline < started:
+                    r.future.set_exception(ValueError("timeout_ms: the request's deadline passed in the queue; dropped"))
+            batch = [r for r in batch if not r.future.done()]
+            if not batch:
+                continue
+            size = next(b for b in self.buckets() if b >= len(batch))
+            rows = [r.inputs for r in batch] + [batch[0].inputs] * (size - len(batch))
+            stacked = {k: np.concatenate([one[k] for one in rows]) for k in batch[0].inputs}
+            try:
+                trajectories = await loop.run_in_executor(self._compute, self.policy.run, stacked)
+            except Exception as e:  # noqa: BLE001 -- the requests get the error; the server goes on
+                for r in batch:
+                    if not r.future.done():
+                        r.future.set_exception(ValueError(f"compute: {type(e).__name__}: {e}"))
+                continue
+            compute_s = time.perf_counter() - started
+            self.batch_sizes.append(len(batch))
+            for i, r in enumerate(batch):
+                if not r.future.done():
+                    r.future.set_result((trajectories[i], len(batch), started - r.queued, compute_s))
+
+    # ------------------------------------------------------------------ running
+
+    async def serve_forever(self, stop: asyncio.Event | None = None) -> None:
+        """Listens until ``stop`` is set (or forever)."""
+        self._queue = asyncio.Queue()
+        await asyncio.get_running_loop().run_in_executor(self._compute, self.warm_up)
+        batcher = asyncio.create_task(self._batcher())
+        async with serve(self._handle, self.host, self.port, process_request=self._authorize,
+                         max_size=self.max_message_bytes, compression=None) as server:
+            self._server = server
+            self.port = server.sockets[0].getsockname()[1]
+            log.warning("serving %s on ws://%s:%d", self.name, self.host, self.port)
+            self._started.set()
+            try:
+                await (stop.wait() if stop is not None else asyncio.Future())
+            finally:
+                batcher.cancel()
+
+    def start_in_thread(self, timeout_s: float = 120.0) -> "ServerThread":
+        """Runs the server in a background thread (for tests, benches and notebooks)."""
+        thread = ServerThread(self)
+        thread.start()
+        if not self._started.wait(timeout_s):
+            raise TimeoutError(f"server did not start within {timeout_s} s")
+        return thread
+
+
+class ServerThread(threading.Thread):
+    """A ``PolicyServer`` on its own event loop; ``stop()`` ends it."""
+
+    def __init__(self, server: PolicyServer):
+        super().__init__(daemon=True, name="policy-server")
+        self.server = server
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop_event: asyncio.Event | None = None
+
+    def run(self) -> None:
+        self._loop = asyncio.new_event_loop()
+        self._stop_event = asyncio.Event()
+        self._loop.run_until_complete(self.server.serve_forever(self._stop_event))
+
+    @property
+    def url(self) -> str:
+        return f"ws://{self.server.host}:{self.server.port}"
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        if self._loop is not None and self._stop_event is not None:
+            self._loop.call_soon_threadsafe(self._stop_event.set)
+        self.join(timeout_s)
+
+
+def _field_of(message: str) -> str:
+    """The field an error message starts with (``observation.images: ...``), else ''."""
+    head = message.split(":", 1)[0]
+    return head if head and " " not in head else ""
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m urbanvla_jax.serve", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--policy", required=True, help="bundle:DIR | checkpoint:RUN")
+    parser.add_argument("--host", default="127.0.0.1", help="interface to bind (default: localhost only)")
+    parser.add_argument("--port", type=int, default=8000)
+    parser.add_argument("--token", default=None, help=f"required bearer token (default: ${TOKEN_ENV}, or none)")
+    parser.add_argument("--max-batch", type=int, default=8)
+    parser.add_argument("--batch-wait-ms", type=float, default=5.0)
+    parser.add_argument("--max-message-mb", type=float, default=16.0)
+    args = parser.parse_args(argv)
+    if not args.policy.startswith(registry.PREFIXES):
+        parser.error(f"--policy: expected bundle:DIR or checkpoint:RUN (a learned policy), got {args.policy!r}")
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    policy = registry.make_policy(args.policy)
+    server = PolicyServer(policy, name=args.policy, host=args.host, port=args.port,
+                          token=args.token or os.environ.get(TOKEN_ENV) or None, max_batch=args.max_batch,
+                          batch_wait_s=args.batch_wait_ms / 1e3, max_message_bytes=int(args.max_message_mb * 2**20))
+    asyncio.run(server.serve_forever())
+
+
+if __name__ == "__main__":
+    main()
