@@ -10,8 +10,8 @@ _FLAG = "--xla_force_host_platform_device_count=8"
 if _FLAG not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _FLAG).strip()
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-# Many tests compile the same tiny programs from different jit objects: a session-wide persistent
-# compilation cache compiles each once (a fresh folder per session, so nothing stale is reused).
+# Many tests compile the same tiny programs from different jit objects: a persistent compilation
+# cache for the whole test run compiles each once (a fresh folder per run, so nothing stale is reused).
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     import tempfile
 

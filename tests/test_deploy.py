@@ -116,6 +116,19 @@ def test_sim_through_the_server_equals_in_process_evaluate(served, sft_run):
         assert got["driven_length_m"] == pytest.approx(want["driven_length_m"], abs=1e-4)
 
 
+def test_evaluate_drives_the_simulator_through_a_running_server(served, sft_run):
+    env = env_lib.EnvConfig(task="pointnav", split="test", route_noise="app",
+                            camera=render_lib.CameraConfig(height=64, width=64))
+    result = closed_loop.evaluate(env, f"remote:{served.url}", 2, seed=10, batch=2, show_progress=False)
+    assert result["policy"] == f"remote:{served.url}" and [e["seed"] for e in result["per_episode"]] == [10, 11]
+    reference = policy_checkpoint.load_policy(sft_run[0])          # the server computes at batch 1
+    for got, seed in zip(result["per_episode"], [10, 11]):
+        want = closed_loop.rollout(env, [seed], reference)[0]
+        assert got["steps"] == want["steps"]
+        assert got["rc"] == pytest.approx(min(max(want["route_completion"], 0.0), 1.0), abs=1e-6)
+        assert got["driven_length_m"] == pytest.approx(want["driven_length_m"], abs=1e-4)
+
+
 def _nmea_walk(path, origin, *, seconds=4.0, speed=1.2):
     """A synthetic walk due north at ``speed`` m/s: GGA + RMC every 0.5 s."""
     lines = []

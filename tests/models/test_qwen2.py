@@ -25,7 +25,7 @@ def fixture_dir(name: str) -> str:
 
 @functools.cache
 def load(name: str):
-    """``hf.load_pretrained`` of a fixture, once per test session."""
+    """``hf.load_pretrained`` of a fixture, once per test run."""
     return hf.load_pretrained(fixture_dir(name))
 
 

@@ -10,7 +10,6 @@ import pytest
 from urbanvla_jax.models import heads, presets
 from urbanvla_jax.models.urbanvla import (
     UrbanVLA,
-    greedy_decode,
     init_params,
     sequence_mask_and_positions,
     validate_inputs,
@@ -148,57 +147,6 @@ def test_mask_and_positions_by_hand():
     ])
 
 
-def _full_forward_greedy(params, inputs, max_new_tokens, eos_id):
-    """Greedy decoding by repeated full forwards (no cache): generated ids are written after
-    each prompt's valid tokens into a fixed buffer and the argmax is read at the last one.
-
-    Returns per sample the generated ids and their log-probabilities.
-    """
-    batch, length = inputs["tokens"].shape
-    tokens = np.zeros((batch, length + max_new_tokens), np.int32)
-    mask = np.zeros_like(tokens, bool)
-    ends = inputs["token_mask"].sum(axis=1)
-    for b in range(batch):
-        tokens[b, :ends[b]] = inputs["tokens"][b][inputs["token_mask"][b]]
-        mask[b, :ends[b]] = True
-    generated = [[] for _ in range(batch)]
-    log_probs = [[] for _ in range(batch)]
-    for _ in range(max_new_tokens):
-        logits = np.asarray(_videoqa(params, dict(inputs, tokens=tokens, token_mask=mask)), np.float64)
-        for b in range(batch):
-            if generated[b] and generated[b][-1] == eos_id:
-                continue
-            row = logits[b, ends[b] - 1]
-            token = int(np.argmax(row))
-            generated[b].append(token)
-            log_probs[b].append(row[token] - row.max() - np.log(np.exp(row - row.max()).sum()))
-            tokens[b, ends[b]], mask[b, ends[b]] = token, True
-            ends[b] += 1
-    return generated, log_probs
-
-
-def test_greedy_decode_with_cache_equals_full_forward_greedy(params):
-    # Prompt of 3 + 4 new tokens: the full forwards reuse the (2, 2, 4, 7) compilation.
-    inputs = _inputs(seed=5, length=3)
-    inputs["token_mask"][0, 2:] = False  # right-padded prompt
-    inputs["frame_mask"][1, 0] = False
-    expected, expected_log_probs = _full_forward_greedy(params, inputs, 4, eos_id=None)
-    out = greedy_decode(MODEL, params, max_new_tokens=4, eos_id=None, **inputs)
-    np.testing.assert_array_equal(out.tokens, np.array(expected))
-    np.testing.assert_array_equal(out.lengths, [4, 4])
-    np.testing.assert_allclose(out.log_probs, np.array(expected_log_probs), atol=1e-5, rtol=0)
-    # Stopping: sample 0's second token as eos; a stopped sample's tail is eos.
-    eos = expected[0][1]
-    stopped, _ = _full_forward_greedy(params, inputs, 4, eos_id=eos)
-    out = greedy_decode(MODEL, params, max_new_tokens=4, eos_id=eos, **inputs)
-    assert len(stopped[0]) <= 2
-    for b, tokens in enumerate(stopped):
-        assert int(out.lengths[b]) == len(tokens)
-        np.testing.assert_array_equal(out.tokens[b, :len(tokens)], tokens)
-        assert np.all(np.asarray(out.tokens[b, len(tokens):]) == eos)
-        assert np.all(np.asarray(out.log_probs[b, len(tokens):]) == 0)
-
-
 def test_value_heads_read_stop_gradient_state(params):
     state = jax.random.normal(jax.random.key(1), (3, CFG.llm.hidden_size))
     action = jax.random.normal(jax.random.key(2), (3, CFG.num_waypoints, 3))
@@ -253,13 +201,6 @@ def test_bad_inputs_raise_value_error_naming_the_argument(params, inputs, patter
         validate_inputs(CFG, **inputs)
     with pytest.raises(ValueError, match=pattern):
         MODEL.apply({"params": params}, **inputs, method=UrbanVLA.navigate)
-
-
-def test_bad_decode_arguments(params):
-    with pytest.raises(ValueError, match="max_new_tokens"):
-        greedy_decode(MODEL, params, max_new_tokens=0, eos_id=1, **_inputs())
-    with pytest.raises(ValueError, match=r"eos_id: expected an id in \[0, 2048\)"):
-        greedy_decode(MODEL, params, max_new_tokens=2, eos_id=5000, **_inputs())
 
 
 def test_small_on_8_device_mesh_equals_one_device():

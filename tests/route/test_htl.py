@@ -86,21 +86,6 @@ def test_deterministic_given_rng():
     assert a.shape != c.shape or not np.allclose(a, c)
 
 
-def test_statistics_over_a_set():
-    config = htl.HTLConfig()
-    true = sampled(TRUE_PATH, 0.5)
-    short = sampled(np.array([[0.0, 0.0], [5.0, 0.0]]), 0.5)
-    stats = htl.lifting_statistics([true] * 6 + [short], 0, source="sim", config=config)
-    assert stats.num_trajectories == 7 and stats.num_lifted == 6
-    assert stats.rejected == {"jump": 0, "too_short": 1, "self_intersecting": 0}
-    mag = np.abs(stats.lateral_m)
-    assert stats.max_abs_m == pytest.approx(mag.max()) and stats.max_abs_m <= config.corridor_m + 0.05
-    assert stats.rms_m == pytest.approx(np.sqrt(np.mean(stats.lateral_m**2)))
-    assert 0.0 < stats.p50_abs_m <= stats.p90_abs_m <= stats.p99_abs_m <= stats.max_abs_m
-    again = htl.lifting_statistics([true] * 6 + [short], 0, source="sim", config=config)
-    np.testing.assert_array_equal(stats.lateral_m, again.lateral_m)
-
-
 def test_bad_input():
     with pytest.raises(ValueError, match="source"):
         htl.lift(sampled(TRUE_PATH, 0.5), 0, source="video")

@@ -1,6 +1,7 @@
 """Closed-loop evaluation in the simulator: MetaUrban's SR, SPL / SNS, Cost and RC (Table I).
 
-    python -m urbanvla_jax.evaluate --policy expert|noisy_expert|route_follower|checkpoint:DIR|bundle:DIR \\
+    python -m urbanvla_jax.evaluate \\
+        --policy expert|noisy_expert|route_follower|checkpoint:DIR|bundle:DIR|remote:ws://HOST:PORT \\
         --task pointnav|socialnav --split test|unseen|c_turn --episodes N \\
         [--route-noise sim|app] [--ablate cameras|history|route] [--seed S] [--json OUT] \\
         [--video DIR] [--batch B]
@@ -12,6 +13,8 @@ is cleared before every decision) or `route` (the nav route, hence the roadbook,
 sideways by ROUTE_SHIFT_M to the left of the direction of travel). STL's reference time T_ref
 is the privileged expert's time on the same episode
 (for `--policy expert` its own time; otherwise an extra expert rollout without rendering).
+`remote:URL` drives the simulator through a running policy server, one connection per episode
+(what a robot fleet does: ``serving.client.RemotePolicy``).
 """
 from __future__ import annotations
 
@@ -98,6 +101,10 @@ class AblatedPolicy:
             observation = observation.replace(nav_route=jnp.asarray(shifted))
         return self.policy(observation)
 
+    def close(self) -> None:
+        if hasattr(self.policy, "close"):
+            self.policy.close()
+
 
 def rollout(config: env_lib.EnvConfig, seeds: Sequence[int], policy: Policy, *,
             video_dir: str | None = None, progress: tqdm.tqdm | None = None) -> list[dict]:
@@ -165,10 +172,14 @@ def evaluate(config: env_lib.EnvConfig, policy_spec: str, episodes: int, *, seed
     chunks = [seeds[i:i + batch] for i in range(0, episodes, batch)]
     records = []
     label = policy_spec if ablation == "none" else f"{policy_spec} -{ablation}"
-    with tqdm.tqdm(total=episodes, desc=f"{label} {config.task}/{config.split}",
-                   disable=not show_progress) as bar:
-        for chunk in chunks:
-            records += rollout(config, chunk, policy, video_dir=video_dir, progress=bar)
+    try:
+        with tqdm.tqdm(total=episodes, desc=f"{label} {config.task}/{config.split}",
+                       disable=not show_progress) as bar:
+            for chunk in chunks:
+                records += rollout(config, chunk, policy, video_dir=video_dir, progress=bar)
+    finally:
+        if hasattr(policy, "close"):
+            policy.close()                     # a remote policy's connections
     if policy_spec == "expert":
         expert_steps = [r["steps"] for r in records]
     else:

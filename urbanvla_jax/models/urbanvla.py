@@ -17,10 +17,10 @@ the action token attends to nor its position.
 
 Outputs: the final hidden state at the action token -> ``ActionHead`` -> trajectory
 (B, N, 3) normalised; the hidden state of the last token after decoder layer
-``value_layer`` -> value state (B, D) for the IQL Q / V heads; the LM head over the
-text positions for VideoQA; and greedy answer decoding with the KV cache.
+``value_layer`` -> value state (B, D) for the IQL Q / V heads; and the LM head over the
+text positions for VideoQA (its cross-entropy trains the answers).
 
-Input keys (the navigation batch of ``data.pipeline``; built by ``policy.transforms``):
+Input keys (``urbanvla_jax.keys``; built by ``policy.transforms.model_inputs``):
   images      (B, T, C, H, W, 3) uint8 RGB at ``config.image_size``;
   frame_mask  (B, T) bool, False for padded frames (before the episode start);
   frame_time  (B, T) float32 seconds relative to the newest frame (<= 0);
@@ -34,7 +34,6 @@ Input keys (the navigation batch of ``data.pipeline``; built by ``policy.transfo
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import Any, NamedTuple
 
 import flax.linen as nn
@@ -44,7 +43,7 @@ import numpy as np
 
 from urbanvla_jax.keys import INPUT_KEYS, ROADBOOK_KEY
 from urbanvla_jax.models import heads
-from urbanvla_jax.models.qwen2 import KVCache, Qwen2Config, Qwen2Model, init_cache
+from urbanvla_jax.models.qwen2 import Qwen2Config, Qwen2Model
 from urbanvla_jax.models.roadbook_token import RoadbookToken
 from urbanvla_jax.models.vision import VisionConfig, VisualTokenizer
 from urbanvla_jax.models.vit import ViTConfig
@@ -166,19 +165,6 @@ class UrbanVLAOutput(NamedTuple):
     logits: jax.Array
     q: jax.Array
     v: jax.Array
-
-
-class DecodeOutput(NamedTuple):
-    """Greedy decoding result.
-
-    tokens (B, M) int32 generated ids, ``eos_id`` after a sequence's end; lengths (B,)
-    int32 generated tokens including the eos; log_probs (B, M) float32 log-probability
-    of each generated token (0 after the end).
-    """
-
-    tokens: jax.Array
-    lengths: jax.Array
-    log_probs: jax.Array
 
 
 def _is_concrete(x: Any) -> bool:
@@ -406,26 +392,6 @@ class UrbanVLA(nn.Module):
         """Both IQL critics: q (B, 2) = Q(s, a) and v (B,) = V(s), on the stop-gradient state."""
         return ValueOutput(self.q_values(value_state, action), self.state_value(value_state))
 
-    def prefill(self, max_new_tokens: int, **inputs) -> tuple[jax.Array, KVCache]:
-        """Runs the VideoQA prompt into a fresh cache with room for ``max_new_tokens``.
-
-        Returns the logits (B, V) after the last valid token and the cache.
-        """
-        embeds, mask, positions, _ = self._sequence(inputs, with_action=False)
-        batch, length = mask.shape
-        cache = init_cache(self.config.llm, batch, length + max_new_tokens)
-        out = self.llm(embeds, mask, positions, cache=cache)
-        last = jnp.max(jnp.where(mask, jnp.arange(length), 0), axis=1)
-        hidden = jnp.take_along_axis(out.last_hidden_state, last[:, None, None], axis=1)
-        return self.llm.logits(hidden)[:, 0], out.cache
-
-    def extend(self, token: jax.Array, cache: KVCache) -> tuple[jax.Array, KVCache]:
-        """Appends one token (B,) per sequence; returns its next-token logits (B, V) and the cache."""
-        embeds = self.llm.embed(token[:, None])
-        out = self.llm(embeds, jnp.ones(token.shape + (1,), bool), cache=cache)
-        return self.llm.logits(out.last_hidden_state)[:, 0], out.cache
-
-
 def _check_value_inputs(config: UrbanVLAConfig, value_state, action) -> None:
     d = config.llm.hidden_size
     shape = tuple(np.shape(value_state))
@@ -445,63 +411,3 @@ def init_params(model: UrbanVLA, rng: jax.Array, batch_size: int = 1, num_tokens
     """
     inputs = dummy_inputs(model.config, batch_size, num_tokens)
     return model.init(rng, **inputs)["params"]
-
-
-def greedy_decode(
-    model: UrbanVLA, params: dict, *, max_new_tokens: int, eos_id: int | None, **inputs
-) -> DecodeOutput:
-    """Greedy answer decoding with the KV cache: one prefill, then one-token extends.
-
-    Args:
-      model, params: the model and its params.
-      max_new_tokens: M, most tokens generated.
-      eos_id: stop id (a sequence ends after emitting it); ``None`` never stops.
-      **inputs: the prompt (``INPUT_KEYS``); right-padded tokens are fine.
-    Returns:
-      ``DecodeOutput``; the whole loop is one jit-compiled ``lax.while_loop`` that
-      exits once every sequence has emitted ``eos_id``.
-    """
-    validate_inputs(model.config, **inputs)
-    if not isinstance(max_new_tokens, (int, np.integer)) or max_new_tokens < 1:
-        raise ValueError(f"max_new_tokens: expected an int >= 1, got {max_new_tokens!r}")
-    vocab = model.config.llm.vocab_size
-    if eos_id is not None and not 0 <= eos_id < vocab:
-        raise ValueError(f"eos_id: expected an id in [0, {vocab}) or None, got {eos_id}")
-    # -1 never equals an argmax, so ``eos_id=None`` decodes all M tokens; a traced stop id
-    # lets every eos share one compilation.
-    stop = jnp.asarray(-1 if eos_id is None else eos_id, jnp.int32)
-    return _greedy_decode(model, params, inputs, int(max_new_tokens), stop)
-
-
-@functools.partial(jax.jit, static_argnums=(0, 3))
-def _greedy_decode(model, params, inputs, max_new_tokens, stop):
-    variables = {"params": params}
-    logits, cache = model.apply(variables, max_new_tokens, **inputs, method=UrbanVLA.prefill)
-
-    def pick(logits, done):
-        token = jnp.where(done, stop, jnp.argmax(logits, axis=-1).astype(jnp.int32))
-        log_prob = jnp.take_along_axis(jax.nn.log_softmax(logits), jnp.maximum(token, 0)[:, None], axis=1)
-        return token, jnp.where(done, 0.0, log_prob[:, 0])
-
-    batch = logits.shape[0]
-    first, first_log_prob = pick(logits, jnp.zeros((batch,), bool))
-    tokens = jnp.full((batch, max_new_tokens), jnp.maximum(stop, 0), jnp.int32).at[:, 0].set(first)
-    log_probs = jnp.zeros((batch, max_new_tokens), jnp.float32).at[:, 0].set(first_log_prob)
-
-    def cond(carry):
-        step, _, _, done, _, _ = carry
-        return (step < max_new_tokens) & ~jnp.all(done)
-
-    def body(carry):
-        step, token, cache, done, tokens, log_probs = carry
-        logits, cache = model.apply(variables, token, cache, method=UrbanVLA.extend)
-        token, log_prob = pick(logits, done)
-        tokens = jax.lax.dynamic_update_slice(tokens, token[:, None], (0, step))
-        log_probs = jax.lax.dynamic_update_slice(log_probs, log_prob[:, None], (0, step))
-        return step + 1, token, cache, done | (token == stop), tokens, log_probs
-
-    carry = (jnp.int32(1), first, cache, first == stop, tokens, log_probs)
-    _, _, _, _, tokens, log_probs = jax.lax.while_loop(cond, body, carry)
-    ended = tokens == stop
-    lengths = jnp.where(jnp.any(ended, axis=1), jnp.argmax(ended, axis=1) + 1, max_new_tokens)
-    return DecodeOutput(tokens, lengths.astype(jnp.int32), log_probs)

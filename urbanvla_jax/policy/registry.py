@@ -5,17 +5,25 @@
     route_follower    blind pure pursuit of the nav-app route (the no-camera baseline)
     checkpoint:DIR    the newest checkpoint of training run DIR
     bundle:DIR        an exported policy bundle (``python -m urbanvla_jax.export``)
+    remote:URL        a running policy server (``python -m urbanvla_jax.serve``) at ws://HOST:PORT,
+                      one connection per episode; its token from ``$URBANVLA_SERVE_TOKEN``
 """
 from __future__ import annotations
 
+import os
+
 from urbanvla_jax.policy import bundle, checkpoint
 from urbanvla_jax.policy.protocol import Policy
+from urbanvla_jax.serving.client import TOKEN_ENV, RemotePolicy
 from urbanvla_jax.sim import expert as expert_lib
 from urbanvla_jax.sim.route_follower import RouteFollower
 
-POLICIES = ("expert", "noisy_expert", "route_follower", "checkpoint:DIR", "bundle:DIR")
+POLICIES = ("expert", "noisy_expert", "route_follower", "checkpoint:DIR", "bundle:DIR", "remote:URL")
 NAMED = POLICIES[:3]
-PREFIXES = ("checkpoint:", "bundle:")
+LEARNED = ("checkpoint:", "bundle:")       # a learned policy computed in this process
+PREFIXES = (*LEARNED, "remote:")
+# A simulated episode waits for its server without a robot's deadline: the budget of one reply.
+REMOTE_TIMEOUT_S = 60.0
 
 
 def check_spec(spec: str, *, field: str = "policy", extra: tuple[str, ...] = ()) -> str:
@@ -37,4 +45,6 @@ def make_policy(spec: str, *, num_waypoints: int = 8, seed: int = 0) -> Policy:
         return RouteFollower(num_waypoints=num_waypoints)
     if spec.startswith("checkpoint:"):
         return checkpoint.load_policy(spec[len("checkpoint:"):])
+    if spec.startswith("remote:"):
+        return RemotePolicy(spec[len("remote:"):], token=os.environ.get(TOKEN_ENV) or None, timeout_s=REMOTE_TIMEOUT_S)
     return bundle.load_bundle(spec[len("bundle:"):])

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-from collections.abc import Iterable
 from typing import NamedTuple
 
 import numpy as np
@@ -293,72 +292,3 @@ def lift_route(trajectory_xy, rng, *, source: str = "web", config: HTLConfig = H
       trajectory (``lift`` gives the reason).
     """
     return lift(trajectory_xy, rng, source=source, config=config).route
-
-
-class LiftingStatistics(NamedTuple):
-    """Lateral offset of lifted routes from their trajectories, over a set.
-
-    Fields:
-      num_trajectories: how many were given.
-      num_lifted: how many passed the quality filter.
-      rejected: count per ``Rejection`` value.
-      lateral_m: (P,) signed offsets (left of the trajectory positive), metres,
-        of every lifted-route point from its reference path.
-      mean_abs_m, rms_m, p50_abs_m, p90_abs_m, p99_abs_m, max_abs_m: summaries of
-        |lateral_m| (NaN when nothing was lifted).
-    """
-
-    num_trajectories: int
-    num_lifted: int
-    rejected: dict
-    lateral_m: np.ndarray
-    mean_abs_m: float
-    rms_m: float
-    p50_abs_m: float
-    p90_abs_m: float
-    p99_abs_m: float
-    max_abs_m: float
-
-
-def lifting_statistics(
-    trajectories: Iterable, rng, *, source: str = "web", config: HTLConfig = HTLConfig()
-) -> LiftingStatistics:
-    """Lifts every trajectory and summarises the lateral offsets (to match nav-app noise).
-
-    Args:
-      trajectories: iterable of (M_i, 2) world-metre trajectories.
-      rng: ``np.random.Generator`` or seed; trajectory i uses the i-th draw of
-        it, so results are deterministic given ``rng``.
-      source: "web" or "sim".
-      config: settings.
-    Returns:
-      ``LiftingStatistics``.
-    """
-    rng = np.random.default_rng(rng)
-    rejected = {r.value: 0 for r in Rejection}
-    offsets, total = [], 0
-    for trajectory in trajectories:
-        total += 1
-        result = lift(trajectory, rng, source=source, config=config)
-        if result.route is None:
-            rejected[result.reason.value] += 1
-        else:
-            offsets.append(geometry.project(result.reference, result.route).lateral_m)
-    lateral = np.concatenate(offsets) if offsets else np.zeros(0)
-    mag = np.abs(lateral)
-
-    def summary(fn):
-        return float(fn(mag)) if len(mag) else float("nan")
-
-    return LiftingStatistics(
-        num_trajectories=total,
-        num_lifted=len(offsets),
-        rejected=rejected,
-        lateral_m=lateral,
-        mean_abs_m=summary(np.mean),
-        rms_m=summary(lambda m: np.sqrt(np.mean(m**2))),
-        p50_abs_m=summary(lambda m: np.percentile(m, 50)),
-        p90_abs_m=summary(lambda m: np.percentile(m, 90)),
-        p99_abs_m=summary(lambda m: np.percentile(m, 99)),
-        max_abs_m=summary(np.max),
-    )

@@ -22,6 +22,8 @@ from websockets.exceptions import WebSocketException
 from websockets.sync.client import ClientConnection, connect
 
 from urbanvla_jax.keys import OBSERVATION_KEYS, TURNS_KEY
+
+TOKEN_ENV = "URBANVLA_SERVE_TOKEN"      # where the server and ``remote:URL`` policies read the token
 from urbanvla_jax.serving import wire
 
 
@@ -160,8 +162,10 @@ class RemotePolicy:
         list(self._pool.map(PolicyClient.reset, self.clients[:batch_size]))
 
     def __call__(self, observation) -> np.ndarray:
-        arrays = {k: np.asarray(getattr(observation, k) if not isinstance(observation, dict) else observation[k])
-                  for k in OBSERVATION_KEYS}
+        """(B, N, 3) trajectories: slot b's observation sent by its client (the fields
+        ``OBSERVATION_KEYS`` and ``turns`` when present, as attributes or mapping keys)."""
+        get = observation.get if isinstance(observation, dict) else lambda k: getattr(observation, k, None)
+        arrays = {k: np.asarray(get(k)) for k in (*OBSERVATION_KEYS, TURNS_KEY) if get(k) is not None}
         slots = range(len(arrays["images"]))
         return np.stack(list(self._pool.map(
             lambda b: self.clients[b].infer({k: v[b] for k, v in arrays.items()}), slots)))

@@ -45,9 +45,9 @@ from urbanvla_jax.policy import registry, transforms
 from urbanvla_jax.policy.runtime import RuntimePolicy
 from urbanvla_jax.policy.transforms import CameraHistory
 from urbanvla_jax.serving import wire
+from urbanvla_jax.serving.client import TOKEN_ENV
 
 log = logging.getLogger(__name__)
-TOKEN_ENV = "URBANVLA_SERVE_TOKEN"
 PROTOCOL = 1
 
 
@@ -270,7 +270,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--batch-wait-ms", type=float, default=5.0)
     parser.add_argument("--max-message-mb", type=float, default=16.0)
     args = parser.parse_args(argv)
-    if not args.policy.startswith(registry.PREFIXES):
+    if not args.policy.startswith(registry.LEARNED):
         parser.error(f"--policy: expected bundle:DIR or checkpoint:RUN (a learned policy), got {args.policy!r}")
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     policy = registry.make_policy(args.policy)

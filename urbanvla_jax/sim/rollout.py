@@ -23,9 +23,10 @@ from urbanvla_jax.sim import metrics as metrics_lib
 
 @dataclasses.dataclass(frozen=True)
 class Decision:
-    """One decision of a batch: the observation it was taken on, the executed trajectory
-    (B, N, 3), the rewards' terms (``env.step``), done (B,) bool after it, the env's info and
-    which episodes were still running when it was taken (B,) bool (numpy throughout)."""
+    """One decision of a batch: ``t`` (decisions before it), the observation it was taken on
+    (the env's arrays), and as numpy: the executed trajectory (B, N, 3), the rewards' terms
+    (``env.step``), done (B,) bool after it, the env's info, and which episodes were still
+    running when it was taken (B,) bool."""
 
     t: int
     observation: env_lib.Observation
