@@ -35,7 +35,8 @@ from urbanvla_jax.train import loop, perception, probe
 def _row(name: str, split: str, scores: dict) -> str:
     return (f"| {name} | {split} | {scores['semantic_accuracy']:.3f} | {scores['walkable_iou']:.3f} | "
             f"{scores['depth_absrel']:.3f} | {scores['lateral_m_mae']:.3f} | {scores['heading_rad_mae']:.3f} | "
-            f"{scores['geometry_mean_baseline_lateral_m_mae']:.3f} / {scores['geometry_mean_baseline_heading_rad_mae']:.3f} |")
+            f"{scores['geometry_mean_baseline_lateral_m_mae']:.3f} / "
+            f"{scores['geometry_mean_baseline_heading_rad_mae']:.3f} |")
 
 
 def _off_axis(world_heading: np.ndarray) -> np.ndarray:
@@ -59,7 +60,8 @@ def _breakdown(source: frames_lib.FrameSource, groups: int, fit: dict, heldout: 
         for lo, hi in zip(edges[:-1], edges[1:]):
             sel = (values >= lo) & (values < hi)
             if sel.any():
-                out[f"{name} [{lo:g}, {hi:g})"] = {"frames": int(sel.sum()), "lateral_m_mae": float(errors[sel, 0].mean()),
+                out[f"{name} [{lo:g}, {hi:g})"] = {"frames": int(sel.sum()),
+                                                   "lateral_m_mae": float(errors[sel, 0].mean()),
                                                    "heading_rad_mae": float(errors[sel, 1].mean())}
     for window in (1.0, 2.0, 4.0, 6.0):
         labels = [walkway_lib.walkway_geometry(scene.world, scene.route, poses,

@@ -40,9 +40,10 @@ def codec_table(ds: E.Dataset, num_steps: int = 40):
     for codec in E.IMAGE_CODECS:
         encoded = [[E.encode_image(im, codec) for im in s.images] for s in steps]
         size = np.mean([len(E.pack({"images": e})) for e in encoded])
-        enc_wall, _ = timed(lambda: [[E.encode_image(im, codec) for im in s.images] for s in steps], 3)
+        enc_wall, _ = timed(lambda codec=codec: [[E.encode_image(im, codec) for im in s.images] for s in steps], 3)
         packed = [E.pack({"images": e}) for e in encoded]
-        dec_wall, dec_cpu = timed(lambda: [[E.decode_image(b) for b in E.unpack(p)["images"]] for p in packed], 5)
+        dec_wall, dec_cpu = timed(lambda packed=packed: [[E.decode_image(b) for b in E.unpack(p)["images"]]
+                                                         for p in packed], 5)
         error = max(np.abs(np.stack([E.decode_image(b) for b in e]).astype(int) - s.images).max()
                     for e, s in zip(encoded, steps))
         rows[codec] = (size, enc_wall / len(steps) * 1e6, dec_wall / len(steps) * 1e6,

@@ -6,8 +6,9 @@ the naive way, with Python loops over route points (projection segment by
 segment, resampling and turning angles point by point). The baseline's output
 is checked against the vectorised one first, so both do the same work.
 
-Times are process CPU time per call (best of 7 runs). Two routes of 200 m with three corners: a nav-app polyline (vertices every
-~10 m) and a dense one (a vertex every 1 m, like a simulator path).
+Times are process CPU time per call (best of 7 runs). Two routes of 200 m with three corners:
+a nav-app polyline (vertices every ~10 m) and a dense one (a vertex every 1 m, like a simulator
+path).
 
     python bench/roadbook.py
 """
@@ -131,8 +132,8 @@ def main() -> None:
         waypoints, next_turn, text = naive_roadbook(route, pose)
         np.testing.assert_allclose(book.waypoints, waypoints, atol=1e-4)
         assert book.next_turn.direction == next_turn.direction and text == book.text, (book.text, text)
-        fast = best_of(lambda: roadbook.make_roadbook(route, pose), 300)
-        slow = best_of(lambda: naive_roadbook(route, pose), 30)
+        fast = best_of(lambda route=route: roadbook.make_roadbook(route, pose), 300)
+        slow = best_of(lambda route=route: naive_roadbook(route, pose), 30)
         print(f"{name:18s} {len(route):4d}   {fast * 1e6:9.1f} us   {slow * 1e6:9.1f} us   {slow / fast:8.1f}x")
 
 

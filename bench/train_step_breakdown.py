@@ -8,7 +8,8 @@ the decoder alone (with the preset's layer layout, and with the layers as a loop
 ``unroll_layers=False``), and the vision encoders on the navigation images. FLOPs come from
 XLA's cost analysis with scans unrolled (``train_step.step_flops``); the baseline is
 ``train_step.matmul_peak``. ``--trace`` also writes a ``jax.profiler`` trace of two full train
-steps (view it with xprof / TensorBoard; set ``XLA_FLAGS=--xla_cpu_enable_xprof_traceme=true`` on CPU for per-op events).
+steps (view it with xprof / TensorBoard; set ``XLA_FLAGS=--xla_cpu_enable_xprof_traceme=true``
+on CPU for per-op events).
 """
 from __future__ import annotations
 

@@ -118,7 +118,7 @@ def test_check_polyline_drops_duplicates_and_rejects_bad_input():
         "nan": [[0, 0], [np.nan, 1.0]],
         "inf": [[0, 0], [1.0, np.inf]],
     }
-    for case, value in bad.items():
+    for _case, value in bad.items():
         with pytest.raises(ValueError, match="route_xy"):
             g.check_polyline(value, "route_xy")
     with pytest.raises(ValueError, match="pose"):

@@ -51,8 +51,8 @@ def test_tpu_pod_creates_installs_mounts_and_starts_the_same_command_on_every_wo
     assert calls[0] == [*tpu, "describe", "urbanvla-pod", "--zone", "us-east5-a"]
     assert calls[1] == [*tpu, "create", "urbanvla-pod", "--zone", "us-east5-a", "--accelerator-type", "v5p-64",
                         "--version", "v2-alpha-tpuv5"]
-    assert calls[2][:4] == [*tpu, "scp"] and calls[2][5:] == ["urbanvla-pod:urbanvla_jax.tar.gz", "--zone", "us-east5-a",
-                                                              "--worker=all"]
+    assert calls[2][:4] == [*tpu, "scp"] and calls[2][5:] == ["urbanvla-pod:urbanvla_jax.tar.gz", "--zone",
+                                                              "us-east5-a", "--worker=all"]
     install, train = calls[3], calls[4]
     assert install[:8] == [*tpu, "ssh", "urbanvla-pod", "--zone", "us-east5-a", "--worker=all"]
     assert "pip install -q -e \"$HOME/urbanvla_jax[tpu]\"" in install[-1]
@@ -87,10 +87,12 @@ def test_slurm_gives_each_task_its_process_id_and_the_first_node_as_coordinator(
                          capture_output=True, text=True, timeout=60)
     assert run.returncode == 0, run.stderr
     assert _calls(tmp_path)[0][0] == "--kill-on-bad-exit=1"
-    train = "-m urbanvla_jax.train --config configs/sft.py:navfom7b --workdir /shared/runs/x --no-progress --config.steps=5"
+    train = ("-m urbanvla_jax.train --config configs/sft.py:navfom7b --workdir /shared/runs/x --no-progress "
+             "--config.steps=5")
     assert run.stdout.splitlines() == [f"gpu-node-07:29500 2 0 {train}", f"gpu-node-07:29500 2 1 {train}"]
     del env["WORKDIR"]
-    run = subprocess.run(["bash", str(LAUNCH / "slurm_gpu.sbatch")], env=env, capture_output=True, text=True, timeout=60)
+    run = subprocess.run(["bash", str(LAUNCH / "slurm_gpu.sbatch")], env=env, capture_output=True, text=True,
+                         timeout=60)
     assert run.returncode != 0 and "WORKDIR: set WORKDIR" in run.stderr
 
 

@@ -63,7 +63,8 @@ def write_hand_dataset(root, *, episodes=2, steps=STEPS, tag=0, cameras=2, size=
                 reference_route_id=E.route_id(ep, "reference"), nav_route_id=E.route_id(ep, "nav"),
                 action=(future(t, steps) + [0.1, 0.0, 0.0]).astype(np.float32),
                 expert_trajectory=future(t, steps).astype(np.float32),
-                reward_terms=E.RewardTerms(SPEED / 50.0, t == 4, t == 6), done=terminal and t == steps - 1, time_s=0.5 * t))
+                reward_terms=E.RewardTerms(SPEED / 50.0, t == 4, t == 6), done=terminal and t == steps - 1,
+                time_s=0.5 * t))
         writer.write_episode(ep, records, {E.route_id(ep, "reference"): REFERENCE, E.route_id(ep, "nav"): NAV})
     writer.finalize(expected_episodes=episodes)
     return str(root)

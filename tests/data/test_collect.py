@@ -130,7 +130,8 @@ def test_sim_videoqa_from_rollouts(tmp_path):
 def test_cached_reuses_a_complete_dataset(tmp_path):
     config = _config("unused", episodes=1, max_steps=2)
     root = C.cached(config, str(tmp_path), progress=False)
-    assert os.path.basename(root) == C.cache_key(config) and C.cache_key(config).startswith("pointnav_train_expert_1ep_")
+    assert (os.path.basename(root) == C.cache_key(config)
+            and C.cache_key(config).startswith("pointnav_train_expert_1ep_"))
     stamp = os.path.getmtime(os.path.join(root, "manifest.json"))
     assert C.cached(config, str(tmp_path), progress=False) == root
     assert os.path.getmtime(os.path.join(root, "manifest.json")) == stamp      # not collected again

@@ -128,7 +128,7 @@ def test_roadbook_shift_is_uniform_over_the_disc(hand_dataset):
 def test_htl_routes_are_lifted_once_per_episode_from_the_ground_truth(hand_dataset, hand):
     sampler = _sampler(hand_dataset, htl_probability=1.0, htl_routes=3)
     routes = {}
-    for step in (0, 2, 17, 19):                   # the same routes up to the episode's last step
+    for _step in (0, 2, 17, 19):                  # the same routes up to the episode's last step
         for seed in range(12):
             route, key = sampler.choose_route(0, np.random.default_rng(seed))
             assert key[:2] == ("htl", 0) and 0 <= key[2] < 3
@@ -220,7 +220,8 @@ def test_sft_videoqa_pipeline_restores_through_orbax(hand_dataset, tmp_path):
                      videoqa_max_tokens=24, htl_probability=0.5)
     it = iter(P.make_pipeline(config))
     next(it)
-    manager = ocp.CheckpointManager(str(tmp_path / "ckpt"), item_handlers={"data": grain.checkpoint.CheckpointHandler()})
+    manager = ocp.CheckpointManager(str(tmp_path / "ckpt"),
+                                    item_handlers={"data": grain.checkpoint.CheckpointHandler()})
     manager.save(1, args=ocp.args.Composite(data=grain.checkpoint.CheckpointSave(it)))
     manager.wait_until_finished()
     expected = [next(it) for _ in range(3)]

@@ -108,7 +108,8 @@ def test_scene_questions_by_hand():
 
 def test_balance_equalises_answers():
     frames, t = np.zeros((1, 2, 2, 3), np.uint8), np.zeros(1, np.float32)
-    ex = ([videoqa.VideoQAExample(frames, t, "q", "yes", "a")] * 7 + [videoqa.VideoQAExample(frames, t, "q", "no", "a")] * 3
+    ex = ([videoqa.VideoQAExample(frames, t, "q", "yes", "a")] * 7
+          + [videoqa.VideoQAExample(frames, t, "q", "no", "a")] * 3
           + [videoqa.VideoQAExample(frames, t, "q", "no", "b")] * 4)
     out = videoqa.balance(ex, np.random.default_rng(0))
     assert videoqa.answer_distribution(out) == {"a": {"no": 3, "yes": 3}}

@@ -68,7 +68,7 @@ def test_ingest_known_walk(tmp_path, input_spec):
     truth = true_pose(0.5 * np.arange(len(steps)))[:, :2]
     raw = noisy[::5, :2][:len(steps)]
     straight = (np.abs(truth[:, 0] - LEG1) > 3) & (truth[:, 0] > 3)  # away from the corner and start
-    rms = lambda a: np.sqrt(np.mean(np.sum((a[straight] - truth[straight]) ** 2, -1)))
+    rms = lambda a: np.sqrt(np.mean(np.sum((a[straight] - truth[straight]) ** 2, -1)))  # noqa: E731
     assert rms(xy) < 0.6 * rms(raw)
     # The target is the smoothed path over the next 0.5 s (N poses at (j + 1) / 8 of it) in the
     # egocentric frame: its last pose is the next step's pose, computed here by hand.

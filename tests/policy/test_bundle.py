@@ -65,7 +65,8 @@ def test_bundle_describes_itself_and_reproduces_its_example(sft_run, bundle_dir)
     _, config, _ = sft_run
     policy = bundle_lib.load_bundle(bundle_dir)
     manifest = policy.manifest
-    assert manifest["batch_size"] == 2 and manifest["platforms"] == ["cpu"] and manifest["jax_version"] == jax.__version__
+    assert (manifest["batch_size"] == 2 and manifest["platforms"] == ["cpu"]
+            and manifest["jax_version"] == jax.__version__)
     assert manifest["source"]["step"] == 2
     assert policy.spec == recipe.input_spec(config, recipe.model_config(config))
     assert manifest["output_shape"] == [2, recipe.model_config(config).num_waypoints, 3]

@@ -138,7 +138,7 @@ def test_leaving_corridor_ends_episode_and_finished_state_freezes():
     left = np.stack([np.zeros(8), np.linspace(0.2, 1.6, 8), np.full(8, np.pi / 2)], -1).astype(np.float32)
     state, _, rewards, done, info = step(params, state, left)
     assert float(state.pose[2]) == pytest.approx(np.pi / 2, abs=1e-4)
-    for k in range(5):
+    for k in range(5):  # noqa: B007 -- k is read after the loop: the decision that ended the episode
         state, _, rewards, done, info = step(params, state, STRAIGHT)
         if bool(done):
             break
@@ -164,7 +164,7 @@ def test_arrival_at_95_percent_route_completion_ends_episode():
     config = dataclasses.replace(CONFIG, goal_radius_m=0.01)
     params = episode(hand_world(), config=config)
     state, _ = reset(params, jax.random.key(0))
-    for decision in range(1, 50):
+    for decision in range(1, 50):  # noqa: B007 -- read after the loop: the decision that ended the episode
         state, _, _, done, info = step(params, state, STRAIGHT)
         if bool(done):
             break

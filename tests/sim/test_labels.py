@@ -18,7 +18,9 @@ CAM = CameraConfig(height=32, width=32)
 FRONT = 0
 
 
-def _labelled(world, pose=(0.0, 0.0, 0.0), peds=np.zeros((0, 2)), config=CAM):
+def _labelled(world, pose=(0.0, 0.0, 0.0), peds=None, config=CAM):
+    if peds is None:
+        peds = np.zeros((0, 2))
     peds = np.asarray(peds, np.float32).reshape(-1, 2)
     out = render_labelled(world, np.asarray(pose, np.float32), peds, np.ones(len(peds), bool), config)
     return tuple(np.asarray(x) for x in out)

@@ -37,7 +37,9 @@ def _world(semantic=None, objects=(), facade=(150, 60, 40)):
         object_shape=np.zeros(k, np.int32), object_category=category, object_valid=valid)
 
 
-def _render(world, pose=(0.0, 0.0, 0.0), peds=np.zeros((0, 2)), config=CAM):
+def _render(world, pose=(0.0, 0.0, 0.0), peds=None, config=CAM):
+    if peds is None:
+        peds = np.zeros((0, 2))
     peds = np.asarray(peds, np.float32).reshape(-1, 2)
     return np.asarray(render_cameras(world, np.asarray(pose, np.float32), peds,
                                      np.ones(len(peds), bool), config))

@@ -70,7 +70,8 @@ def test_corrupt_latest_falls_back_to_previous_with_warning(tmp_path, caplog):
 
 def test_different_model_shape_is_a_clear_error(tmp_path):
     checkpointer, _ = _save_steps(tmp_path, [1])
-    with pytest.raises(ValueError, match=r"different model shape.*2 arrays differ.*: checkpoint \(2, 3\) vs model \(2, 5\)"):
+    with pytest.raises(ValueError,
+                       match=r"different model shape.*2 arrays differ.*: checkpoint \(2, 3\) vs model \(2, 5\)"):
         checkpointer.restore(_abstract(_state(5, 0)), iter(_dataset()))
 
 

@@ -304,8 +304,9 @@ def siglip_so400m_tensors() -> dict:
         tensors.update({p + "mlp.fc1.weight": (f, d), p + "mlp.fc1.bias": (f,), p + "mlp.fc2.weight": (d, f),
                         p + "mlp.fc2.bias": (d,)})
     tensors.update({p0 + "post_layernorm.weight": (d,), p0 + "post_layernorm.bias": (d,)})
-    head = {"head.probe": (1, 1, d), "head.attention.in_proj_weight": (3 * d, d), "head.attention.in_proj_bias": (3 * d,),
-            "head.attention.out_proj.weight": (d, d), "head.attention.out_proj.bias": (d,),
+    head = {"head.probe": (1, 1, d), "head.attention.in_proj_weight": (3 * d, d),
+            "head.attention.in_proj_bias": (3 * d,), "head.attention.out_proj.weight": (d, d),
+            "head.attention.out_proj.bias": (d,),
             "head.layernorm.weight": (d,), "head.layernorm.bias": (d,), "head.mlp.fc1.weight": (f, d),
             "head.mlp.fc1.bias": (f,), "head.mlp.fc2.weight": (d, f), "head.mlp.fc2.bias": (d,)}
     tensors.update({p0 + k: v for k, v in head.items()})

@@ -77,7 +77,8 @@ def test_nan_target_skips_update_and_counts(make_synthetic_data):
     state, metrics = step(state, bad)
     assert np.isnan(float(metrics["loss"]))
     assert int(state.skipped) == 1 and int(state.step) == 1
-    for a, b in zip(jax.tree.leaves((state.params, state.opt_state)), jax.tree.leaves((before.params, before.opt_state))):
+    for a, b in zip(jax.tree.leaves((state.params, state.opt_state)),
+                    jax.tree.leaves((before.params, before.opt_state))):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     state, metrics = step(state, next(batches))
     assert np.isfinite(float(metrics["loss"])) and int(state.skipped) == 1

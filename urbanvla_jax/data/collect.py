@@ -232,7 +232,7 @@ def rollout_group(config: CollectConfig, indices: list[int], on_step=None, *,
         out.append({"index": index, "steps": steps[b], "routes": routes, "meta": meta})
         if privileged:
             out[-1]["pedestrians"] = peds[b]
-            out[-1]["world"] = jax.tree.map(lambda a: a[b], p.world)
+            out[-1]["world"] = jax.tree.map(lambda a, b=b: a[b], p.world)
     return out
 
 

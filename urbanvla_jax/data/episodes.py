@@ -496,7 +496,7 @@ class Dataset:
                 raise DatasetError(path, None, "shard file is missing")
             try:
                 reader = ArrayRecordReader(path, "readahead_buffer_size:0")
-            except Exception as e:  # array_record raises RuntimeError/ValueError on a bad file
+            except Exception as e:  # noqa: BLE001 -- array_record (C++ via pybind11) raises several kinds on a bad file
                 raise DatasetError(path, None, f"cannot open array_record shard: {e}") from None
             self._readers[path] = reader
         return reader
@@ -517,7 +517,7 @@ class Dataset:
             for index in indices:
                 try:
                     reader.read([index])
-                except Exception as err:
+                except Exception as err:  # noqa: BLE001 -- as above: any failure here marks this record bad
                     raise DatasetError(path, index, f"cannot read record: {err}") from None
             raise
 

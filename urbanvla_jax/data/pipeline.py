@@ -369,7 +369,7 @@ def videoqa_dataset(config: PipelineConfig, *, salt: int = 1, shard: tuple[int, 
     """Per-sample MapDataset over the VideoQA datasets (mixture, this process's shard)."""
     tokenizer = _tokenizer(config)
     sources = []
-    for i, (path, _) in enumerate(config.videoqa_datasets):
+    for path, _ in config.videoqa_datasets:
         ds = vqa.VideoQADataset(path)
         sources.append((len(ds), _VideoQASample(ds, config, tokenizer)))
     return _mixed(sources, [w for _, w in config.videoqa_datasets], config, salt, shard or _shard(), block)

@@ -100,7 +100,8 @@ def read_poses(path: str) -> tuple[np.ndarray, np.ndarray]:
         return t, values[:, 1:4]
     norms = np.linalg.norm(values[:, 4:8], axis=1)
     if np.any(norms < 1e-9):
-        raise E.DatasetError(path, int(np.argmax(norms < 1e-9)), "zero quaternion (qx, qy, qz, qw all 0): no orientation")
+        raise E.DatasetError(path, int(np.argmax(norms < 1e-9)),
+                             "zero quaternion (qx, qy, qz, qw all 0): no orientation")
     forward = Rotation.from_quat(values[:, 4:8]).apply([0.0, 0.0, 1.0])
     return t, np.stack([values[:, 1], values[:, 2], np.arctan2(forward[:, 1], forward[:, 0])], -1)
 
@@ -245,7 +246,8 @@ def main(argv=None) -> None:
     parser.add_argument("--out", required=True, help="output dataset directory")
     parser.add_argument("--split", default="train")
     parser.add_argument("--skip-bad", action="store_true", help="drop and count unusable clips")
-    parser.add_argument("--overwrite", action="store_true", help="replace a non-empty --out once the new dataset is complete")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace a non-empty --out once the new dataset is complete")
     args = parser.parse_args(argv)
     clips, missing = find_clips(args.root, skip_bad=args.skip_bad)
     manifest, skipped = ingest(clips, args.out, split=args.split, skip_bad=args.skip_bad, overwrite=args.overwrite)

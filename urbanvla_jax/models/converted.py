@@ -33,7 +33,8 @@ CLASSES = {_qualified(c): c for c in (qwen2.Qwen2ForCausalLM, qwen2.Qwen2Config,
 
 def _resolve(qualified: str) -> type:
     if qualified not in CLASSES:
-        raise ValueError(f"module: {qualified!r} is not a class this converter writes; expected one of {sorted(CLASSES)}")
+        raise ValueError(f"module: {qualified!r} is not a class this converter writes; "
+                         f"expected one of {sorted(CLASSES)}")
     return CLASSES[qualified]
 
 

@@ -72,7 +72,8 @@ def read_manifest(root: Path) -> dict:
     except json.JSONDecodeError as e:
         raise BundleError(f"bundle {root}: {MANIFEST} is not valid JSON ({e})") from None
     if not isinstance(manifest, dict) or manifest.get("format") != BUNDLE_FORMAT:
-        raise BundleError(f"bundle {root}: {MANIFEST} format is {manifest.get('format') if isinstance(manifest, dict) else None!r}, "
+        raise BundleError(f"bundle {root}: {MANIFEST} format is "
+                          f"{manifest.get('format') if isinstance(manifest, dict) else None!r}, "
                           f"expected {BUNDLE_FORMAT!r}")
     return manifest
 

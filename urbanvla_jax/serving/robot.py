@@ -121,8 +121,9 @@ class SimRobot:
     def read(self, now: float) -> Reading:
         o = jax.tree.map(lambda x: np.asarray(x[0]), self.rollout.obs)
         n = int(o.nav_route_len)
-        return Reading(images=o.images, image_stamps=np.full(len(o.images), now), gnss_pose=o.gnss_pose.astype(np.float64),
-                       gnss_stamp=now, route=o.nav_route[:n].astype(np.float64))
+        return Reading(images=o.images, image_stamps=np.full(len(o.images), now),
+                       gnss_pose=o.gnss_pose.astype(np.float64), gnss_stamp=now,
+                       route=o.nav_route[:n].astype(np.float64))
 
     def command(self, trajectory: np.ndarray) -> None:
         self.done = bool(self.rollout.step(np.asarray(trajectory)[None]).done[0])
@@ -183,7 +184,8 @@ class NmeaGnss:
         self.fixes: list[tuple[float, geo.Fix]] = []
         self._lock = threading.Lock()
         if replay:
-            fixes = [f for f in (geo.parse_fix(line) for line in Path(path).read_text(errors="replace").splitlines()) if f]
+            fixes = [f for f in (geo.parse_fix(line) for line in Path(path).read_text(errors="replace").splitlines())
+                     if f]
             if not fixes:
                 raise ValueError(f"gnss: no valid GGA / RMC fix in {path}")
             start, t0 = clock(), fixes[0].time_s
@@ -259,7 +261,8 @@ class Driver:
         ages = now - np.asarray(reading.image_stamps, np.float64)
         if np.any(ages > self.period_s):
             worst = int(np.argmax(ages))
-            return self._halt(index, now, f"camera {CAMERA_NAMES[worst] if worst < 4 else worst}: frame {ages[worst]:.2f} s old")
+            return self._halt(index, now,
+                              f"camera {CAMERA_NAMES[worst] if worst < 4 else worst}: frame {ages[worst]:.2f} s old")
         if reading.gnss_pose is None:
             return self._halt(index, now, "gnss: no fix")
         if now - reading.gnss_stamp > self.period_s:

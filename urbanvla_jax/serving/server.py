@@ -21,8 +21,9 @@ that connection only (websocket code 1009). Requests from several robots that ar
 are stacked into one call of the compiled act (up to ``--max-batch``, waiting at most
 ``--batch-wait-ms`` for company), padded to the next power of two so that only log2(max batch)
 programs exist, each compiled before the server accepts its first robot; inputs are built and
-the act runs in worker threads, so the event loop only moves bytes. With ``--token`` (or ``URBANVLA_SERVE_TOKEN``) a client must send
-``Authorization: Bearer <token>``. The server binds to localhost unless ``--host`` says otherwise.
+the act runs in worker threads, so the event loop only moves bytes. With ``--token`` (or
+``URBANVLA_SERVE_TOKEN``) a client must send ``Authorization: Bearer <token>``. The server binds
+to localhost unless ``--host`` says otherwise.
 """
 from __future__ import annotations
 
@@ -115,7 +116,8 @@ class PolicyServer:
             return None
         given = request.headers.get("Authorization", "")
         if not hmac.compare_digest(given.encode(), f"Bearer {self.token}".encode()):
-            return connection.respond(http.HTTPStatus.UNAUTHORIZED, "a valid 'Authorization: Bearer <token>' is required\n")
+            return connection.respond(http.HTTPStatus.UNAUTHORIZED,
+                                      "a valid 'Authorization: Bearer <token>' is required\n")
         return None
 
     async def _handle(self, connection: ServerConnection) -> None:
@@ -182,7 +184,8 @@ class PolicyServer:
             started = time.perf_counter()
             for r in batch:                      # shed what nobody waits for any more
                 if r.deadline < started:
-                    r.future.set_exception(ValueError("timeout_ms: the request's deadline passed in the queue; dropped"))
+                    r.future.set_exception(
+                        ValueError("timeout_ms: the request's deadline passed in the queue; dropped"))
             batch = [r for r in batch if not r.future.done()]
             if not batch:
                 continue

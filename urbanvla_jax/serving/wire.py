@@ -30,7 +30,8 @@ def _encode_default(value: Any):
             raise TypeError(f"arrays of dtype {value.dtype} do not travel (numeric and bool only)")
         array = np.ascontiguousarray(value)
         return {ARRAY_KEY: True, "dtype": array.dtype.newbyteorder("<").str if array.dtype.itemsize > 1
-                else array.dtype.str, "shape": list(array.shape), "data": array.astype(array.dtype.newbyteorder("<")).tobytes()}
+                else array.dtype.str, "shape": list(array.shape),
+                "data": array.astype(array.dtype.newbyteorder("<")).tobytes()}
     if isinstance(value, np.generic):
         return value.item()
     raise TypeError(f"cannot encode {type(value).__name__}")

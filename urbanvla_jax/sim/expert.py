@@ -63,8 +63,8 @@ def _candidates(config: ExpertConfig, num_waypoints: int, decision_s: float):
                                indexing="ij")
     curv, length = curv.ravel(), length.ravel()
     frac = jnp.arange(1, config.samples + 1) / config.samples
-    look = jax.vmap(lambda k, l: _arc(k, 2 * l, 2 * l * frac))(curv, length)
-    first = jax.vmap(lambda k, l: _arc(k, l, l * jnp.arange(1, num_waypoints + 1) / num_waypoints))(
+    look = jax.vmap(lambda k, d: _arc(k, 2 * d, 2 * d * frac))(curv, length)
+    first = jax.vmap(lambda k, d: _arc(k, d, d * jnp.arange(1, num_waypoints + 1) / num_waypoints))(
         curv, length)
     back = np.asarray(config.reverse_curvatures)
     back_look = jax.vmap(lambda k: _arc(k, -config.reverse_m, -config.reverse_m * frac))(back)

@@ -81,6 +81,6 @@ def aggregate(per_episode: Sequence[dict[str, float]]) -> dict[str, float]:
     """Dataset metrics (means over episodes): sr, spl, sns, cost, rc, stl, psc."""
     if not per_episode:
         raise ValueError("per_episode: expected at least one episode, got none")
-    mean = lambda key: float(np.mean([m[key] for m in per_episode]))
+    mean = lambda key: float(np.mean([m[key] for m in per_episode]))  # noqa: E731
     return {"sr": mean("success"), "spl": mean("spl"), "sns": mean("sns"), "cost": mean("cost"),
             "rc": mean("rc"), "stl": mean("stl"), "psc": mean("psc")}

@@ -514,7 +514,7 @@ def _render(world: World, pose, ped_xy, ped_valid, config: CameraConfig, labels:
     # Per-column values computed once (not inside every pixel's loop), feature-major.
     features = jnp.moveaxis(_identity_copy(features), -1, 0)[:, :, None]   # (n, C, 1, W)
     e = palette.shape[-1]
-    colour_of = lambda k: features[k].astype(jnp.uint32)
+    colour_of = lambda k: features[k].astype(jnp.uint32)  # noqa: E731
     dirs_m = jnp.stack([features[e, :, 0], features[e + 1, :, 0]], -1)
     wall_t, wall_lo, wall_hi, window = (features[e + 2 + k] for k in range(4))
 

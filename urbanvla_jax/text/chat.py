@@ -8,7 +8,8 @@ action token (or a VideoQA answer).
 
 * ``none``: the text as it is (the presets trained from scratch, the bundled tokenizer);
 * ``chatml``: Qwen2's ChatML with its default system turn,
-  ``<|im_start|>system\\nYou are a helpful assistant.<|im_end|>\\n<|im_start|>user\\n`` ... ``<|im_end|>\\n<|im_start|>assistant\\n``.
+  ``<|im_start|>system\\nYou are a helpful assistant.<|im_end|>\\n<|im_start|>user\\n`` ...
+  ``<|im_end|>\\n<|im_start|>assistant\\n``.
 
 Formats are named here, never read from a checkpoint's template (nothing from a file is run).
 """

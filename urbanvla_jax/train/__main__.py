@@ -34,7 +34,8 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--config", required=True, help="path/to/config.py[:arg]; a bare name resolves in configs/")
     parser.add_argument("--workdir", default=None, help="run directory (default runs/<config.name>)")
     parser.add_argument("--dry-run", action="store_true", help="abstract build only: sizes and per-device memory")
-    parser.add_argument("--devices", type=int, default=None, help="device count assumed by --dry-run (default: available)")
+    parser.add_argument("--devices", type=int, default=None,
+                        help="device count assumed by --dry-run (default: available)")
     parser.add_argument("--accelerator", default=None, help="with --dry-run: estimate the step on --devices chips of "
                         "this kind (v4, v5e, v5p, v6e, a100, h100, h200)")
     parser.add_argument("--mfu", type=float, default=0.4, help="with --accelerator: model FLOP utilisation assumed")

@@ -195,7 +195,8 @@ def validate(config: ml_collections.ConfigDict) -> None:
         value = _get(config, key)
         if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
             raise ValueError(f"config.{key}: expected an integer >= 0, got {value!r}")
-    for key, allowed in (("eval.open_loop.tasks", env_lib.TASKS), ("eval.open_loop.behaviours", collect.SIM_BEHAVIOURS)):
+    for key, allowed in (("eval.open_loop.tasks", env_lib.TASKS),
+                         ("eval.open_loop.behaviours", collect.SIM_BEHAVIOURS)):
         value = _get(config, key)
         if value is not None and (not value or any(v not in allowed for v in value)):
             raise ValueError(f"config.{key}: expected a non-empty tuple of names from {allowed}, got {value!r}")

@@ -114,7 +114,8 @@ def ensure_sft_datasets(config, model: UrbanVLAConfig) -> tuple[list[Path], list
     if dagger is not None and dagger.policy:
         navigation += [cached_dagger(config, model, task, int(n)) for task, n in dagger.episodes.items() if int(n) > 0]
     if not navigation:
-        raise ValueError(f"data.episodes: expected at least one task with episodes > 0, got {dict(config.data.episodes)}")
+        raise ValueError(f"data.episodes: expected at least one task with episodes > 0, "
+                         f"got {dict(config.data.episodes)}")
     videoqa = []
     if config.loss.videoqa_ratio > 0 and config.data.videoqa_episodes > 0:
         videoqa.append(cached_videoqa(config, model, int(config.data.videoqa_episodes)))

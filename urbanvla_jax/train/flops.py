@@ -42,7 +42,8 @@ def train_flops_per_sample(model: UrbanVLAConfig, tokens: int, vision_frozen: bo
     decoder = decoder_forward_flops(model.llm, tokens) * (3 + (model.llm.remat == "full"))
     v = model.vision
     images = model.max_frames * model.num_cameras
-    encoders = images * (vit_forward_flops(v.dinov2, v.dinov2_image_size) + vit_forward_flops(v.siglip, v.siglip_image_size))
+    encoders = images * (vit_forward_flops(v.dinov2, v.dinov2_image_size)
+                         + vit_forward_flops(v.siglip, v.siglip_image_size))
     return decoder + encoders * (1 if vision_frozen else 3)
 
 
@@ -75,7 +76,8 @@ def decoder_activation_bytes(llm: Qwen2Config, tokens: int, batch: int) -> int:
     """
     itemsize = 2 if llm.dtype == "bfloat16" else 4
     bt = batch * tokens
-    layer = 4 * batch * llm.num_heads * tokens**2 + itemsize * (3 * bt * llm.intermediate_size + 6 * bt * llm.hidden_size)
+    layer = (4 * batch * llm.num_heads * tokens**2
+             + itemsize * (3 * bt * llm.intermediate_size + 6 * bt * llm.hidden_size))
     if llm.remat == "full":
         return llm.num_layers * itemsize * bt * llm.hidden_size + layer
     return llm.num_layers * layer

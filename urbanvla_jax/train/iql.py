@@ -170,8 +170,8 @@ def iql_loss(params: dict, model, batch: dict, config: IQLConfig):
     Args:
       params: UrbanVLA params plus ``target_q_head`` (see ``with_target_q``).
       model: the ``UrbanVLA`` module.
-      batch: an IQL batch (keys as in the ``data.pipeline`` module docstring): navigation inputs for s, ``next_``-prefixed
-        inputs for s', ``action`` (B, N, 3) normalised, ``reward`` (B,), ``done`` (B,).
+      batch: an IQL batch (keys as in the ``data.pipeline`` module docstring): navigation inputs for s,
+        ``next_``-prefixed inputs for s', ``action`` (B, N, 3) normalised, ``reward`` (B,), ``done`` (B,).
     """
     model_params = {k: v for k, v in params.items() if k != TARGET_Q}
     variables = {"params": model_params}

@@ -138,7 +138,8 @@ def batches(pipe: pipeline.PipelineConfig, keys: Sequence[str], max_samples: int
     (B, N, 3) normalised labels."""
     config = check_pipeline(pipe)
     samples = pipeline.navigation_dataset(config, shard=(0, 1))
-    samples = samples[::max(1, len(samples) // max_samples)][:max_samples].map(lambda s: {k: v for k, v in s.items() if k in {*keys, ROADBOOK_KEY, "trajectory"}})
+    samples = samples[::max(1, len(samples) // max_samples)][:max_samples].map(
+        lambda s: {k: v for k, v in s.items() if k in {*keys, ROADBOOK_KEY, "trajectory"}})
     options = grain.ReadOptions(num_threads=config.read_threads, prefetch_buffer_size=config.prefetch_buffer)
     yield from samples.to_iter_dataset(options).batch(batch_size, drop_remainder=False)
 

@@ -184,7 +184,8 @@ def _part_source(key: str, part: str, path: str) -> tuple[Source, Any]:
         theirs = {ours: prefix + ours[len(PARTS[part]) + 1:] for ours in leaves}
         load = _orbax_loader(_flat_leaves(abstract, ""), lambda target: converted.restore(path, target), theirs)
         described = {p: (tuple(a.shape), f"params/{theirs[p]}") for p, a in leaves.items()}
-        return Source(f"init.{part}", path, f"converted {type(module).__name__}", described, dropped, load), module.config
+        return (Source(f"init.{part}", path, f"converted {type(module).__name__}", described, dropped, load),
+                module.config)
     module, lazy = hf.read_pretrained(path)
     _part_module(key, part, module)
     leaves, dropped = _part_leaves(part, lazy)

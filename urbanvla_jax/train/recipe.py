@@ -42,7 +42,8 @@ def text_setup(config) -> tuple[Tokenizer, str]:
     if not name:
         if default is None:
             raise ValueError(f"model.chat_format: the tokenizer of init.llm ({init['llm']}) has no {IM_START_TOKEN} / "
-                             f"{IM_END_TOKEN} tokens, so its chat format is not known; set one of {sorted(chat.CHAT_FORMATS)}")
+                             f"{IM_END_TOKEN} tokens, so its chat format is not known; "
+                             f"set one of {sorted(chat.CHAT_FORMATS)}")
         name = default
     return tokenizer, chat.get(name).name
 

@@ -80,7 +80,8 @@ def make_task(config, make_data=None):
     schedule = optim.learning_rate(config.optimizer, config.steps)
     tx = optim.make_optimizer(config.optimizer, config.steps)
     if not any(TARGET_Q in pattern for pattern in config.optimizer.freeze):
-        raise ValueError(f"optimizer.freeze: must freeze {TARGET_Q!r} (Polyak-updated only), got {config.optimizer.freeze}")
+        raise ValueError(f"optimizer.freeze: must freeze {TARGET_Q!r} (Polyak-updated only), "
+                         f"got {config.optimizer.freeze}")
     if make_data is None:
         def make_data():
             datasets = distributed.primary_first(lambda: rft_datasets(config, model_cfg))

@@ -153,7 +153,8 @@ def make_task(config, make_data: Callable[[], Any] | None = None) -> loop.Task:
     if make_data is None:
         def make_data():
             navigation, videoqa = distributed.primary_first(lambda: datasets.ensure_sft_datasets(config, model_cfg))
-            pipe = recipe.pipeline_config(config, record.inputs, navigation, videoqa, tokenizer_json=record.tokenizer_json)
+            pipe = recipe.pipeline_config(config, record.inputs, navigation, videoqa,
+                                          tokenizer_json=record.tokenizer_json)
             return iter(as_sft_batches(pipeline.make_pipeline(pipe)))
 
     return loop.Task(
