@@ -1,1 +1,2 @@
-"""Closed-loop evaluation in the simulator: one policy over seeded episodes (``closed_loop``), and a finished run's grid of them (``grid``)."""
+"""Closed-loop evaluation in the simulator: one policy over seeded episodes (``closed_loop``),
+and a finished run's grid of them (``grid``)."""

@@ -141,7 +141,7 @@ def _record_frames(video: dict, run: rollout_lib.Rollout, obs: env_lib.Observati
         video["paths"][b].append(poses[b, :2])
         video["frames"][b].append(images[b])
         video["birdseye"][b].append(viz.birdseye(
-            jax.tree.map(lambda a: a[b], params.world), reference_route=params.reference_route[b],
+            jax.tree.map(lambda a, b=b: a[b], params.world), reference_route=params.reference_route[b],
             nav_route=params.nav_route[b][: int(params.nav_route_len[b])],
             driven_path=np.asarray(video["paths"][b]), ped_xy=ped_xy[b][ped_valid[b]],
             agent_pose=poses[b], size_px=256))
@@ -216,7 +216,8 @@ def format_row(result: dict) -> str:
     header = f"{'policy':<16} {'task':<10} {'split':<7} {'route':<5} {'ablate':<8} {'N':>4} {'SR':>6} " \
              f"{second[0]:>6} {'Cost':>6} {'RC':>6}"
     row = f"{result['policy']:<16} {result['task']:<10} {result['split']:<7} " \
-          f"{result['route_noise']:<5} {result.get('ablation', 'none'):<8} {result['episodes']:>4} {result['sr']:>6.3f} " \
+          f"{result['route_noise']:<5} {result.get('ablation', 'none'):<8} {result['episodes']:>4} " \
+          f"{result['sr']:>6.3f} " \
           f"{second[1]:>6.3f} {result['cost']:>6.2f} {result['rc']:>6.3f}"
     return header + "\n" + row
 

@@ -22,9 +22,9 @@ from websockets.exceptions import WebSocketException
 from websockets.sync.client import ClientConnection, connect
 
 from urbanvla_jax.keys import OBSERVATION_KEYS, TURNS_KEY
+from urbanvla_jax.serving import wire
 
 TOKEN_ENV = "URBANVLA_SERVE_TOKEN"      # where the server and ``remote:URL`` policies read the token
-from urbanvla_jax.serving import wire
 
 
 class ServerError(RuntimeError):
@@ -49,7 +49,8 @@ class PolicyClient:
     def __init__(self, url: str, *, token: str | None = None, timeout_s: float = 1.0,
                  backoff_s: tuple[float, float] = (0.1, 2.0), max_message_bytes: int = 16 << 20):
         if timeout_s <= 0 or not 0 < backoff_s[0] <= backoff_s[1]:
-            raise ValueError(f"timeout_s > 0 and 0 < backoff_s[0] <= backoff_s[1] expected, got {timeout_s}, {backoff_s}")
+            raise ValueError(f"timeout_s > 0 and 0 < backoff_s[0] <= backoff_s[1] expected, "
+                             f"got {timeout_s}, {backoff_s}")
         self.url, self.token, self.timeout_s = url, token, timeout_s
         self.backoff_s, self.max_message_bytes = backoff_s, max_message_bytes
         self.metadata: dict | None = None
