@@ -13,5 +13,7 @@ The model's navigation inputs (``policy.transforms.model_inputs`` builds them, b
 
 OBSERVATION_KEYS = ("images", "gnss_pose", "nav_route", "nav_route_len")
 TURNS_KEY = "turns"
+# Dimensions of one robot's observation field, without the batch axis.
+OBSERVATION_NDIM = {"images": 4, "gnss_pose": 1, "nav_route": 2, "nav_route_len": 0, TURNS_KEY: 2}
 INPUT_KEYS = ("images", "frame_mask", "frame_time", "azimuth", "camera_mask", "tokens", "token_mask")
 ROADBOOK_KEY = "roadbook"

@@ -21,7 +21,7 @@ import numpy as np
 from websockets.exceptions import WebSocketException
 from websockets.sync.client import ClientConnection, connect
 
-from urbanvla_jax.keys import OBSERVATION_KEYS, TURNS_KEY
+from urbanvla_jax.keys import OBSERVATION_KEYS, OBSERVATION_NDIM, TURNS_KEY
 from urbanvla_jax.serving import wire
 
 TOKEN_ENV = "URBANVLA_SERVE_TOKEN"      # where the server and ``remote:URL`` policies read the token
@@ -143,8 +143,7 @@ class PolicyClient:
 
 def _batched(key: str, value: np.ndarray) -> np.ndarray:
     """The field with its leading batch axis of 1 (added when absent)."""
-    unbatched_ndim = {"images": 4, "gnss_pose": 1, "nav_route": 2, "nav_route_len": 0, TURNS_KEY: 2}[key]
-    return value[None] if value.ndim == unbatched_ndim else value
+    return value[None] if value.ndim == OBSERVATION_NDIM[key] else value
 
 
 class RemotePolicy:
