@@ -3,6 +3,7 @@ PATH: the commands they would run, checked; and every launch script is shellchec
 import os
 import shutil
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -96,10 +97,24 @@ def test_slurm_gives_each_task_its_process_id_and_the_first_node_as_coordinator(
     assert run.returncode != 0 and "WORKDIR: set WORKDIR" in run.stderr
 
 
+def _interpreter_env(**extra) -> dict:
+    """The environment with the launchers' ``PYTHON`` the interpreter running these tests (a venv
+    that is not activated has no ``python`` of its own on PATH)."""
+    return {**os.environ, "PYTHON": sys.executable, **extra}
+
+
 def test_local_launcher_rejects_a_bad_process_count():
-    run = subprocess.run(["bash", str(LAUNCH / "local_multiprocess.sh"), "two"], capture_output=True, text=True,
-                         timeout=30)
+    run = subprocess.run(["bash", str(LAUNCH / "local_multiprocess.sh"), "two"], env=_interpreter_env(),
+                         capture_output=True, text=True, timeout=30)
     assert run.returncode == 2 and "usage:" in run.stderr
+
+
+def test_local_launcher_runs_the_given_interpreter(tmp_path):
+    run = subprocess.run(["bash", str(LAUNCH / "local_multiprocess.sh"), "1", "--help"], cwd=ROOT,
+                         env=_interpreter_env(LOG_DIR=str(tmp_path / "logs")), capture_output=True, text=True,
+                         timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert "usage: python -m urbanvla_jax.train" in (tmp_path / "logs" / "process_0.log").read_text()
 
 
 @pytest.mark.skipif(shutil.which("shellcheck") is None, reason="shellcheck not installed")

@@ -33,8 +33,10 @@ def _args(workdir, cache, *extra):
 
 
 def _env(**extra):
+    """The environment of a run: CPU devices, no coordinator of an outer run, and the launcher's
+    ``PYTHON`` the interpreter running the tests (not whichever ``python`` is on PATH)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COORDINATOR")}
-    return {**env, "JAX_PLATFORMS": "cpu", **extra}
+    return {**env, "JAX_PLATFORMS": "cpu", "PYTHON": sys.executable, **extra}
 
 
 def one_process(workdir, cache, *extra, timeout=400, devices=8):
@@ -51,6 +53,21 @@ def two_processes(workdir, cache, logs, *extra, timeout=400, devices_per_process
                          capture_output=True, text=True, timeout=timeout)
     assert run.returncode == 0, (run.stderr[-3000:], [(logs / f"process_{i}.log").read_text()[-2000:] for i in (0, 1)])
     return run
+
+
+def test_the_launcher_refuses_a_batch_that_does_not_split_before_collecting(tmp_path):
+    """``launch/local_multiprocess.sh 2 --config configs/sft.py:tiny`` (2 processes of 4 devices, batch 4):
+    refused, naming batch_size, the VideoQA ratio and the process count, before any dataset is collected."""
+    workdir, cache, logs = tmp_path / "run", tmp_path / "cache", tmp_path / "logs"
+    run = subprocess.run(["bash", str(LAUNCH), "2", "--config", "configs/sft.py:tiny", "--workdir", str(workdir),
+                          "--no-progress", f"--config.data.cache_dir={cache}"], cwd=ROOT, env=_env(LOG_DIR=str(logs)),
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 2, run.stderr[-3000:]
+    for i in (0, 1):
+        assert ("batch_size 4 with loss.videoqa_ratio 0.25 over 8 data-parallel devices (mesh data x fsdp) in 2 JAX "
+                "processes: expected a batch_size divisible by the data-parallel size 8") in \
+            (logs / f"process_{i}.log").read_text()
+    assert not workdir.exists() and not cache.exists()
 
 
 def losses(workdir) -> list[float]:

@@ -362,7 +362,8 @@ def test_a_resume_whose_tokenizer_file_changed_is_refused(tmp_path, save_run):
     changed.save(os.path.join(llm, "tokenizer.json"))
     refused = r"checkpoint 2 trained another policy \(different: tokenizer\); a file the run read"
     with pytest.raises(ValueError, match=refused):
-        loop.train(config, tmp_path / "run", sft.make_task(config, make_data=lambda: None), progress=False)
+        loop.train(config, tmp_path / "run", sft.make_task(config, make_data=lambda: None), progress=False,
+                   devices=jax.devices()[:1])
 
 
 def test_loading_places_each_param_onto_its_shards_holding_one_param_on_the_host(tmp_path):

@@ -27,6 +27,18 @@ loop.train(config, sys.argv[1], task, progress=False)
 """
 
 
+# The command line of a run, with the synthetic data in place of the simulator datasets.
+COMMAND_LINE = f"""
+import functools
+import sys
+sys.path.insert(0, {str(HERE)!r})
+from conftest import synthetic_data
+from urbanvla_jax.train import __main__ as train_main, sft
+sft.make_task = functools.partial(sft.make_task, make_data=synthetic_data("tiny", 2, 0, delay_s=0.3))
+sys.exit(train_main.main(sys.argv[1:]))
+"""
+
+
 def _env(cache: Path) -> dict:
     env = dict(os.environ)
     # One CPU device, XLA's lowest backend optimisation (this checks values, not speed; all
@@ -114,3 +126,26 @@ def test_random_kills_and_bit_flips_end_in_the_uninterrupted_losses(tmp_path):
     _run(workdir, env)
     assert _losses(workdir) == full
     assert any(p.name.startswith(f"{newest}-") for p in (workdir / "checkpoints_damaged").iterdir())
+
+
+def test_sigint_saves_a_checkpoint_then_exits_130(tmp_path):
+    workdir = tmp_path / "run"
+    args = ["--config", "configs/sft.py:tiny", "--workdir", str(workdir), "--no-progress", "--config.steps=50",
+            "--config.log_every=1", "--config.checkpoint_every=100", "--config.eval.at_end=false",
+            "--config.loss.videoqa_ratio=0.0", "--config.batch_size=2"]
+    proc = subprocess.Popen([sys.executable, "-c", COMMAND_LINE, *args], env=_env(tmp_path / "jax_cache"),
+                            cwd=HERE.parents[1], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    metrics = workdir / "metrics.jsonl"
+    deadline = time.time() + 300
+    while time.time() < deadline and proc.poll() is None and not (metrics.exists() and _losses(workdir)):
+        time.sleep(0.05)
+    if proc.poll() is not None:
+        pytest.fail(f"training ended (rc={proc.returncode}) before it could be interrupted: {proc.stderr.read()}")
+    os.kill(proc.pid, signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-3000:]
+    # The clean stop: the step it stopped at is saved, and no step after it ran.
+    stopped = json.loads(out)["step"]
+    assert 1 <= stopped < 50 and max(_losses(workdir)) == stopped
+    assert sorted(int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit()) == [stopped]
+    assert f"SIGINT: saved checkpoint {stopped}, stopping" in err

@@ -12,9 +12,10 @@ from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import render as render_lib
 
 
-def make_evaluation(eval_config, *, task: str, image_size: int) -> Callable[[object], dict]:
+def make_evaluation(eval_config, *, task: str, image_size: int,
+                    progress: bool = True) -> Callable[[object], dict]:
     """``workdir -> results`` of a run of training task ``task`` whose model sees ``image_size``
-    square images.
+    square images, with progress bars if ``progress``.
 
     Runs ``closed_loop.evaluate`` for the run's checkpoint policy, the same policy under each of
     ``eval.ablations`` (``closed_loop.ABLATIONS``; nav-app route cells only) and ``eval.baselines``
@@ -41,7 +42,8 @@ def make_evaluation(eval_config, *, task: str, image_size: int) -> Callable[[obj
                             continue            # ablations answer how nav-app routes are corrected
                         env = env_lib.EnvConfig(task=env_task, split=split, route_noise=noise, camera=camera)
                         result = closed_loop.evaluate(env, policy, e.episodes, seed=e.seed,
-                                                      batch=min(e.batch, e.episodes), ablation=ablation)
+                                                      batch=min(e.batch, e.episodes), ablation=ablation,
+                                                      show_progress=progress)
                         print(closed_loop.format_row(result), flush=True)
                         name = task if policy == trained else policy
                         if ablation != "none":

@@ -4,8 +4,13 @@
         [--workdir DIR] [--config.key=value ...] [--dry-run [--devices N]]
 
 The workdir defaults to ``runs/<config.name>``. A workdir holding checkpoints resumes.
-``config.task`` picks the job (``loop.TASK_MODULES``): ``sft`` (``urbanvla_jax.train.sft``)
-or ``rft`` (``urbanvla_jax.train.rft``).
+``config.task`` picks the job (``loop.TASK_MODULES``): ``sft`` (``urbanvla_jax.train.sft``),
+``rft`` (``urbanvla_jax.train.rft``) or ``perception`` (``urbanvla_jax.train.perception``).
+Every config value is checked (``config.validate``) before anything is written.
+
+Exit status: 0 when the run finished its steps; 2 for a bad argument or config value; 128 + the
+signal's number (130 for SIGINT, 143 for SIGTERM) when a signal stopped it after its checkpoint
+was saved, so that a script can tell a finished run from an interrupted one.
 """
 from __future__ import annotations
 
@@ -13,6 +18,7 @@ import argparse
 import json
 import logging
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -39,7 +45,8 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--accelerator", default=None, help="with --dry-run: estimate the step on --devices chips of "
                         "this kind (v4, v5e, v5p, v6e, a100, h100, h200)")
     parser.add_argument("--mfu", type=float, default=0.4, help="with --accelerator: model FLOP utilisation assumed")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--no-progress", action="store_true",
+                        help="no progress bars (training, dataset collection, evaluation)")
     return parser
 
 
@@ -66,9 +73,11 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         module = loop.task_module(config)
+        task = module.make_task(config, progress=not args.no_progress)
+        if not args.dry_run:
+            loop.check_batch(config, task, jax.device_count(), jax.process_count())
     except ValueError as e:
         parser.error(str(e))
-    task = module.make_task(config)
     if args.dry_run:
         try:
             report = loop.describe(task, config, args.devices or jax.device_count())
@@ -79,10 +88,12 @@ def main(argv: list[str] | None = None) -> int:
     workdir = Path(args.workdir or Path("runs") / config.name)
     result = loop.train(
         config, workdir, task,
-        evaluate=module.make_evaluation(config),
+        evaluate=module.make_evaluation(config, progress=not args.no_progress),
         progress=not args.no_progress,
     )
     print(json.dumps({"workdir": str(workdir), **result}, indent=2))
+    if result["stopped_by"] is not None:
+        return 128 + signal.Signals[result["stopped_by"]].value
     return 0
 
 

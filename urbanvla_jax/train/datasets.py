@@ -68,25 +68,28 @@ def policy_identity(spec: str) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:10]
 
 
-def cached_dagger(config, model: UrbanVLAConfig, task: str, episodes: int) -> Path:
+def cached_dagger(config, model: UrbanVLAConfig, task: str, episodes: int, *, progress: bool = True) -> Path:
     """Directory of the DAgger (Ross et al. 2011) dataset of ``task``: train-split episodes driven by
     the learned policy ``data.dagger.policy``, every step labelled with the expert's plan (the states
-    its own errors lead to), collected if missing; the folder name carries ``policy_identity``."""
+    its own errors lead to), collected if missing (with a progress bar if ``progress``); the folder
+    name carries ``policy_identity``."""
     d = config.data
     spec = d.dagger.policy
     collection = collect_config(config, model, task, episodes, d.collect_seed + DAGGER_SEED_OFFSET, policy=spec)
-    root = collect.cached(collection, d.cache_dir, identity=policy_identity(spec))
+    root = collect.cached(collection, d.cache_dir, identity=policy_identity(spec), progress=progress)
     E.validate(root)
     return Path(root)
 
 
 def cached_navigation(config, model: UrbanVLAConfig, task: str, episodes: int,
-                       policy: str = "expert") -> Path:
+                       policy: str = "expert", *, progress: bool = True) -> Path:
     """Directory of the ``task`` dataset of the train split driven by ``policy`` (a key of
-    ``BEHAVIOURS``; the target is the expert's plan always), collected if missing."""
+    ``BEHAVIOURS``; the target is the expert's plan always), collected if missing (with a progress
+    bar if ``progress``)."""
     d = config.data
     seed = d.collect_seed + BEHAVIOURS[policy][1]
-    root = collect.cached(collect_config(config, model, task, episodes, seed, policy=policy), d.cache_dir)
+    root = collect.cached(collect_config(config, model, task, episodes, seed, policy=policy), d.cache_dir,
+                          progress=progress)
     E.validate(root)
     return Path(root)
 
@@ -103,16 +106,19 @@ def cached_videoqa(config, model: UrbanVLAConfig, episodes: int) -> Path:
     return Path(root)
 
 
-def ensure_sft_datasets(config, model: UrbanVLAConfig) -> tuple[list[Path], list[Path]]:
-    """(navigation dataset dirs, VideoQA dataset dirs) of an SFT config, collected if missing."""
+def ensure_sft_datasets(config, model: UrbanVLAConfig, *,
+                        progress: bool = True) -> tuple[list[Path], list[Path]]:
+    """(navigation dataset dirs, VideoQA dataset dirs) of an SFT config, collected if missing (with
+    progress bars if ``progress``)."""
     navigation = [
-        cached_navigation(config, model, task, int(n), policy)
+        cached_navigation(config, model, task, int(n), policy, progress=progress)
         for policy, (key, _) in BEHAVIOURS.items()
         for task, n in config.data[key].items() if int(n) > 0
     ]
     dagger = config.data.get("dagger")                  # absent in older runs' configs
     if dagger is not None and dagger.policy:
-        navigation += [cached_dagger(config, model, task, int(n)) for task, n in dagger.episodes.items() if int(n) > 0]
+        navigation += [cached_dagger(config, model, task, int(n), progress=progress)
+                       for task, n in dagger.episodes.items() if int(n) > 0]
     if not navigation:
         raise ValueError(f"data.episodes: expected at least one task with episodes > 0, "
                          f"got {dict(config.data.episodes)}")

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import importlib
 import json
 import logging
@@ -50,8 +51,8 @@ Batch = Any
 Metrics = dict[str, Any]
 
 
-# config.task -> module providing ``make_task(config) -> Task`` and
-# ``make_evaluation(config) -> (workdir -> dict) | None``.
+# config.task -> module providing ``make_task(config, *, progress) -> Task`` and
+# ``make_evaluation(config, *, progress) -> (workdir -> dict) | None`` (``progress``: progress bars).
 TASK_MODULES = {"sft": "urbanvla_jax.train.sft", "rft": "urbanvla_jax.train.rft",
                 "perception": "urbanvla_jax.train.perception"}
 CURVES = ("loss", "trajectory_mse", "videoqa_ce", "ade_m", "fde_m")
@@ -98,6 +99,9 @@ class Task:
         returned check runs on the params every ``validate_every`` steps and after the last step,
         its metrics logged with that step's (the SFT open-loop check).
       validate_every: steps between validations (0: none).
+      check_batch: ``(data-parallel size, JAX processes) -> None``, a ``ValueError`` when the task's
+        batches do not split over them (SFT's navigation and VideoQA shares, ``recipe.split_batch``);
+        ``train`` calls it before anything is collected, compiled or written.
     """
 
     init_params: Callable[[jax.Array], Any]
@@ -117,6 +121,7 @@ class Task:
     curves: tuple[str | tuple[str, ...], ...] = CURVES
     make_validation: Callable[[], Callable[[Any], Metrics]] | None = None
     validate_every: int = 0
+    check_batch: Callable[[int, int], None] | None = None
 
 
 # ----------------------------------------------------------------------------- sharding
@@ -172,6 +177,24 @@ def abstract_train_state(task: Task, rng: jax.Array):
     """(abstract TrainState, abstract boxed params), no allocation."""
     boxed = jax.eval_shape(task.init_params, jax.random.split(rng)[0])
     return jax.eval_shape(_init_fn(task), rng), boxed
+
+
+def data_parallel_size(config, num_devices: int) -> int:
+    """Devices a batch is split over: ``data`` x ``fsdp`` of ``config.mesh`` on ``num_devices``."""
+    data, fsdp, _ = mesh_lib.resolve_mesh_shape(dict(config.mesh), num_devices)
+    return data * fsdp
+
+
+def check_batch(config, task: Task, num_devices: int, processes: int) -> None:
+    """``ValueError`` unless the batches split over the data-parallel devices of ``config.mesh`` on
+    ``num_devices`` and over ``processes`` JAX processes: ``task.check_batch``, or without one a
+    ``batch_size`` divisible by both."""
+    shards = data_parallel_size(config, num_devices)
+    if task.check_batch is not None:
+        task.check_batch(shards, processes)
+    elif config.batch_size % shards or config.batch_size % processes:
+        raise ValueError(f"batch_size: expected a multiple of the data-parallel size {shards} (mesh data x fsdp on "
+                         f"{num_devices} devices) and of the {processes} JAX processes, got {config.batch_size}")
 
 
 def batch_sharding(mesh, ndim: int) -> NamedSharding:
@@ -346,10 +369,13 @@ def train(
     With ``disconnect=False`` (a stage trained before another run of the same processes) they stay
     connected, and ``evaluate`` runs on process 0 alone only in a single-process program.
 
-    ``task.prepare`` runs first when the workdir holds no checkpoint yet.
+    First the config values (``config.validate``) and the batch's split over the mesh's devices and
+    the processes (``check_batch``) are checked; then ``task.prepare`` runs when the workdir holds no
+    checkpoint yet; only then is the workdir touched.
     """
     workdir = Path(workdir).expanduser().resolve()
     config_lib.validate(config)
+    check_batch(config, task, len(devices) if devices is not None else jax.device_count(), jax.process_count())
     if task.prepare is not None and not finished_steps(workdir):
         task.prepare()
     primary = distributed.is_primary()
@@ -362,7 +388,8 @@ def train(
     if jax.process_count() > 1:
         if disconnect:
             jax.distributed.shutdown()
-        evaluate = _child_evaluation if evaluate is not None and disconnect else None
+        evaluate = functools.partial(_child_evaluation, progress=progress) if evaluate is not None and disconnect \
+            else None
     if primary and read_metrics(workdir):
         plot_curves(workdir, task.curves)
     if primary and result["stopped_by"] is None and evaluate is not None and config.eval.at_end:
@@ -380,10 +407,12 @@ def finished_steps(workdir: str | Path) -> list[int]:
     return sorted(int(p.name) for p in folder.iterdir() if p.is_dir() and p.name.isdigit())
 
 
-def _child_evaluation(workdir: Path) -> dict:
-    """The task's final evaluation of ``workdir`` in a single-process child program."""
+def _child_evaluation(workdir: Path, *, progress: bool = True) -> dict:
+    """The task's final evaluation of ``workdir`` in a single-process child program (with progress
+    bars if ``progress``)."""
     out = workdir / "evaluation.json"
-    run = subprocess.run([sys.executable, "-m", "urbanvla_jax.train.evaluation", str(workdir)],
+    flags = [] if progress else ["--no-progress"]
+    run = subprocess.run([sys.executable, "-m", "urbanvla_jax.train.evaluation", str(workdir), *flags],
                          env=distributed.single_process_env(), check=False)
     if run.returncode != 0 or not out.exists():
         raise RuntimeError(f"the final evaluation of {workdir} failed (exit code {run.returncode})")
@@ -475,9 +504,11 @@ def describe(task: Task, config, num_devices: int, rng_seed: int = 0) -> dict:
     ``optimizer_bytes_per_device``, ``state_bytes_per_device`` (each array's shard shape on
     an abstract mesh of ``num_devices``; no devices needed) and ``loaded_bytes_per_device`` (of
     the params read from pretrained checkpoints, ``task.init_paths``), and ``init`` (the task's
-    ``init_report``, None without one).
+    ``init_report``, None without one). A batch that does not split over ``num_devices`` in one
+    process (``check_batch``) is a ``ValueError``.
     """
     shape = mesh_lib.resolve_mesh_shape(dict(config.mesh), num_devices)
+    check_batch(config, task, num_devices, 1)
     mesh = AbstractMesh(shape, mesh_lib.MESH_AXES, axis_types=(AxisType.Auto,) * len(shape))
     abstract, boxed = abstract_train_state(task, jax.random.key(rng_seed))
     shardings = state_shardings(mesh, abstract, boxed)

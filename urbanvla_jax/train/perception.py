@@ -127,8 +127,10 @@ def _weights(config) -> dict[str, float]:
     return weights
 
 
-def make_task(config, make_data: Callable[[], Any] | None = None) -> loop.Task:
-    """The perception job of ``config`` for ``loop.train``."""
+def make_task(config, make_data: Callable[[], Any] | None = None, *, progress: bool = True) -> loop.Task:
+    """The perception job of ``config`` for ``loop.train``. ``progress``: the keyword of every task's
+    ``make_task`` (``loop.TASK_MODULES``); frames are rendered as they are read, with no progress bar."""
+    del progress
     model = make_model(config)
     weights = _weights(config)
     _check_eval(config)
@@ -193,8 +195,10 @@ def restore_params(workdir: str | Path, field: str = "init.vision", step: int | 
     return state.params, config, step
 
 
-def make_evaluation(config) -> Callable[[Path], dict]:
-    """``workdir -> probe scores`` of the finished run's encoders on held-out frames."""
+def make_evaluation(config, *, progress: bool = True) -> Callable[[Path], dict]:
+    """``workdir -> probe scores`` of the finished run's encoders on held-out frames. ``progress``: the
+    keyword of every task's ``make_evaluation`` (``loop.TASK_MODULES``); the probe draws no progress bar."""
+    del progress
     e = config.eval
 
     def run(workdir) -> dict:

@@ -4,6 +4,7 @@ export and the final evaluation all build from a config the same way)."""
 from __future__ import annotations
 
 import dataclasses
+import logging
 
 from urbanvla_jax.data import pipeline
 from urbanvla_jax.models import presets
@@ -15,6 +16,8 @@ from urbanvla_jax.sim import render as render_lib
 from urbanvla_jax.text import chat
 from urbanvla_jax.text.tokenizer import IM_END_TOKEN, IM_START_TOKEN, Tokenizer
 from urbanvla_jax.train import pretrained
+
+log = logging.getLogger(__name__)
 
 
 def init_paths(config) -> dict[str, str]:
@@ -68,13 +71,55 @@ def tokens_per_sample(model: UrbanVLAConfig, max_tokens: int) -> int:
     return len(model.text_prefix) + visual + max_tokens + 1
 
 
-def split_batch(config) -> tuple[int, int]:
-    """(navigation, VideoQA) samples per step from ``batch_size`` and ``loss.videoqa_ratio``."""
-    ratio = config.loss.videoqa_ratio
+def split_batch(config, shards: int = 1, processes: int = 1) -> tuple[int, int]:
+    """(navigation, VideoQA) samples per step of ``batch_size`` split over ``shards`` data-parallel
+    devices (the mesh's ``data`` x ``fsdp``) and ``processes`` JAX processes.
+
+    The rule: each device gets ``rows = batch_size / shards`` samples, of which
+    ``min(round(loss.videoqa_ratio * rows), rows - 1)`` are VideoQA (Python's ``round``: halves to
+    even) and the rest navigation; the global shares are these times ``shards``, so both divide by
+    the data-parallel size and any ``batch_size`` divisible by it works. On one device the VideoQA
+    share is ``round(videoqa_ratio * batch_size)``. On more, wherever that one-device share is
+    already ``k * shards`` (with navigation left over), this is the same split: then
+    ``|videoqa_ratio * rows - k| <= 1 / (2 * shards) < 1/2``, so ``round(videoqa_ratio * rows) = k``.
+    A device holding one sample holds navigation only; a ratio that rounds to no VideoQA sample per
+    device gives none.
+
+    Raises:
+      ValueError: ``batch_size`` not divisible by ``shards``, or a share not divisible by
+        ``processes`` (each process reads its part of both), naming ``batch_size``,
+        ``loss.videoqa_ratio``, the data-parallel size and the process count.
+    """
+    ratio, batch = config.loss.videoqa_ratio, config.batch_size
     if not 0.0 <= ratio < 1.0:
         raise ValueError(f"loss.videoqa_ratio: expected in [0, 1), got {ratio}")
-    videoqa = int(round(ratio * config.batch_size))
-    return config.batch_size - videoqa, videoqa
+    where = (f"batch_size {batch} with loss.videoqa_ratio {ratio} over {shards} data-parallel devices "
+             f"(mesh data x fsdp) in {processes} JAX process{'es' if processes > 1 else ''}")
+    if batch % shards:
+        lower = batch // shards * shards
+        nearest = " or ".join(str(b) for b in (lower, lower + shards) if b > 0)
+        raise ValueError(f"{where}: expected a batch_size divisible by the data-parallel size {shards} "
+                         f"(e.g. {nearest})")
+    rows = batch // shards
+    videoqa = shards * min(int(round(ratio * rows)), rows - 1)
+    navigation = batch - videoqa
+    if navigation % processes or videoqa % processes:
+        raise ValueError(f"{where}: its {navigation} navigation + {videoqa} VideoQA samples per step do not "
+                         f"divide among the {processes} processes; expected a mesh whose data x fsdp size is a "
+                         "multiple of the process count")
+    return navigation, videoqa
+
+
+def check_batch_split(config, shards: int, processes: int) -> None:
+    """``split_batch`` of a run on ``shards`` data-parallel devices in ``processes`` JAX processes,
+    before anything is collected or compiled; a warning when ``loss.videoqa_ratio`` > 0 gives no
+    VideoQA samples at this size (the run then trains on navigation only)."""
+    navigation, videoqa = split_batch(config, shards, processes)
+    if config.loss.videoqa_ratio > 0 and videoqa == 0:
+        log.warning("batch_size %d over %d data-parallel devices is %d sample(s) per device: "
+                    "loss.videoqa_ratio %s rounds to no VideoQA samples, the run trains on navigation only "
+                    "(a larger batch_size keeps VideoQA)", config.batch_size, shards, navigation // shards,
+                    config.loss.videoqa_ratio)
 
 
 def input_spec(config, model: UrbanVLAConfig, chat_format: str = "none") -> InputSpec:
@@ -105,11 +150,11 @@ def run_record(config) -> PolicyRecord:
 
 
 def pipeline_config(config, spec: InputSpec, navigation_datasets, videoqa_datasets=(), *,
-                    tokenizer_json: str = "") -> pipeline.PipelineConfig:
+                    tokenizer_json: str = "", shards: int = 1) -> pipeline.PipelineConfig:
     """The grain ``PipelineConfig`` of an SFT run on the given dataset directories, its samples
     built as the policy's inputs (``spec``) with the run's tokenizer (``tokenizer.json`` text,
-    "" = the bundled one)."""
-    navigation, videoqa = split_batch(config)
+    "" = the bundled one); the batch is split over ``shards`` data-parallel devices (``split_batch``)."""
+    navigation, videoqa = split_batch(config, shards)
     if not videoqa_datasets:
         navigation, videoqa = config.batch_size, 0
     d = config.data

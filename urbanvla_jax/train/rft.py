@@ -19,8 +19,9 @@ from urbanvla_jax.train.datasets import collect_config
 from urbanvla_jax.train.iql import TARGET_Q, IQLConfig, make_iql_step, policy_params, with_target_q
 
 
-def rft_datasets(config, model_config) -> list:
-    """Offline RFT dataset directories (collected into ``data.cache_dir`` if missing).
+def rft_datasets(config, model_config, *, progress: bool = True) -> list:
+    """Offline RFT dataset directories (collected into ``data.cache_dir`` if missing, with progress
+    bars if ``progress``).
 
     Per task of ``data.rft.tasks``: expert, ``noisy_expert`` and rollouts of the SFT policy
     (``checkpoint:<init_from>``), train split, nav-app routes, each with reward terms per step.
@@ -34,7 +35,7 @@ def rft_datasets(config, model_config) -> list:
         sources[f"checkpoint:{Path(config.init_from).expanduser().resolve()}"] = r.policy_rollouts
     roots = [
         collect.cached(collect_config(config, model_config, task, int(episodes), r.seed,
-                                      policy=policy, render=r.render), config.data.cache_dir)
+                                      policy=policy, render=r.render), config.data.cache_dir, progress=progress)
         for task in r.tasks
         for policy, episodes in sources.items()
         if int(episodes) > 0
@@ -63,11 +64,11 @@ def warm_start_from(init_from: str, record: policy_checkpoint.PolicyRecord):
     return warm_start
 
 
-def make_task(config, make_data=None):
+def make_task(config, make_data=None, *, progress: bool = True):
     """The RFT (IQL) job of ``config`` for ``loop.train``.
 
-    ``make_data`` replaces the default offline data (``rft_datasets``) with any iterator
-    factory of IQL batches.
+    ``make_data`` replaces the default offline data (``rft_datasets``, collected with progress bars
+    if ``progress``) with any iterator factory of IQL batches.
     """
     init = recipe.init_paths(config)
     if init.get("urbanvla") or init.get("dinov2") or init.get("siglip"):
@@ -84,7 +85,7 @@ def make_task(config, make_data=None):
                          f"got {config.optimizer.freeze}")
     if make_data is None:
         def make_data():
-            datasets = distributed.primary_first(lambda: rft_datasets(config, model_cfg))
+            datasets = distributed.primary_first(lambda: rft_datasets(config, model_cfg, progress=progress))
             pipe = dataclasses.replace(recipe.pipeline_config(config, record.inputs, datasets), mode="iql")
             return iter(pipeline.make_pipeline(pipe))
 
@@ -101,6 +102,6 @@ def make_task(config, make_data=None):
     )
 
 
-def make_evaluation(config):
+def make_evaluation(config, *, progress: bool = True):
     """Closed-loop evaluation of the finished RFT run (as for SFT, on ``config.eval``)."""
-    return sft.make_evaluation(config)
+    return sft.make_evaluation(config, progress=progress)

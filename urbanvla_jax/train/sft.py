@@ -126,17 +126,20 @@ def as_sft_batches(dataset: grain.IterDataset) -> grain.IterDataset:
     return dataset.map(lambda b: b if "navigation" in b else {"navigation": b})
 
 
-def make_task(config, make_data: Callable[[], Any] | None = None) -> loop.Task:
+def make_task(config, make_data: Callable[[], Any] | None = None, *, progress: bool = True) -> loop.Task:
     """The SFT job of ``config`` for ``loop.train``.
 
     ``make_data`` replaces the default data (simulator datasets collected or reused from
-    ``config.data.cache_dir``) with any iterator factory of SFT batches.
+    ``config.data.cache_dir``, each batch split into navigation and VideoQA samples by
+    ``recipe.split_batch`` over the data-parallel devices of ``config.mesh`` on all devices) with any
+    iterator factory of SFT batches. ``progress``: progress bars while collecting datasets or
+    training the perception stage of ``init.vision``.
     """
     record = recipe.run_record(config)
     model_cfg = record.model
     model = UrbanVLA(model_cfg)
     tokens = recipe.tokens_per_sample(model_cfg, config.data.max_tokens)
-    paths, prepare = vision_stage(config, model_cfg)
+    paths, prepare = vision_stage(config, model_cfg, progress=progress)
     if prepare is not None:            # the plan is made once the stage it reads is trained
         start = deferred_warm_start(config, model_cfg, paths)
         report = (f"init.vision = {recipe.init_paths(config)['vision']}: the perception stage in {paths['vision']} is "
@@ -152,9 +155,11 @@ def make_task(config, make_data: Callable[[], Any] | None = None) -> loop.Task:
     tx = optim.make_optimizer(config.optimizer, config.steps)
     if make_data is None:
         def make_data():
-            navigation, videoqa = distributed.primary_first(lambda: datasets.ensure_sft_datasets(config, model_cfg))
+            navigation, videoqa = distributed.primary_first(
+                lambda: datasets.ensure_sft_datasets(config, model_cfg, progress=progress))
             pipe = recipe.pipeline_config(config, record.inputs, navigation, videoqa,
-                                          tokenizer_json=record.tokenizer_json)
+                                          tokenizer_json=record.tokenizer_json,
+                                          shards=loop.data_parallel_size(config, jax.device_count()))
             return iter(as_sft_batches(pipeline.make_pipeline(pipe)))
 
     return loop.Task(
@@ -175,6 +180,7 @@ def make_task(config, make_data: Callable[[], Any] | None = None) -> loop.Task:
         curves=CURVES,
         make_validation=open_loop_validation(config, record),
         validate_every=int(config.eval.open_loop.every) if "open_loop" in config.eval else 0,
+        check_batch=lambda shards, processes: recipe.check_batch_split(config, shards, processes),
     )
 
 
@@ -216,12 +222,13 @@ def init_plan(config, model: UrbanVLAConfig, paths: dict[str, str] | None = None
     return pretrained.plan(model, init, pretrained.describe_paths(abstract_params(model)))
 
 
-def vision_stage(config, model: UrbanVLAConfig) -> tuple[dict[str, str], Callable[[], Any] | None]:
+def vision_stage(config, model: UrbanVLAConfig, *,
+                 progress: bool = True) -> tuple[dict[str, str], Callable[[], Any] | None]:
     """(the ``init`` paths with ``init.vision`` resolved, the stage to train first or None).
 
     An ``init.vision`` that names a perception config (``perception.py:small``) becomes its cached
     run (``train.perception.stage_dir``), checked now to hold this model's encoders; while that run
-    is unfinished, the returned callable trains (or resumes) it."""
+    is unfinished, the returned callable trains (or resumes) it, with progress bars if ``progress``."""
     paths = recipe.init_paths(config)
     spec = paths.get("vision", "")
     if not spec or not perception.is_config_spec(spec):
@@ -231,7 +238,7 @@ def vision_stage(config, model: UrbanVLAConfig) -> tuple[dict[str, str], Callabl
     paths = {**paths, "vision": str(stage)}
     if perception.is_finished(stage, stage_config):
         return paths, None
-    return paths, lambda: perception.ensure_stage(spec, config.data.cache_dir)
+    return paths, lambda: perception.ensure_stage(spec, config.data.cache_dir, progress=progress)
 
 
 def deferred_warm_start(config, model: UrbanVLAConfig, paths: dict[str, str]):
@@ -252,7 +259,8 @@ def warm_start(init: pretrained.InitPlan):
     return start
 
 
-def make_evaluation(config) -> Callable[[Any], dict]:
-    """The run's final closed-loop evaluation, ``workdir -> results`` (``evaluation.grid``)."""
+def make_evaluation(config, *, progress: bool = True) -> Callable[[Any], dict]:
+    """The run's final closed-loop evaluation, ``workdir -> results`` (``evaluation.grid``), with
+    progress bars if ``progress``."""
     size = presets.from_config(config.model).image_size[0]      # no tokenizer needed for it
-    return grid.make_evaluation(config.eval, task=config.task, image_size=size)
+    return grid.make_evaluation(config.eval, task=config.task, image_size=size, progress=progress)
