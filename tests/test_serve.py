@@ -135,3 +135,36 @@ def test_a_dead_server_is_an_error_within_the_timeout_and_the_client_reconnects(
             assert time.monotonic() < deadline, "the client did not reconnect"
             time.sleep(0.05)
     robot.close()
+
+
+def _session(url, requests):
+    """The replies, in order, to ``requests`` (observation dicts, or whole request maps) sent on one
+    raw connection."""
+    replies = []
+    with connect(url, open_timeout=5, compression=None) as raw:
+        assert wire.unpack(raw.recv(timeout=5))["type"] == "metadata"
+        for i, request in enumerate(requests):
+            message = request if "type" in request else {"type": "infer", "id": i, "observation": request}
+            raw.send(wire.pack({"id": i, **message}))
+            replies.append(wire.unpack(raw.recv(timeout=30)))
+    return replies
+
+
+def test_a_rejected_request_leaves_the_camera_history_as_it_was(server, observation):
+    thread = server()
+    x, y, z = (vars(observation(1, seed=s)) for s in (11, 12, 13))        # batches of one robot
+    degenerate = {**y, "nav_route": np.zeros_like(y["nav_route"])}       # no two distinct points: no roadbook
+    strings = {**y, "gnss_pose": [["0.0", "0.0", "0.0"]]}
+    shed = {"type": "infer", "timeout_ms": 1e-3, "observation": y}       # dropped in the queue
+    replies = _session(thread.url, [x, degenerate, strings, shed, z])
+    assert [r["type"] for r in replies] == ["trajectory", "error", "error", "error", "trajectory"], replies
+    assert "at least 2 distinct points" in replies[1]["message"]
+    assert replies[2]["field"] == "observation.gnss_pose" and replies[2]["id"] == 2
+    assert "expected numbers" in replies[2]["message"]
+    assert replies[3]["field"] == "timeout_ms"
+    x_then_z = _session(thread.url, [x, z])
+    y_then_z = _session(thread.url, [y, z])
+    np.testing.assert_array_equal(replies[0]["trajectory"], x_then_z[0]["trajectory"])
+    np.testing.assert_allclose(replies[4]["trajectory"], x_then_z[1]["trajectory"], atol=1e-6, rtol=0)
+    # The frame before Z matters (T = 2 frames): had Y's images been kept, Z's trajectory would differ.
+    assert np.max(np.abs(y_then_z[1]["trajectory"] - x_then_z[1]["trajectory"])) > 1e-3

@@ -138,3 +138,89 @@ def test_a_corrupt_record_is_found_before_training(tmp_path):
     E.atomic_write_records(f"{root}/{videoqa.EXAMPLES}", iter(records))
     with pytest.raises(E.DatasetError, match=r"examples.*\[1\]: bad example record"):
         videoqa.validate_videoqa(root)
+
+
+def _tree(root):
+    """{relative path: bytes} of every file under root."""
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def _longvu_files(tmp_path, answer="no"):
+    write_counting_video(tmp_path / "a.avi")
+    ann = [{"id": "a", "video": "a.avi", "conversations": [{"from": "human", "value": "Bright?"},
+                                                          {"from": "gpt", "value": answer}]}]
+    (tmp_path / f"ann_{answer}.json").write_text(json.dumps(ann))
+    return str(tmp_path / f"ann_{answer}.json")
+
+
+def test_videoqa_out_refuses_a_navigation_dataset_and_foreign_files_and_replaces_only_when_told(
+        tmp_path, capsys, hand):
+    ann = _longvu_files(tmp_path)
+    navigation = tmp_path / "nav"
+    hand.write(navigation, episodes=1, steps=4)
+    before = _tree(navigation)
+    with pytest.raises(SystemExit):
+        videoqa.main(["--longvu", ann, "--out", str(navigation), "--image-size", "16"])
+    assert "holds a navigation dataset; use a new --out, or --overwrite" in capsys.readouterr().err
+    assert _tree(navigation) == before
+    assert E.validate(str(navigation)).num_episodes == 1
+
+    foreign = tmp_path / "photos"
+    foreign.mkdir()
+    (foreign / "holiday.jpg").write_bytes(b"\xff\xd8 a photo")
+    with pytest.raises(SystemExit):
+        videoqa.main(["--longvu", ann, "--out", str(foreign)])
+    assert "is not empty and holds no dataset of this project" in capsys.readouterr().err
+    assert _tree(foreign) == {"holiday.jpg": b"\xff\xd8 a photo"}
+    with pytest.raises(ValueError, match="out: .*photos is not empty"):
+        videoqa.write_videoqa(str(foreign), [], source="web")
+    assert _tree(foreign) == {"holiday.jpg": b"\xff\xd8 a photo"}
+
+    out = tmp_path / "qa"
+    videoqa.main(["--longvu", ann, "--out", str(out), "--image-size", "16"])
+    capsys.readouterr()
+    first = _tree(out)
+    with pytest.raises(SystemExit):                      # another VideoQA dataset is refused too
+        videoqa.main(["--longvu", _longvu_files(tmp_path, "yes"), "--out", str(out), "--image-size", "16"])
+    assert "holds a VideoQA dataset" in capsys.readouterr().err
+    assert _tree(out) == first
+    videoqa.main(["--longvu", _longvu_files(tmp_path, "yes"), "--out", str(navigation), "--image-size", "16",
+                  "--overwrite"])
+    assert json.loads(capsys.readouterr().out)["answer_distribution"] == {"": {"yes": 1}}
+    assert sorted(_tree(navigation)) == [videoqa.EXAMPLES, E.MANIFEST]       # replaced, nothing left over
+    assert videoqa.VideoQADataset(str(navigation))[0].answer == "yes"
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []   # no staging folder
+
+
+def test_a_videoqa_write_that_fails_leaves_the_old_dataset(tmp_path, monkeypatch):
+    frames = np.zeros((1, 4, 4, 3), np.uint8)
+    good = videoqa.VideoQAExample(frames, np.zeros(1, np.float32), "Is it?", "yes", "c", "a")
+    root = tmp_path / "qa"
+    videoqa.write_videoqa(str(root), [good], source="sim")
+    before = _tree(root)
+    bad = videoqa.VideoQAExample(np.zeros((1, 4, 4), np.uint8), np.zeros(1, np.float32), "Is it?", "no")
+    with pytest.raises(ValueError, match=r"frames: expected \(T >= 1, H, W, 3\) uint8"):
+        videoqa.write_videoqa(str(root), [good, bad], source="sim", overwrite=True)
+    assert _tree(root) == before
+    assert [p.name for p in tmp_path.iterdir()] == ["qa"]
+
+
+@pytest.mark.parametrize("entry, problem", [
+    ({"id": "s", "video": "a.avi", "conversations": "What is this? It is a street."},
+     r"'conversations': expected a list of \{'from', 'value'\} turns, got str"),
+    ({"id": "i", "video": "a.avi", "conversations": [1, 2]},
+     r"'conversations'\[0\]: expected a \{'from', 'value'\} turn, got int"),
+    ({"id": "v", "video": 7, "conversations": [{"from": "human", "value": "q"}, {"from": "gpt", "value": "a"}]},
+     r"'video': expected a video path relative to .*, got 7"),
+])
+def test_malformed_longvu_entries_name_the_file_and_entry_and_are_skipped(tmp_path, entry, problem):
+    write_counting_video(tmp_path / "a.avi")
+    good = {"id": "g", "video": "a.avi", "conversations": [{"from": "human", "value": "Bright?"},
+                                                           {"from": "gpt", "value": "no"}]}
+    (tmp_path / "ann.json").write_text(json.dumps([good, entry]))
+    with pytest.raises(E.DatasetError, match=r"ann.json\[1\]: " + problem) as raised:
+        videoqa.load_longvu(str(tmp_path / "ann.json"), str(tmp_path), image_size=(8, 8))
+    assert raised.value.index == 1 and raised.value.path.endswith("ann.json")
+    examples, skipped = videoqa.load_longvu(str(tmp_path / "ann.json"), str(tmp_path), image_size=(8, 8),
+                                            skip_bad=True)
+    assert skipped == 1 and [(e.id, e.answer) for e in examples] == [("g/0", "no")]

@@ -1,6 +1,7 @@
 """Exported bundles: the checkpoint policy's trajectories from jax + numpy + tokenizers alone."""
 import json
 import shutil
+import struct
 import subprocess
 import sys
 import textwrap
@@ -8,8 +9,10 @@ import textwrap
 import jax
 import numpy as np
 import pytest
+from safetensors.numpy import load_file, save_file
 
 from urbanvla_jax import export as export_cli
+from urbanvla_jax.data.episodes import umask
 from urbanvla_jax.evaluation import closed_loop
 from urbanvla_jax.policy import bundle as bundle_lib
 from urbanvla_jax.policy import checkpoint as policy_checkpoint
@@ -117,6 +120,98 @@ def test_bad_bundles_are_one_clear_error(bundle_dir, tmp_path):
     (garbled / bundle_lib.MANIFEST).write_text("{not json")
     with pytest.raises(bundle_lib.BundleError, match="bundle.json is not valid JSON"):
         bundle_lib.load_bundle(garbled)
+
+
+def _reseal(bundle, name):
+    """Writes the sha256 of the (tampered) file ``name`` into bundle.json, as a forger would."""
+    manifest = json.loads((bundle / bundle_lib.MANIFEST).read_text())
+    manifest["files"][name] = bundle_lib.sha256(bundle / name)
+    (bundle / bundle_lib.MANIFEST).write_text(json.dumps(manifest))
+
+
+def _rewrite_manifest(bundle, **fields):
+    manifest = json.loads((bundle / bundle_lib.MANIFEST).read_text())
+    manifest.update(fields)
+    (bundle / bundle_lib.MANIFEST).write_text(json.dumps({k: v for k, v in manifest.items() if v is not None}))
+
+
+def test_params_of_another_shape_and_a_lying_header_are_errors_at_load(bundle_dir, tmp_path):
+    shaped = _copy(bundle_dir, tmp_path / "s")
+    flat = load_file(str(shaped / bundle_lib.PARAMS))
+    key = "action_head/dense_0/bias"
+    (width,) = flat[key].shape
+    flat[key] = np.zeros((width // 2,), np.float32)
+    save_file(flat, str(shaped / bundle_lib.PARAMS))
+    _reseal(shaped, bundle_lib.PARAMS)
+    with pytest.raises(bundle_lib.BundleError, match=rf"params.safetensors {key}: \({width // 2},\) float32, "
+                                                     rf"the act was exported for \({width},\) float32"):
+        bundle_lib.load_bundle(shaped, check_example=False)
+    del flat[key]
+    save_file(flat, str(shaped / bundle_lib.PARAMS))
+    _reseal(shaped, bundle_lib.PARAMS)
+    with pytest.raises(bundle_lib.BundleError, match=rf"does not hold the params .*: missing \['{key}'\]"):
+        bundle_lib.load_bundle(shaped, check_example=False)
+
+    huge = _copy(bundle_dir, tmp_path / "h")
+    data = bytearray((huge / bundle_lib.PARAMS).read_bytes())
+    data[:8] = struct.pack("<Q", 10**12)
+    (huge / bundle_lib.PARAMS).write_bytes(bytes(data))
+    _reseal(huge, bundle_lib.PARAMS)
+    with pytest.raises(bundle_lib.BundleError, match=rf"params.safetensors: header claims 1000000000000 bytes, "
+                                                     rf"the file has {len(data)}"):
+        bundle_lib.load_bundle(huge, check_example=False)
+    data[:8] = (bundle_dir / bundle_lib.PARAMS).read_bytes()[:8]
+    data[8:16] = b"garbage!"
+    (huge / bundle_lib.PARAMS).write_bytes(bytes(data))
+    _reseal(huge, bundle_lib.PARAMS)
+    with pytest.raises(bundle_lib.BundleError, match="params.safetensors is not a readable safetensors file"):
+        bundle_lib.load_bundle(huge, check_example=False)
+
+
+def test_manifest_fields_are_checked_at_load(bundle_dir, tmp_path):
+    manifest = json.loads((bundle_dir / bundle_lib.MANIFEST).read_text())
+    images = manifest["input_shapes"]["images"]
+    cases = [({"input_shapes": None}, r"bundle.json input_shapes: missing"),
+             ({"input_shapes": {**manifest["input_shapes"], "images": [[2, 2, 4, 32, 32, 3], "uint8"]}},
+              rf"bundle.json input_shapes.images: \[\[2, 2, 4, 32, 32, 3\], 'uint8'\], expected "
+              rf"\[\[{', '.join(map(str, images[0]))}\], 'uint8'\]"),
+             ({"batch_size": "2"}, r"bundle.json batch_size: expected an integer >= 1, got '2'"),
+             ({"output_shape": [2, 5, 3]}, r"bundle.json output_shape: \[2, 5, 3\], expected \[2, 8, 3\]"),
+             ({"example_tolerance": None}, r"bundle.json example_tolerance: missing"),
+             ({"files": ["act.cpu.jaxexport"]}, r"bundle.json files: expected a map")]
+    for i, (fields, problem) in enumerate(cases):
+        bundle = _copy(bundle_dir, tmp_path / str(i))
+        _rewrite_manifest(bundle, **fields)
+        with pytest.raises(bundle_lib.BundleError, match=problem):
+            bundle_lib.load_bundle(bundle, check_example=False)
+
+
+def test_swapped_params_are_refused_at_load_by_the_shipped_example(bundle_dir, tmp_path):
+    swapped = _copy(bundle_dir, tmp_path)
+    rng = np.random.default_rng(0)           # params of another run: same names, shapes and values, shuffled
+    flat = {k: rng.permutation(v.reshape(-1)).reshape(v.shape)
+            for k, v in load_file(str(swapped / bundle_lib.PARAMS)).items()}
+    save_file(flat, str(swapped / bundle_lib.PARAMS))
+    _reseal(swapped, bundle_lib.PARAMS)
+    problem = (r"example.npz: the act gives trajectories up to .* from those recorded at export "
+               r"\(tolerance 0.0001\): the params do not belong to the act")
+    with pytest.raises(bundle_lib.BundleError, match=problem):
+        bundle_lib.load_bundle(swapped)
+    with pytest.raises(bundle_lib.BundleError, match=problem):
+        registry.make_policy(f"bundle:{swapped}")
+    unchecked = registry.make_policy(f"bundle:{swapped}", check_example=False)
+    example, trajectory = unchecked.example()
+    unchecked.reset(2)
+    assert np.max(np.abs(unchecked(example) - trajectory)) > 1e-2       # what the check refused
+    intact = bundle_lib.load_bundle(bundle_dir)
+    assert intact.history.seen.tolist() == [0, 0]                         # the example left no history
+
+
+def test_bundle_files_follow_the_umask(bundle_dir):
+    files = {p.name: p.stat().st_mode & 0o777 for p in bundle_dir.iterdir()}
+    assert bundle_lib.PARAMS in files
+    assert files == dict.fromkeys(files, 0o666 & ~umask())
+    assert bundle_dir.stat().st_mode & 0o777 == 0o777 & ~umask()
 
 
 def test_wrong_inputs_name_the_field(bundle_dir, observation):

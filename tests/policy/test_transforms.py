@@ -7,7 +7,9 @@ import pytest
 
 from urbanvla_jax.data import episodes as E
 from urbanvla_jax.data import pipeline as P
+from urbanvla_jax.policy import transforms
 from urbanvla_jax.policy.runtime import RuntimePolicy
+from urbanvla_jax.policy.transforms import CameraHistory
 from urbanvla_jax.text.tokenizer import Tokenizer
 from urbanvla_jax.train import config as config_lib
 from urbanvla_jax.train import recipe
@@ -63,3 +65,30 @@ def test_a_training_sample_is_what_the_runtime_policy_builds(preset, roadbook_to
             assert trained[key].dtype == served[key].dtype, key
     assert served["frame_mask"][0].sum() == spec.num_frames          # the window was full at the end
     assert not np.array_equal(served["images"][0, -1], served["images"][0, -2])
+
+
+def test_a_rejected_observation_leaves_the_camera_history_as_it_was(input_spec):
+    spec = input_spec(num_frames=2)
+    tokenizer = Tokenizer.default()
+    rng = np.random.default_rng(0)
+    route = np.stack([np.linspace(0.0, 30.0, 16), np.zeros(16)], -1)[None]
+    frames = [rng.integers(0, 256, (1, 4, 64, 64, 3), dtype=np.uint8) for _ in range(3)]
+
+    def obs(images, **fields):
+        return {"images": images, "gnss_pose": np.zeros((1, 3)), "nav_route": route,
+                "nav_route_len": np.array([16]), **fields}
+
+    history = CameraHistory(spec)
+    history.reset(1)
+    transforms.decision_inputs(spec, tokenizer, history, obs(frames[0]))
+    before = history.images.copy()
+    for bad, problem in [({"nav_route": np.zeros((1, 16, 2))}, "at least 2 distinct points"),
+                         ({"gnss_pose": np.array([["0", "0", "0"]])}, "observation.gnss_pose: expected numbers"),
+                         ({"nav_route_len": np.array([np.nan])}, "observation.nav_route_len: expected finite")]:
+        with pytest.raises(ValueError, match=problem):
+            transforms.decision_inputs(spec, tokenizer, history, obs(frames[1], **bad))
+        np.testing.assert_array_equal(history.images, before)
+        assert history.seen.tolist() == [1]
+    inputs = transforms.decision_inputs(spec, tokenizer, history, obs(frames[2]))
+    np.testing.assert_array_equal(inputs["images"][0, :, :4], np.stack([frames[0][0], frames[2][0]]))
+    assert inputs["frame_mask"].tolist() == [[True, True]]

@@ -13,6 +13,8 @@ import dataclasses
 import json
 import os
 import re
+import shutil
+import tempfile
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -47,20 +49,26 @@ class VideoQAExample:
 
 # ----------------------------------------------------------------------------- LongVU layout
 
-def _turns(conversations, where: str) -> list[tuple[str, str]]:
+def _turns(conversations) -> list[tuple[str, str]]:
     """(question, answer) pairs from a LongVU/LLaVA conversation list (human/gpt alternating)."""
+    if not isinstance(conversations, list):
+        raise ValueError(f"'conversations': expected a list of {{'from', 'value'}} turns, "
+                         f"got {type(conversations).__name__}")
     pairs, question = [], None
-    for turn in conversations:
+    for k, turn in enumerate(conversations):
+        if not isinstance(turn, dict):
+            raise ValueError(f"'conversations'[{k}]: expected a {{'from', 'value'}} turn, "
+                             f"got {type(turn).__name__}")
         role, value = turn.get("from"), turn.get("value")
         if not isinstance(value, str):
-            raise ValueError(f"{where}: a turn lacks a string 'value'")
+            raise ValueError(f"'conversations'[{k}] lacks a string 'value'")
         if role in ("human", "user"):
             question = _IMAGE_PLACEHOLDER.sub(" ", value).strip()
         elif role in ("gpt", "assistant") and question is not None:
             pairs.append((question, value.strip()))
             question = None
     if not pairs:
-        raise ValueError(f"{where}: no (human, gpt) question/answer pair")
+        raise ValueError("'conversations': no (human, gpt) question/answer pair")
     return pairs
 
 
@@ -84,7 +92,10 @@ def load_longvu(annotation_path: str, video_root: str, *, fps: float = 1.0, max_
         try:
             if not isinstance(entry, dict) or "video" not in entry or "conversations" not in entry:
                 raise ValueError("entry lacks 'video' or 'conversations'")
-            pairs = _turns(entry["conversations"], f"entry {i}")
+            if not isinstance(entry["video"], str) or not entry["video"]:
+                raise ValueError(f"'video': expected a video path relative to {video_root}, "
+                                 f"got {entry['video']!r}")
+            pairs = _turns(entry["conversations"])
             path = os.path.join(video_root, entry["video"])
             frames, times = video.read_at_fps(path, fps, max_frames=max_frames, size=image_size)
         except (ValueError, E.DatasetError) as err:
@@ -268,11 +279,13 @@ def generate_sim_videoqa(config: collect.CollectConfig, *, num_frames: int = 4, 
 
 def cached_sim_videoqa(config: collect.CollectConfig, cache_dir: str, *, num_frames: int = 4,
                        every: int = 3) -> str:
-    """The simulator VideoQA dataset for `config` under cache_dir (generated when missing)."""
+    """The simulator VideoQA dataset for `config` under cache_dir (generated when its manifest is
+    missing; a folder there without one is replaced)."""
     root = os.path.join(os.path.expanduser(cache_dir), f"videoqa_{collect.cache_key(config)}_{num_frames}f{every}")
     if not os.path.exists(os.path.join(root, E.MANIFEST)):
         examples = generate_sim_videoqa(config, num_frames=num_frames, every=every)
-        write_videoqa(root, examples, source="sim", attributes={"collect": dataclasses.asdict(config)})
+        write_videoqa(root, examples, source="sim", attributes={"collect": dataclasses.asdict(config)},
+                      overwrite=True)
     return root
 
 
@@ -297,17 +310,78 @@ def answer_distribution(examples: Iterable[VideoQAExample]) -> dict[str, dict[st
     return {c: dict(sorted(v.items())) for c, v in sorted(dist.items())}
 
 
+def _contents(root: str) -> str:
+    """What a non-empty folder holds, in words, for an error message."""
+    manifest = os.path.join(root, E.MANIFEST)
+    if os.path.isfile(manifest):
+        try:
+            kind = E.load_json(manifest, "manifest")
+        except E.DatasetError:
+            return "holds an unreadable manifest.json"
+        if isinstance(kind, dict) and kind.get("kind") == KIND:
+            return "holds a VideoQA dataset"
+        if isinstance(kind, dict) and "episodes" in kind:
+            return "holds a navigation dataset"
+        return "holds a manifest.json of no dataset of this project"
+    if os.path.isfile(os.path.join(root, collect.SETTINGS)) or os.path.isdir(os.path.join(root, E.SHARDS)):
+        return "holds a navigation dataset (or a collection of one)"
+    return "is not empty and holds no dataset of this project"
+
+
+def check_out(root: str, *, overwrite: bool = False) -> str:
+    """The absolute path of ``root`` when a VideoQA dataset may be written there: a new path, an
+    empty folder, or with ``overwrite`` a folder holding anything (replaced once the new dataset
+    is complete). Otherwise a ``ValueError`` naming ``out`` and what the folder holds; a file
+    there is refused even with ``overwrite``."""
+    root = os.path.abspath(os.path.expanduser(root))
+    if os.path.exists(root) and not os.path.isdir(root):
+        raise ValueError(f"out: {root} is a file, expected a folder for the VideoQA dataset; use a new --out")
+    if os.path.isdir(root) and os.listdir(root) and not overwrite:
+        raise ValueError(f"out: {root} {_contents(root)}; use a new --out, or --overwrite to replace it "
+                         "(once the new dataset is complete)")
+    return root
+
+
+def _move_into_place(staging: str, root: str) -> None:
+    """Renames the finished folder ``staging`` to ``root``, replacing what ``root`` holds."""
+    if os.path.isdir(root) and os.listdir(root):
+        replaced = tempfile.mkdtemp(prefix=f".{os.path.basename(root)}.replaced-", dir=os.path.dirname(root))
+        os.rmdir(replaced)
+        os.replace(root, replaced)
+        try:
+            os.replace(staging, root)
+        except BaseException:
+            os.replace(replaced, root)
+            raise
+        shutil.rmtree(replaced)
+        return
+    if os.path.isdir(root):
+        os.rmdir(root)
+    os.replace(staging, root)
+
+
 def write_videoqa(root: str, examples: Sequence[VideoQAExample], *, source: str,
-                  attributes: dict | None = None) -> dict:
-    """Write a VideoQA dataset atomically (records to a temp file, renamed; manifest last)."""
-    os.makedirs(root, exist_ok=True)
-    E.atomic_write_records(os.path.join(root, EXAMPLES), (_encode(ex) for ex in examples))
-    shapes = sorted({tuple(np.shape(ex.frames)[1:3]) for ex in examples})
-    manifest = {"schema_version": E.SCHEMA_VERSION, "kind": KIND, "complete": True, "source": source,
-                "num_examples": len(examples), "image_sizes": [list(s) for s in shapes],
-                "max_frames": max((len(ex.frames) for ex in examples), default=0),
-                "answer_distribution": answer_distribution(examples), "attributes": dict(attributes or {})}
-    E.atomic_write_json(os.path.join(root, E.MANIFEST), manifest)
+                  attributes: dict | None = None, overwrite: bool = False) -> dict:
+    """Write a VideoQA dataset at ``root``: built in a sibling folder (records, then the manifest)
+    and renamed into place when complete, so ``root`` holds either the whole dataset or what it
+    held before. ``root`` must be new or empty unless ``overwrite`` (``check_out``)."""
+    root = check_out(root, overwrite=overwrite)
+    parent = os.path.dirname(root)
+    os.makedirs(parent, exist_ok=True)
+    staging = tempfile.mkdtemp(prefix=f".{os.path.basename(root)}.partial-", dir=parent)
+    try:
+        E.atomic_write_records(os.path.join(staging, EXAMPLES), (_encode(ex) for ex in examples))
+        shapes = sorted({tuple(np.shape(ex.frames)[1:3]) for ex in examples})
+        manifest = {"schema_version": E.SCHEMA_VERSION, "kind": KIND, "complete": True, "source": source,
+                    "num_examples": len(examples), "image_sizes": [list(s) for s in shapes],
+                    "max_frames": max((len(ex.frames) for ex in examples), default=0),
+                    "answer_distribution": answer_distribution(examples), "attributes": dict(attributes or {})}
+        E.atomic_write_json(os.path.join(staging, E.MANIFEST), manifest)
+        os.chmod(staging, 0o777 & ~E.umask())
+        _move_into_place(staging, root)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
     return manifest
 
 
@@ -428,18 +502,28 @@ def main(argv=None) -> None:
     parser.add_argument("--fps", type=float, default=1.0, help="frame rate read from LongVU videos")
     parser.add_argument("--max-frames", type=int, default=16)
     parser.add_argument("--skip-bad", action="store_true", help="drop and count unusable LongVU entries")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace a non-empty --out once the new dataset is complete")
     args = parser.parse_args(argv)
+    try:
+        out = check_out(args.out, overwrite=args.overwrite)
+    except ValueError as e:
+        parser.error(str(e))
     size = (args.image_size, args.image_size)
     if args.longvu:
         examples, skipped = load_longvu(args.longvu, args.video_root or os.path.dirname(args.longvu), fps=args.fps,
                                         max_frames=args.max_frames, image_size=size, skip_bad=args.skip_bad)
-        manifest = write_videoqa(args.out, examples, source="web", attributes={"longvu": args.longvu,
-                                                                                "skipped": skipped})
+        if not examples:
+            raise SystemExit(f"error: --longvu: no example in {args.longvu} ({skipped} entries skipped); "
+                             f"{out} is left as it was")
+        manifest = write_videoqa(out, examples, source="web", attributes={"longvu": args.longvu, "skipped": skipped},
+                                 overwrite=args.overwrite)
     else:
-        config = collect.CollectConfig(task=args.task, split=args.split, episodes=args.episodes, out=args.out,
+        config = collect.CollectConfig(task=args.task, split=args.split, episodes=args.episodes, out=out,
                                        seed=args.seed, image_size=args.image_size)
         examples = generate_sim_videoqa(config, num_frames=args.frames, every=args.every)
-        manifest = write_videoqa(args.out, examples, source="sim", attributes={"collect": dataclasses.asdict(config)})
+        manifest = write_videoqa(out, examples, source="sim", attributes={"collect": dataclasses.asdict(config)},
+                                 overwrite=args.overwrite)
     print(json.dumps({"examples": manifest["num_examples"], "answer_distribution": manifest["answer_distribution"]},
                      indent=1))
 

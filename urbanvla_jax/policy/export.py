@@ -23,13 +23,14 @@ import jax.numpy as jnp
 import numpy as np
 from safetensors.numpy import save_file
 
+from urbanvla_jax.data.episodes import umask
 from urbanvla_jax.models import presets
 from urbanvla_jax.policy import bundle as bundle_lib
 from urbanvla_jax.policy.checkpoint import CheckpointPolicy, PolicyRecord, abstract_params, make_act
 from urbanvla_jax.pytree import flatten_dict
 
 PLATFORMS = ("cpu", "cuda", "rocm", "tpu")
-DTYPES = ("float32", "bfloat16")
+DTYPES = bundle_lib.DTYPES
 # |example trajectory at load - at export| allowed by `check_example`, metres / radians.
 EXAMPLE_TOLERANCE = {"float32": 1e-4, "bfloat16": 5e-2}
 
@@ -103,6 +104,7 @@ def export_bundle(out: str | Path, record: PolicyRecord, params, *, batch: int =
         for platform, artifact in exported.items():
             (staging / bundle_lib.act_file(platform)).write_bytes(bytes(artifact.serialize()))
         save_file(flatten_dict(params), str(staging / bundle_lib.PARAMS))
+        os.chmod(staging / bundle_lib.PARAMS, 0o666 & ~umask())          # safetensors writes it 0600
         (staging / bundle_lib.TOKENIZER).write_text(record.tokenizer_json)
         example = example_observation(record, batch)
         policy = CheckpointPolicy(record, jax.device_put(params))
@@ -119,12 +121,13 @@ def export_bundle(out: str | Path, record: PolicyRecord, params, *, batch: int =
             "input_shapes": record.inputs.input_shapes(batch),
             "output_shape": list(output.shape),
             "example_tolerance": EXAMPLE_TOLERANCE[dtype],
+            "example_platform": bundle_lib.current_platform(),
             "num_params": int(sum(np.size(x) for x in jax.tree.leaves(params))),
             "source": source or {},
             "files": {f.name: bundle_lib.sha256(f) for f in sorted(staging.iterdir())},
         }
         (staging / bundle_lib.MANIFEST).write_text(json.dumps(manifest, indent=1))
-        os.chmod(staging, 0o755)
+        os.chmod(staging, 0o777 & ~umask())
         if out.exists():
             out.rmdir()
         os.replace(staging, out)

@@ -33,9 +33,10 @@ def check_spec(spec: str, *, field: str = "policy", extra: tuple[str, ...] = ())
     raise ValueError(f"{field}: expected one of {POLICIES + extra}, got {spec!r}")
 
 
-def make_policy(spec: str, *, num_waypoints: int = 8, seed: int = 0) -> Policy:
+def make_policy(spec: str, *, num_waypoints: int = 8, seed: int = 0, check_example: bool = True) -> Policy:
     """The policy named by ``spec`` (``POLICIES``). ``num_waypoints``: N of the simulator
-    policies' trajectories; ``seed``: the noisy expert's swerves."""
+    policies' trajectories; ``seed``: the noisy expert's swerves; ``check_example``: a bundle's
+    example is run at load (``bundle.load_bundle``)."""
     check_spec(spec)
     if spec == "expert":
         return expert_lib.ExpertPolicy(num_waypoints=num_waypoints)
@@ -47,4 +48,4 @@ def make_policy(spec: str, *, num_waypoints: int = 8, seed: int = 0) -> Policy:
         return checkpoint.load_policy(spec[len("checkpoint:"):])
     if spec.startswith("remote:"):
         return RemotePolicy(spec[len("remote:"):], token=os.environ.get(TOKEN_ENV) or None, timeout_s=REMOTE_TIMEOUT_S)
-    return bundle.load_bundle(spec[len("bundle:"):])
+    return bundle.load_bundle(spec[len("bundle:"):], check_example=check_example)

@@ -191,12 +191,20 @@ def observation_arrays(observation, num_cameras: int) -> dict[str, np.ndarray]:
         value = get(key)
         if value is None:
             raise ValueError(f"observation.{key}: missing (expected fields {OBSERVATION_KEYS})")
-        arrays[key] = np.asarray(value)
-    images, pose = arrays["images"], arrays["gnss_pose"]
-    if images.ndim != 5 or images.shape[1] != num_cameras or images.shape[-1] != 3 or images.dtype != np.uint8:
+        try:
+            arrays[key] = np.asarray(value)
+        except (TypeError, ValueError):
+            raise ValueError(f"observation.{key}: expected an array of numbers, got a ragged or mixed "
+                             f"{type(value).__name__}") from None
+    images = arrays["images"]
+    if (images.ndim != 5 or images.shape[1] != num_cameras or images.shape[-1] != 3 or images.dtype != np.uint8
+            or min(images.shape[2:4]) < 1):
         raise ValueError(f"observation.images: expected (B, {num_cameras}, H, W, 3) uint8, "
                          f"got {images.shape} {images.dtype}")
     b = images.shape[0]
+    for key in ("gnss_pose", "nav_route", "nav_route_len"):
+        if arrays[key].dtype.kind not in "biuf":
+            raise ValueError(f"observation.{key}: expected numbers, got an array of dtype {arrays[key].dtype}")
     expected = {"gnss_pose": (b, 3), "nav_route_len": (b,)}
     for key, shape in expected.items():
         if arrays[key].shape != shape:
@@ -204,11 +212,16 @@ def observation_arrays(observation, num_cameras: int) -> dict[str, np.ndarray]:
     route = arrays["nav_route"]
     if route.ndim != 3 or route.shape[0] != b or route.shape[2] != 2 or route.shape[1] < 2:
         raise ValueError(f"observation.nav_route: expected ({b}, M >= 2, 2) metres, got {route.shape}")
-    if not np.all(np.isfinite(pose)) or not np.all(np.isfinite(route)):
-        raise ValueError("observation.gnss_pose / nav_route: expected finite values")
+    for key in ("gnss_pose", "nav_route", "nav_route_len"):
+        if not np.all(np.isfinite(arrays[key])):
+            raise ValueError(f"observation.{key}: expected finite values")
     turns = get(TURNS_KEY)
     if turns is not None:
-        turns = np.asarray(turns, np.float64)
+        try:
+            turns = np.asarray(turns, np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"observation.turns: expected ({b}, K, 3) numbers, got a {type(turns).__name__} "
+                             "that does not convert to them") from None
         if turns.ndim != 3 or turns.shape[0] != b or turns.shape[2] != 3:
             raise ValueError(f"observation.turns: expected ({b}, K, 3) x, y metres and +1 / -1, got {turns.shape}")
         arrays[TURNS_KEY] = turns
@@ -239,13 +252,26 @@ class CameraHistory:
         self.images = np.zeros((batch_size, self.span, len(self.spec.azimuths), h, w, 3), np.uint8)
         self.seen = np.zeros((batch_size,), np.int64)
 
+    def pushed(self, images: np.ndarray) -> CameraHistory:
+        """A new history: this one with the newest frame (B, C_obs, h, w, 3) uint8 of every
+        episode added (resized to (H, W)); this one is left as it is."""
+        after = CameraHistory(self.spec)
+        if self.images is None or self.images.shape[0] != images.shape[0]:
+            after.reset(images.shape[0])
+        else:
+            after.images, after.seen = self.images, self.seen
+        after.images = np.roll(after.images, -1, axis=1)
+        after.images[:, -1] = resize_images(images, self.spec.image_size)
+        after.seen = after.seen + 1
+        return after
+
+    def assign(self, other: CameraHistory) -> None:
+        """Takes the frames of ``other`` (a ``pushed`` history of this one)."""
+        self.images, self.seen = other.images, other.seen
+
     def push(self, images: np.ndarray) -> None:
         """Adds the newest frame (B, C_obs, h, w, 3) uint8 of every episode (resized to (H, W))."""
-        if self.images is None or self.images.shape[0] != images.shape[0]:
-            self.reset(images.shape[0])
-        self.images = np.roll(self.images, -1, axis=1)
-        self.images[:, -1] = resize_images(images, self.spec.image_size)
-        self.seen += 1
+        self.assign(self.pushed(images))
 
     def window(self) -> tuple[np.ndarray, np.ndarray]:
         """(images (B, T, C_obs, H, W, 3) uint8, frame_mask (B, T) bool) ending at the newest frame."""
@@ -311,13 +337,24 @@ def policy_inputs(spec: InputSpec, tokenizer: Tokenizer, history: CameraHistory,
     return {k: np.stack([row[k] for row in rows]) for k in spec.model_keys}
 
 
-def decision_inputs(spec: InputSpec, tokenizer: Tokenizer, history: CameraHistory, observation, *,
-                    batch_size: int | None = None) -> dict[str, np.ndarray]:
-    """One decision's model inputs: the observation checked (``observation_arrays``; with
-    ``batch_size``, also its batch), its newest frames pushed onto ``history``, then
-    ``policy_inputs``."""
+def next_inputs(spec: InputSpec, tokenizer: Tokenizer, history: CameraHistory, observation, *,
+                batch_size: int | None = None) -> tuple[dict[str, np.ndarray], CameraHistory]:
+    """One decision's model inputs and the camera history they were made with, ``history`` with
+    the observation's newest frames pushed; ``history`` itself is not touched, so a request that
+    fails here or later leaves it as it was (``history.assign`` the returned one once the decision
+    is made). The observation is checked first (``observation_arrays``; with ``batch_size``, also
+    its batch)."""
     arrays = observation_arrays(observation, len(spec.azimuths))
     if batch_size is not None and len(arrays["images"]) != batch_size:
         raise ValueError(f"observation.images: expected a batch of {batch_size}, got {len(arrays['images'])}")
-    history.push(arrays["images"])
-    return policy_inputs(spec, tokenizer, history, arrays)
+    after = history.pushed(arrays["images"])
+    return policy_inputs(spec, tokenizer, after, arrays), after
+
+
+def decision_inputs(spec: InputSpec, tokenizer: Tokenizer, history: CameraHistory, observation, *,
+                    batch_size: int | None = None) -> dict[str, np.ndarray]:
+    """One decision's model inputs (``next_inputs``), its frames then pushed onto ``history``:
+    a bad observation raises before the history changes."""
+    inputs, after = next_inputs(spec, tokenizer, history, observation, batch_size=batch_size)
+    history.assign(after)
+    return inputs

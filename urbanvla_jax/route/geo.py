@@ -81,9 +81,20 @@ def _checked(points: list, path: Path) -> np.ndarray:
     return array
 
 
-def _gpx(path: Path) -> GeoRoute:
+def _text(path: Path, what: str) -> str:
+    """The file's text, decoded as UTF-8 (``ValueError`` naming the file and the first bad byte)."""
+    data = path.read_bytes()
     try:
-        gpx = gpxpy.parse(path.read_text())
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ValueError(f"route {path}: not UTF-8 text (byte 0x{data[e.start]:02x} at offset {e.start}); "
+                         f"expected a UTF-8 {what} file") from None
+
+
+def _gpx(path: Path) -> GeoRoute:
+    text = _text(path, "GPX")
+    try:
+        gpx = gpxpy.parse(text)
     except gpxpy.gpx.GPXException as e:
         raise ValueError(f"route {path}: not a GPX file ({e})") from None
     points = [[p.latitude, p.longitude, p.elevation or 0.0]
@@ -96,29 +107,59 @@ def _gpx(path: Path) -> GeoRoute:
     return GeoRoute(_checked(points, path), turns)
 
 
+def _position(value, path: Path, where: str) -> list[float]:
+    """A GeoJSON position ``[lon, lat]`` or ``[lon, lat, alt, ...]`` as [lat, lon, alt]."""
+    if (not isinstance(value, list) or len(value) < 2
+            or not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in value)):
+        raise ValueError(f"route {path}: {where}: expected a position [longitude, latitude(, altitude)] "
+                         f"of numbers, got {json.dumps(value)[:80]}")
+    return [float(value[1]), float(value[0]), float(value[2]) if len(value) > 2 else 0.0]
+
+
+def _positions(value, path: Path, where: str) -> list[list[float]]:
+    if not isinstance(value, list):
+        raise ValueError(f"route {path}: {where}: expected a list of positions, got {type(value).__name__}")
+    return [_position(c, path, f"{where}[{i}]") for i, c in enumerate(value)]
+
+
 def _geojson(path: Path) -> GeoRoute:
+    text = _text(path, "GeoJSON")
     try:
-        data = json.loads(path.read_text())
+        data = json.loads(text)
     except json.JSONDecodeError as e:
         raise ValueError(f"route {path}: not JSON ({e})") from None
-    features = data.get("features", [data]) if isinstance(data, dict) else []
+    if not isinstance(data, dict):
+        raise ValueError(f"route {path}: expected a GeoJSON object, got {type(data).__name__}")
+    features = data.get("features", [data])
+    if not isinstance(features, list):
+        raise ValueError(f"route {path}: features: expected a list, got {type(features).__name__}")
     line, turns = None, []
-    for feature in features:
+    for i, feature in enumerate(features):
+        where = f"features[{i}]" if "features" in data else "the feature"
+        if not isinstance(feature, dict):
+            raise ValueError(f"route {path}: {where}: expected a Feature object, got {type(feature).__name__}")
         geometry = feature.get("geometry") or {}
+        if not isinstance(geometry, dict):
+            raise ValueError(f"route {path}: {where}.geometry: expected an object, got {type(geometry).__name__}")
         kind, coordinates = geometry.get("type"), geometry.get("coordinates")
+        at = f"{where}.geometry.coordinates"
         if line is None and kind == "LineString":
-            line = coordinates
+            line = _positions(coordinates, path, at)
         elif line is None and kind == "MultiLineString":
-            line = [c for part in coordinates for c in part]
+            if not isinstance(coordinates, list):
+                raise ValueError(f"route {path}: {at}: expected a list of lines, got {type(coordinates).__name__}")
+            line = [p for k, part in enumerate(coordinates) for p in _positions(part, path, f"{at}[{k}]")]
         elif kind == "Point":
             props = feature.get("properties") or {}
+            if not isinstance(props, dict):
+                raise ValueError(f"route {path}: {where}.properties: expected an object, got {type(props).__name__}")
             direction = _direction(str(props.get("maneuver", props.get("instruction", ""))))
             if direction is not None:
-                turns.append((float(coordinates[1]), float(coordinates[0]), direction))
+                lat, lon, _ = _position(coordinates, path, at)
+                turns.append((lat, lon, direction))
     if line is None:
         raise ValueError(f"route {path}: no LineString feature")
-    points = [[c[1], c[0], c[2] if len(c) > 2 else 0.0] for c in line]   # GeoJSON is lon, lat[, alt]
-    return GeoRoute(_checked(points, path), tuple(turns))
+    return GeoRoute(_checked(line, path), tuple(turns))
 
 
 def load_route(path: str | Path) -> GeoRoute:

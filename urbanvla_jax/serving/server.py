@@ -1,7 +1,8 @@
 """``python -m urbanvla_jax.serve``: a policy behind a websocket, for robots that drive remotely.
 
     python -m urbanvla_jax.serve --policy bundle:DIR|checkpoint:RUN [--host 127.0.0.1] [--port 8000] \\
-        [--token SECRET | env URBANVLA_SERVE_TOKEN] [--max-batch 8] [--batch-wait-ms 5] [--max-message-mb 16]
+        [--token SECRET | env URBANVLA_SERVE_TOKEN] [--max-batch 8] [--batch-wait-ms 5] [--max-message-mb 16] \\
+        [--no-example-check]
 
 Protocol (messages in ``serving.wire``, msgpack with raw numpy arrays). A connection is one
 robot, with its own camera history. On connect the server sends
@@ -16,7 +17,9 @@ decision rate, waypoints. Then each request gets one reply:
     {"type": "reset", "id": ID}  ->  {"type": "reset", "id": ID}     (a new episode: history cleared)
 
 A request that is malformed or of the wrong shape gets ``{"type": "error", "id", "field", "message"}``
-and the connection goes on; other robots never notice. A message over ``--max-message-mb`` closes
+and the connection goes on; other robots never notice. A request answered with an error (or
+dropped) leaves the connection's camera history as it was: only frames of requests answered
+with a trajectory are in it. A message over ``--max-message-mb`` closes
 that connection only (websocket code 1009). Requests from several robots that arrive together
 are stacked into one call of the compiled act (up to ``--max-batch``, waiting at most
 ``--batch-wait-ms`` for company), padded to the next power of two so that only log2(max batch)
@@ -144,13 +147,14 @@ class PolicyServer:
                 raise wire.WireError("expected a map of arrays", "observation")
             decoded = time.perf_counter()
             loop = asyncio.get_running_loop()
-            inputs = await loop.run_in_executor(self._inputs, self._build_inputs, history, observation)
+            inputs, after = await loop.run_in_executor(self._inputs, self._build_inputs, history, observation)
             built = time.perf_counter()
             future = loop.create_future()
             budget = request.get("timeout_ms")
             deadline = start + float(budget) / 1e3 if isinstance(budget, (int, float)) and budget > 0 else float("inf")
             await self._queue.put(_Request(inputs, future, built, deadline))
             trajectory, batch, queue_s, compute_s = await future
+            history.assign(after)                # only a request answered with a trajectory is history
             body = {"type": "trajectory", "id": request_id, "trajectory": trajectory, "batch": batch}
             encode_start = time.perf_counter()
             wire.pack(body)
@@ -162,9 +166,10 @@ class PolicyServer:
             field = getattr(e, "field", "") or _field_of(str(e))
             return wire.pack({"type": "error", "id": request_id, "field": field, "message": str(e)})
 
-    def _build_inputs(self, history: CameraHistory, observation: dict) -> dict:
-        """One robot's inputs (one robot per connection: a batch of 1)."""
-        return transforms.decision_inputs(self.policy.spec, self.policy.tokenizer, history, observation, batch_size=1)
+    def _build_inputs(self, history: CameraHistory, observation: dict) -> tuple[dict, CameraHistory]:
+        """One robot's inputs (one robot per connection: a batch of 1) and its history with the
+        request's frames, ``history`` untouched (``transforms.next_inputs``)."""
+        return transforms.next_inputs(self.policy.spec, self.policy.tokenizer, history, observation, batch_size=1)
 
     # ------------------------------------------------------------------ batching
 
@@ -272,11 +277,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--max-batch", type=int, default=8)
     parser.add_argument("--batch-wait-ms", type=float, default=5.0)
     parser.add_argument("--max-message-mb", type=float, default=16.0)
+    parser.add_argument("--no-example-check", action="store_true",
+                        help="load a bundle without running its example (see policy.bundle.load_bundle)")
     args = parser.parse_args(argv)
     if not args.policy.startswith(registry.LEARNED):
         parser.error(f"--policy: expected bundle:DIR or checkpoint:RUN (a learned policy), got {args.policy!r}")
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    policy = registry.make_policy(args.policy)
+    policy = registry.make_policy(args.policy, check_example=not args.no_example_check)
     server = PolicyServer(policy, name=args.policy, host=args.host, port=args.port,
                           token=args.token or os.environ.get(TOKEN_ENV) or None, max_batch=args.max_batch,
                           batch_wait_s=args.batch_wait_ms / 1e3, max_message_bytes=int(args.max_message_mb * 2**20))
