@@ -69,6 +69,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
             "log_every": 1 if size == "tiny" else 25,
             "checkpoint_every": 2 if size == "tiny" else 500,
             "keep_checkpoints": 2,
+            "max_consecutive_skipped": 20,    # dropped updates in a row that stop the run
             "mesh": {"data": -1, "fsdp": 1, "tensor": 1},
             "eval": {
                 # After training: the linear probe of the walkway (train.probe) on held-out

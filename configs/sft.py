@@ -147,6 +147,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
             "log_every": 1 if size == "tiny" else 10,
             "checkpoint_every": 3 if size == "tiny" else 100,
             "keep_checkpoints": 3,
+            # Steps in a row whose update is dropped (non-finite loss, gradients or update) that
+            # stop the run with an error (train.loop.SkipWatch).
+            "max_consecutive_skipped": 20,
             "eval": {
                 # Closed-loop evaluation after training: every (task, split, route noise).
                 "at_end": True,

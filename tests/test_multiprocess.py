@@ -15,7 +15,7 @@ import pytest
 from urbanvla_jax.data import pipeline
 from urbanvla_jax.policy.checkpoint import read_record
 from urbanvla_jax.train import config as config_lib
-from urbanvla_jax.train import datasets, recipe
+from urbanvla_jax.train import datasets, loop, recipe
 
 ROOT = Path(__file__).resolve().parents[1]
 LAUNCH = ROOT / "launch" / "local_multiprocess.sh"
@@ -54,7 +54,7 @@ def two_processes(workdir, cache, logs, *extra, timeout=400, devices_per_process
 
 
 def losses(workdir) -> list[float]:
-    rows = [json.loads(line) for line in (Path(workdir) / "metrics.jsonl").read_text().splitlines()]
+    rows = loop.read_metrics(workdir)
     assert [r["step"] for r in rows] == list(range(1, len(rows) + 1))     # one writer, no duplicate rows
     return [r["loss"] for r in rows]
 
@@ -107,7 +107,6 @@ def test_the_two_processes_read_disjoint_halves_of_each_global_batch(runs):
 def _resume_from_3(source, target):
     shutil.copytree(source, target)
     shutil.rmtree(target / "checkpoints" / "6")
-    (target / "checkpoint_digests" / "6.json").unlink()
 
 
 def _data_positions(workdir, step) -> dict[str, list]:

@@ -53,16 +53,25 @@ def _slowly(batch, delay_s: float):
     return batch
 
 
+def _poisoned(sample: dict) -> dict:
+    return {**sample, "trajectory": np.full_like(sample["trajectory"], np.nan)}
+
+
 def synthetic_data(preset: str, navigation: int, videoqa: int, num_tokens: int = 12, size: int = 64,
-                   delay_s: float = 0.0):
+                   delay_s: float = 0.0, nan_from: int | None = None):
     """Factory of a grain iterator of ``{"navigation", ["videoqa"]}`` batches.
 
-    ``delay_s`` makes each batch take that long (to interrupt a run mid-training).
+    ``delay_s`` makes each batch take that long (to interrupt a run mid-training). ``nan_from``: the
+    navigation samples of this index and later have NaN trajectories (their steps' losses are NaN).
     """
     model = presets.get(preset)
 
+    def navigation_item(i):
+        sample = navigation_sample(int(i), model, num_tokens)
+        return _poisoned(sample) if nan_from is not None and int(i) >= nan_from else sample
+
     def make():
-        streams = [grain.MapDataset.range(size).map(lambda i: navigation_sample(int(i), model, num_tokens))
+        streams = [grain.MapDataset.range(size).map(navigation_item)
                    .repeat().to_iter_dataset().batch(navigation)]
         if videoqa:
             streams.append(grain.MapDataset.range(size).map(lambda i: videoqa_sample(int(i), model, num_tokens))

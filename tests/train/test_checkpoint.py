@@ -1,4 +1,5 @@
 """Checkpointer: exact state + iterator restore, corrupt-latest fallback, model-shape mismatch."""
+import json
 import logging
 from pathlib import Path
 
@@ -8,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from urbanvla_jax.runs import checkpointer as checkpointer_lib
 from urbanvla_jax.runs.checkpointer import Checkpointer
 from urbanvla_jax.train.state import TrainState
 
@@ -126,3 +128,64 @@ def test_when_every_checkpoint_is_damaged_the_run_does_not_restart_from_scratch(
     target.write_bytes(target.read_bytes()[:-1] + b"\x00")
     with pytest.raises(ValueError, match=r"none of the checkpoints \[1\] is readable .*checkpoints_damaged"):
         checkpointer.restore(_abstract(_state(3, 0)), iter(_dataset()))
+
+
+def test_the_digest_is_committed_inside_the_checkpoint(tmp_path):
+    _save_steps(tmp_path, [1, 2])
+    step_dir = tmp_path / "checkpoints" / "2"
+    saved = json.loads((step_dir / checkpointer_lib.DIGEST).read_text())
+    assert saved == checkpointer_lib.step_digest(step_dir)
+    assert any(name.startswith("state/") for name in saved) and any(name.startswith("data/") for name in saved)
+    assert not (tmp_path / checkpointer_lib.DIGESTS).exists()
+
+
+def test_a_checkpoint_whose_digest_cannot_be_written_is_not_committed(tmp_path, monkeypatch):
+    checkpointer, iterator = _save_steps(tmp_path, [1])
+
+    def disk_full(step_dir):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(checkpointer_lib, "_write_digest", disk_full)
+    checkpointer.save(2, _state(3, 2), iterator, '{"name": "t"}')
+    with pytest.raises(Exception, match="No space left on device"):
+        checkpointer.wait()
+    assert not (tmp_path / "checkpoints" / "2").exists()
+    assert Checkpointer(tmp_path).steps() == [1]
+
+
+def test_a_checkpoint_without_its_digest_is_unverified_moved_aside_and_not_blessed(tmp_path, caplog):
+    checkpointer, _ = _save_steps(tmp_path, [1, 2])
+    checkpointer.close()
+    (tmp_path / "checkpoints" / "2" / checkpointer_lib.DIGEST).unlink()
+    target = _state_file(tmp_path, 2)
+    data = bytearray(target.read_bytes())
+    data[len(data) // 2:len(data) // 2 + 8] = bytes(b ^ 0xFF for b in data[len(data) // 2:len(data) // 2 + 8])
+    target.write_bytes(bytes(data))
+    again = Checkpointer(tmp_path)
+    with caplog.at_level(logging.WARNING):
+        state, step = again.restore(_abstract(_state(3, 0)), iter(_dataset()))
+    assert step == 1
+    np.testing.assert_array_equal(state.params["w"], _state(3, 1).params["w"])
+    assert f"{Path(tmp_path).resolve() / 'checkpoints' / '2'} has no digest" in caplog.text
+    assert "falling back to the previous one" in caplog.text
+    (moved,) = (tmp_path / "checkpoints_damaged").iterdir()
+    assert moved.name.startswith("2-") and not (moved / checkpointer_lib.DIGEST).exists()   # never blessed
+    assert (moved / target.relative_to(tmp_path / "checkpoints" / "2")).read_bytes() == bytes(data)
+    assert again.steps() == [1]
+    again.close()
+    assert not (tmp_path / checkpointer_lib.DIGESTS).exists()
+
+
+def test_a_checkpoint_of_an_earlier_version_is_verified_by_its_digest_beside_the_checkpoints(tmp_path):
+    checkpointer, _ = _save_steps(tmp_path, [1])
+    checkpointer.close()
+    step_dir = tmp_path / "checkpoints" / "1"
+    (tmp_path / checkpointer_lib.DIGESTS).mkdir()
+    (step_dir / checkpointer_lib.DIGEST).rename(tmp_path / checkpointer_lib.DIGESTS / "1.json")
+    again = Checkpointer(tmp_path)
+    assert again.newest_verified() == 1
+    _state_file(tmp_path, 1).write_bytes(b"\x00" * 16)
+    with pytest.raises(ValueError, match=r"none of the checkpoints \[1\] is readable"):
+        Checkpointer(tmp_path).newest_verified()
+    (moved,) = (tmp_path / "checkpoints_damaged").iterdir()
+    assert (moved / checkpointer_lib.DIGEST).is_file()               # moved along with the checkpoint

@@ -101,6 +101,17 @@ def test_non_finite_loss_or_grad_skips_update_and_counts():
     assert not np.array_equal(moved.params["llm"]["kernel"], state.params["llm"]["kernel"])
 
 
+def test_a_non_finite_update_of_finite_gradients_is_skipped():
+    params = _params()
+    tx = optim.make_optimizer(_opt_config(learning_rate=float("inf")), total_steps=10)
+    state = TrainState.create(params, tx.init(params), jax.random.key(0))
+    new, metrics = _jitted(tx)(state, jax.tree.map(jnp.ones_like, params), jnp.float32(1.0))
+    for a, b in zip(jax.tree.leaves((new.params, new.opt_state)), jax.tree.leaves((state.params, state.opt_state))):
+        np.testing.assert_array_equal(a, b)
+    assert int(metrics["skipped"]) == 1 and float(metrics["update_norm"]) == 0.0
+    assert np.isfinite(float(metrics["param_norm"]))
+
+
 def test_frozen_as_constants_zeroes_their_gradients_and_drops_their_backward_pass():
     # loss = sum(tanh(tanh(x A) B) C) with A and B frozen: only C's weight gradient is left.
     n, d = 64, 128

@@ -1,6 +1,5 @@
 """The perception stage: the probe on a synthetic linear case, the frame stream, bitwise resume,
 the cache keyed by config, and SFT starting from its encoders."""
-import json
 import shutil
 from pathlib import Path
 
@@ -78,7 +77,7 @@ def test_poses_stay_out_of_buildings_and_near_the_route():
 
 
 def _metrics(workdir):
-    return [json.loads(line) for line in (Path(workdir) / "metrics.jsonl").read_text().splitlines()]
+    return loop.read_metrics(workdir)
 
 
 def test_stage_resumes_bitwise(tmp_path):
@@ -91,8 +90,6 @@ def test_stage_resumes_bitwise(tmp_path):
     resumed = tmp_path / "resumed"
     shutil.copytree(full, resumed)
     shutil.rmtree(resumed / "checkpoints" / "4")
-    for digest in (resumed / "checkpoint_digests").glob("4*"):
-        digest.unlink()
     loop.train(config, resumed, perception.make_task(config), progress=False)
     a, b = _metrics(full), _metrics(resumed)
     assert [r["step"] for r in b] == [1, 2, 3, 4]

@@ -8,13 +8,17 @@ uninterrupted run would), ``config`` (the resolved config as JSON), and, for a p
 Saves are asynchronous; the manager keeps the last ``keep`` steps. ``<workdir>/config.json``
 always holds the config of the latest run on the workdir.
 
-Checkpoints are checked, not trusted: once a step is on disk, the sha256 of every one of its
-files goes to ``<workdir>/checkpoint_digests/<step>.json``; a restore verifies them first. A
-checkpoint that fails the check or does not read is moved aside, whole, to
-``<workdir>/checkpoints_damaged/`` (never deleted), and the run falls back to the previous one.
+Checkpoints are checked, not trusted: the sha256 of every file of a step goes to its
+``digest.json`` as part of its commit (written into orbax's temporary directory just before the
+rename that makes the step appear), so a step is there with its digest or not at all; a restore
+verifies it first. A checkpoint that fails the check, has no digest (unverified) or does not read
+is moved aside, whole, to ``<workdir>/checkpoints_damaged/`` (never deleted), and the run falls
+back to the previous one. A workdir left without any checkpoint that way refuses to train, on this
+invocation and every later one, until a restart over them is asked for (``restart_after_damage``).
 """
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import json
 import logging
@@ -49,8 +53,14 @@ ocp.type_handlers.register_type_handler(
     jax.Array, ocp.type_handlers.ArrayHandler(min_slice_bytes_for_replica_parallel=REPLICA_PARALLEL_MIN_BYTES),
     override=True)
 
-DIGESTS = "checkpoint_digests"
+DIGEST = "digest.json"
+DIGESTS = "checkpoint_digests"          # where checkpoints of earlier versions keep their digests
 DAMAGED = "checkpoints_damaged"
+ACKNOWLEDGED = "acknowledged.json"      # in DAMAGED: the entries a run was restarted over
+# Files of a step directory that orbax rewrites in its commit, after the digest is taken: its step
+# metadata (timestamps; a restore reads the items without it) and its commit marker.
+COMMIT_RECORDS = ("_CHECKPOINT_METADATA", "commit_success.txt")
+RESTART_FLAG = "--restart-after-damage"
 
 
 def _rescaled_index(value: int, written_by: int, read_by: int, folder: Path) -> int:
@@ -60,17 +70,49 @@ def _rescaled_index(value: int, written_by: int, read_by: int, folder: Path) -> 
     return total // read_by
 
 
+def _digested(name: str) -> bool:
+    return name not in (DIGEST, *COMMIT_RECORDS)
+
+
 def step_digest(step_dir: Path) -> dict[str, str]:
-    """sha256 of every file under a checkpoint's step directory, by relative path."""
+    """sha256 of every file under a checkpoint's step directory (but its digest and orbax's commit
+    records), by relative path."""
     digests = {}
-    for path in sorted(p for p in step_dir.rglob("*") if p.is_file()):
-        with open(path, "rb") as f:
-            digests[str(path.relative_to(step_dir))] = hashlib.file_digest(f, "sha256").hexdigest()
+    for path in sorted(p for p in Path(step_dir).rglob("*") if p.is_file()):
+        name = str(path.relative_to(step_dir))
+        if _digested(name):
+            with open(path, "rb") as f:
+                digests[name] = hashlib.file_digest(f, "sha256").hexdigest()
     return digests
 
 
+def saved_digest(step_dir: Path) -> dict[str, str] | None:
+    """The digest committed with the checkpoint in ``step_dir`` (or, for a checkpoint of an earlier
+    version, ``<workdir>/checkpoint_digests/<step>.json``); None when it has none."""
+    step_dir = Path(step_dir)
+    for path in (step_dir / DIGEST, step_dir.parent.parent / DIGESTS / f"{step_dir.name}.json"):
+        if path.is_file():
+            return {k: v for k, v in json.loads(path.read_text()).items() if _digested(k)}
+    return None
+
+
+def _write_digest(step_dir: Path) -> None:
+    (step_dir / DIGEST).write_text(json.dumps(step_digest(step_dir)))
+
+
+class DigestedCommit(ocp.path.atomicity.AtomicRenameTemporaryPath):
+    """Orbax's commit by atomic rename, writing a step's ``digest.json`` into its temporary
+    directory just before the rename (on the primary process, once every process has written)."""
+
+    async def finalize(self):
+        tmp, final = Path(self.get()), Path(self.get_final())
+        if final.name.isdigit():                 # a step directory, not one of its items
+            await asyncio.to_thread(_write_digest, tmp)
+        await super().finalize()
+
+
 class DamagedCheckpoint(ValueError):
-    """A checkpoint's files differ from the digest written when it was saved."""
+    """A checkpoint's files differ from the digest written when it was saved, or it has no digest."""
 
 
 class ModelShapeError(ValueError):
@@ -123,6 +165,7 @@ class Checkpointer:
             options=ocp.CheckpointManagerOptions(
                 max_to_keep=None if read_only else keep, enable_async_checkpointing=async_save,
                 create=not read_only, read_only=read_only, save_interval_steps=0 if read_only else 1,
+                temporary_path_class=DigestedCommit,
             ),
             # Named handlers, so that a fresh process can read metadata before any save.
             item_handlers={
@@ -133,6 +176,8 @@ class Checkpointer:
                 "policy": ocp.JsonCheckpointHandler(),
             },
         )
+        self._verified: set[int] = set()
+        self._unusable: set[int] = set()         # moved aside (or, where this process may not move, to be)
 
     def steps(self) -> list[int]:
         """Steps of the finished checkpoints, oldest first."""
@@ -157,56 +202,85 @@ class Checkpointer:
             items["params"] = ocp.args.StandardSave(params)
         if policy is not None:
             items["policy"] = ocp.args.JsonSave(policy)
-        self.manager.wait_until_finished()          # the previous save is whole: digest it
-        self.write_digests()
+        self._unusable.discard(step)
         return self.manager.save(step, args=ocp.args.Composite(**items), force=force)
 
-    def _digest_path(self, step: int) -> Path:
+    def _legacy_digest_path(self, step: int) -> Path:
         return self.workdir / DIGESTS / f"{step}.json"
-
-    def write_digests(self) -> None:
-        """Digests of the finished checkpoints that have none; drops those of removed steps."""
-        if not distributed.is_primary():
-            return                               # one writer: process 0
-        steps = set(self.steps())
-        folder = self.workdir / DIGESTS
-        folder.mkdir(exist_ok=True)
-        for step in steps:
-            path = self._digest_path(step)
-            if not path.exists():
-                tmp = path.with_suffix(".tmp")
-                tmp.write_text(json.dumps(step_digest(self.directory / str(step))))
-                tmp.replace(path)
-        for path in folder.glob("*.json"):
-            if path.stem.isdigit() and int(path.stem) not in steps:
-                path.unlink()
 
     def verify(self, step: int) -> None:
         """``DamagedCheckpoint`` naming the first file of checkpoint ``step`` whose bytes changed
-        since it was saved (a step saved without a digest, e.g. killed before it, is not checked)."""
-        path = self._digest_path(step)
-        if not path.exists():
+        since it was saved, or saying that it has no digest (unverified)."""
+        if step in self._verified:
             return
-        saved, now = json.loads(path.read_text()), step_digest(self.directory / str(step))
+        step_dir = self.directory / str(step)
+        saved = saved_digest(step_dir)
+        if saved is None:
+            raise DamagedCheckpoint(f"{step_dir} has no digest ({DIGEST}): it is unverified")
+        now = step_digest(step_dir)
         for name in sorted(set(saved) | set(now)):
             if saved.get(name) != now.get(name):
                 what = "missing" if name not in now else "unexpected" if name not in saved else "altered"
-                raise DamagedCheckpoint(f"{self.directory / str(step) / name} is {what} since the checkpoint was saved")
+                raise DamagedCheckpoint(f"{step_dir / name} is {what} since the checkpoint was saved")
+        self._verified.add(step)
+
+    def newest_verified(self, *, restart_after_damage: bool = False) -> int | None:
+        """The newest checkpoint that passes ``verify``, each newer one moved aside (``quarantine``);
+        None when there is none. With no checkpoint left and checkpoints moved aside that no
+        restart was asked over, a ``ValueError`` saying so, unless ``restart_after_damage`` (then
+        those are acknowledged in ``checkpoints_damaged/acknowledged.json`` and the run starts over)."""
+        damaged = []
+        for step in reversed(self.steps()):
+            if step in self._unusable:
+                continue
+            try:
+                self.verify(step)
+            except (OSError, ValueError) as e:    # DamagedCheckpoint, or a digest that does not read
+                self.quarantine(step, e)
+                damaged.append(step)
+                continue
+            return step
+        self._refuse_after_damage(damaged, restart_after_damage)
+        return None
+
+    def _refuse_after_damage(self, damaged: list[int], restart: bool) -> None:
+        folder = self.workdir / DAMAGED
+        entries = sorted(p.name for p in folder.iterdir() if p.is_dir()) if folder.is_dir() else []
+        acknowledged_path = folder / ACKNOWLEDGED
+        acknowledged = json.loads(acknowledged_path.read_text()) if acknowledged_path.is_file() else []
+        unacknowledged = [e for e in entries if e not in acknowledged]
+        if not (damaged or unacknowledged):
+            return
+        if restart:
+            log.warning("workdir %s: no usable checkpoint; training from step 0 (%s), the checkpoints in %s stay",
+                        self.workdir, RESTART_FLAG, folder)
+            if not self.read_only and distributed.is_primary():
+                tmp = acknowledged_path.with_suffix(".tmp")
+                tmp.write_text(json.dumps(entries))
+                tmp.replace(acknowledged_path)
+            return
+        found = (f"none of the checkpoints {sorted(damaged)} is readable (moved to {folder})" if damaged else
+                 f"every checkpoint of this run was moved to {folder} as damaged or unverified ({unacknowledged})")
+        raise ValueError(
+            f"workdir {self.workdir}: {found}; the run does not restart from scratch on its own: pass "
+            f"{RESTART_FLAG} to train from step 0 (they stay there), use another --workdir, or move them back")
 
     def quarantine(self, step: int, error: Exception) -> None:
         """Moves checkpoint ``step`` (and its digest) aside to ``checkpoints_damaged/`` and forgets it;
         in a read-only checkpointer only warns."""
+        self._verified.discard(step)
+        self._unusable.add(step)
         if self.read_only or not distributed.is_primary():
             self._warn_unreadable(step, error)
             return
         target = self.workdir / DAMAGED / f"{step}-{time.strftime('%Y%m%dT%H%M%S')}"
         target.parent.mkdir(exist_ok=True)
         shutil.move(str(self.directory / str(step)), str(target))
-        digest = self._digest_path(step)
-        if digest.exists():
-            shutil.move(str(digest), str(target / "digest.json"))
+        legacy = self._legacy_digest_path(step)
+        if legacy.exists() and not (target / DIGEST).exists():
+            shutil.move(str(legacy), str(target / DIGEST))
         self.manager.reload()
-        log.warning("checkpoint %s is damaged (%s: %s); moved to %s, falling back to the previous one",
+        log.warning("checkpoint %s is unusable (%s: %s); moved to %s, falling back to the previous one",
                     self.directory / str(step), type(error).__name__, error, target)
 
     def check_compatible(self, step: int, abstract_state) -> None:
@@ -219,45 +293,40 @@ class Checkpointer:
             raise FileNotFoundError(f"no readable state metadata in {self.directory / str(step)}")
         return _leaf_shapes(metadata.tree)
 
-    def restore(self, abstract_state, data_iterator):
-        """Restores the newest readable checkpoint; returns ``(state, step)`` or ``None`` if none.
+    def restore(self, abstract_state, data_iterator, *, restart_after_damage: bool = False):
+        """Restores the newest verified, readable checkpoint; returns ``(state, step)`` or ``None``.
 
         ``abstract_state`` is a pytree of ``jax.ShapeDtypeStruct`` with shardings (arrays come
         back placed as the state will be used); ``data_iterator`` is moved in place to the saved
-        position. A checkpoint that fails to read is skipped with a warning naming it, falling
-        back to the previous one; if none is readable, or one is of another model shape, that is
-        a ``ValueError``.
+        position. A checkpoint that is damaged, unverified or fails to read is moved aside with a
+        warning naming it, falling back to the previous one; one of another model shape is a
+        ``ModelShapeError``; none left is ``newest_verified``'s.
         """
         wanted = _leaf_shapes(abstract_state)
-        damaged = []
-        for step in reversed(self.steps()):
-            items: dict[str, Any] = {"state": ocp.args.StandardRestore(abstract_state)}
-            rescaled = None
-            if data_iterator is not None:
-                rescaled = self._data_state_of_other_process_count(step)
-                if rescaled is None:
-                    items["data"] = grain.checkpoint.CheckpointRestore(data_iterator)
+        while (step := self.newest_verified(restart_after_damage=restart_after_damage)) is not None:
             try:
-                self.verify(step)
                 saved = self._saved_shapes(step)
-                _check_shapes(self.workdir, step, saved, wanted)
-                restored = self.manager.restore(step, args=ocp.args.Composite(**items))
-                if rescaled is not None:
-                    data_iterator.set_state(rescaled)
-            except ModelShapeError:
-                raise
             except Exception as e:  # noqa: BLE001 -- any read failure means "unusable checkpoint"
                 self.quarantine(step, e)
-                damaged.append(step)
                 continue
-            return restored["state"], step
-        if damaged:
-            raise ValueError(
-                f"workdir {self.workdir}: none of the checkpoints {sorted(damaged)} is readable (moved to "
-                f"{self.workdir / DAMAGED}); the run does not restart from scratch on its own: use another "
-                "--workdir, or move them back"
-            )
+            _check_shapes(self.workdir, step, saved, wanted)
+            try:
+                restored = self._read(step, abstract_state, data_iterator)
+            except Exception as e:  # noqa: BLE001 -- any read failure means "unusable checkpoint"
+                self.quarantine(step, e)
+                continue
+            return restored, step
         return None
+
+    def _read(self, step: int, abstract_state, data_iterator):
+        items: dict[str, Any] = {"state": ocp.args.StandardRestore(abstract_state)}
+        rescaled = None if data_iterator is None else self._data_state_of_other_process_count(step)
+        if data_iterator is not None and rescaled is None:
+            items["data"] = grain.checkpoint.CheckpointRestore(data_iterator)
+        restored = self.manager.restore(step, args=ocp.args.Composite(**items))
+        if rescaled is not None:
+            data_iterator.set_state(rescaled)
+        return restored["state"]
 
     def _data_state_of_other_process_count(self, step: int) -> dict | None:
         """The data position of checkpoint ``step`` for this process when it was written by another
@@ -295,18 +364,24 @@ class Checkpointer:
             self.directory / str(step), type(error).__name__, error,
         )
 
+    def read_json(self, step: int, item: str = "config") -> dict | None:
+        """The JSON item ``item`` (``config`` or ``policy``) of checkpoint ``step``; None when it
+        was written without it (an older run)."""
+        if not (self.directory / str(step) / item).is_dir():
+            return None
+        return self.manager.restore(step, args=ocp.args.Composite(**{item: ocp.args.JsonRestore()}))[item]
+
     def latest_json(self, item: str = "config") -> tuple[dict, int]:
         """(JSON item, its step) of the newest readable checkpoint holding ``item``
         (``config`` or ``policy``)."""
         for step in reversed(self.steps()):
             try:
-                if not (self.directory / str(step) / item).is_dir():
-                    continue                     # written without this item (an older run)
-                restored = self.manager.restore(step, args=ocp.args.Composite(**{item: ocp.args.JsonRestore()}))
+                found = self.read_json(step, item)
             except Exception as e:  # noqa: BLE001 -- any read failure means "unusable checkpoint"
                 self._warn_unreadable(step, e)
                 continue
-            return restored[item], step
+            if found is not None:
+                return found, step
         raise ValueError(f"workdir {self.workdir}: no readable checkpoint with a {item!r} item in {self.directory}")
 
     def restore_item(self, step: int, item: str, abstract_tree):
@@ -322,10 +397,8 @@ class Checkpointer:
         return restored[item]
 
     def wait(self) -> None:
-        """Blocks until pending asynchronous saves are on disk (and digested)."""
+        """Blocks until pending asynchronous saves are on disk (with their digests)."""
         self.manager.wait_until_finished()
-        if not self.read_only:
-            self.write_digests()
 
     def close(self) -> None:
         self.wait()

@@ -6,8 +6,8 @@
   trainer on the same workdir is refused, naming the holder; a lock whose process is gone (same
   host, pid not alive) is stale and taken over.
 * ``config_changes``: resuming compares the stored config with the new one; only the keys of
-  ``RESUMABLE`` (how long to train, how often to log and checkpoint, the evaluation, the input
-  workers) may differ, anything else is refused with each difference named.
+  ``RESUMABLE`` (how long to train, how often to log and checkpoint, the skipped steps tolerated,
+  the evaluation, the input workers) may differ, anything else is refused with each difference named.
 """
 from __future__ import annotations
 
@@ -21,8 +21,8 @@ MARKER = "run.json"
 LOCK = "run.lock"
 PROJECT = "urbanvla_jax"
 # Dotted config keys (or prefixes ending in ".") that a resumed run may change.
-RESUMABLE = ("steps", "log_every", "checkpoint_every", "keep_checkpoints", "eval.", "data.read_threads",
-             "data.prefetch_buffer")
+RESUMABLE = ("steps", "log_every", "checkpoint_every", "keep_checkpoints", "max_consecutive_skipped", "eval.",
+             "data.read_threads", "data.prefetch_buffer")
 
 
 def is_run(workdir: Path) -> bool:

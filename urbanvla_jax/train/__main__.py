@@ -3,7 +3,8 @@
     python -m urbanvla_jax.train --config configs/sft.py[:tiny|small|navfom7b] \
         [--workdir DIR] [--config.key=value ...] [--dry-run [--devices N]]
 
-The workdir defaults to ``runs/<config.name>``. A workdir holding checkpoints resumes.
+The workdir defaults to ``runs/<config.name>``. A workdir holding checkpoints resumes; one whose
+checkpoints were all moved aside as damaged trains again from step 0 only with ``--restart-after-damage``.
 ``config.task`` picks the job (``loop.TASK_MODULES``): ``sft`` (``urbanvla_jax.train.sft``)
 or ``rft`` (``urbanvla_jax.train.rft``).
 """
@@ -19,6 +20,7 @@ from pathlib import Path
 import jax
 
 from urbanvla_jax.parallel.distributed import maybe_initialize
+from urbanvla_jax.runs.checkpointer import RESTART_FLAG
 from urbanvla_jax.train import config as config_lib
 from urbanvla_jax.train import loop
 
@@ -40,6 +42,9 @@ def _parser() -> argparse.ArgumentParser:
                         "this kind (v4, v5e, v5p, v6e, a100, h100, h200)")
     parser.add_argument("--mfu", type=float, default=0.4, help="with --accelerator: model FLOP utilisation assumed")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(RESTART_FLAG, action="store_true",
+                        help="train from step 0 a workdir whose checkpoints were all moved to checkpoints_damaged/ "
+                        "(refused without it, on every invocation; they stay there)")
     return parser
 
 
@@ -80,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     result = loop.train(
         config, workdir, task,
         evaluate=module.make_evaluation(config),
-        progress=not args.no_progress,
+        progress=not args.no_progress, restart_after_damage=args.restart_after_damage,
     )
     print(json.dumps({"workdir": str(workdir), **result}, indent=2))
     return 0

@@ -170,6 +170,7 @@ def from_json(text: str) -> ml_collections.ConfigDict:
 
 # Run-level values checked before anything is loaded or compiled.
 POSITIVE_INTEGERS = ("steps", "batch_size", "log_every", "checkpoint_every", "keep_checkpoints",
+                     "max_consecutive_skipped",
                      "data.max_tokens", "data.frame_stride", "eval.episodes", "eval.batch",
                      "eval.open_loop.episodes", "eval.open_loop.max_samples")
 NON_NEGATIVE_INTEGERS = ("eval.open_loop.every",)

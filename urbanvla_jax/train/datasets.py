@@ -57,9 +57,8 @@ def policy_identity(spec: str) -> str:
     kind, _, path = spec.partition(":")
     if kind == "checkpoint":
         _, step = policy_checkpoint.read_record(path, field="data.dagger.policy")
-        saved = Path(path) / run_checkpoint.DIGESTS / f"{step}.json"
-        files = (json.loads(saved.read_text()) if saved.exists()
-                 else run_checkpoint.step_digest(Path(path) / "checkpoints" / str(step)))
+        step_dir = Path(path) / "checkpoints" / str(step)
+        files = run_checkpoint.saved_digest(step_dir) or run_checkpoint.step_digest(step_dir)
         text = json.dumps({"step": step, "files": files}, sort_keys=True)
     elif kind == "bundle":
         text = json.dumps(bundle.read_manifest(Path(path)), sort_keys=True)

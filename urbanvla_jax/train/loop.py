@@ -30,6 +30,7 @@ from typing import Any
 
 import flax.linen as nn
 import jax
+import jax.numpy as jnp
 import numpy as np
 import optax
 from jax.sharding import AbstractMesh, AxisType, NamedSharding, PartitionSpec
@@ -200,20 +201,18 @@ def global_batch(batch: Batch, mesh) -> Batch:
 
 class MetricsWriter:
     """``metrics.jsonl`` rows and TensorBoard scalars under the workdir, written by process 0 only
-    (the metrics are global: every process computes the same values)."""
+    (the metrics are global: every process computes the same values).
 
-    def __init__(self, workdir: Path, resume_step: int):
+    The file is only appended to. ``continues``: it holds rows of an earlier invocation; the run
+    then logs its first step, whose row supersedes those of that step and later (``current_rows``)."""
+
+    def __init__(self, workdir: Path):
         self.path = workdir / "metrics.jsonl"
         self._file = self._tb = None
+        self.continues = False
         if not distributed.is_primary():
             return
-        if self.path.exists():
-            # A resumed run redoes the steps after its checkpoint: drop their old rows.
-            kept = [
-                line for line in self.path.read_text().splitlines()
-                if line.strip() and json.loads(line)["step"] <= resume_step
-            ]
-            self.path.write_text("".join(line + "\n" for line in kept))
+        self.continues = self.path.exists() and self.path.stat().st_size > 0
         self._file = self.path.open("a")
         from tensorboardX import SummaryWriter
 
@@ -235,10 +234,22 @@ class MetricsWriter:
             self._tb.close()
 
 
+def current_rows(rows: list[dict]) -> list[dict]:
+    """The rows of the run's current history: a row whose step does not follow the one before it
+    starts a later invocation (resumed from an earlier checkpoint, or from scratch), and supersedes
+    the rows of its step and later written before it."""
+    kept: list[dict] = []
+    for row in rows:
+        while kept and kept[-1]["step"] >= row["step"]:
+            kept.pop()
+        kept.append(row)
+    return kept
+
+
 def read_metrics(workdir: str | Path) -> list[dict]:
-    """Rows of ``<workdir>/metrics.jsonl``."""
+    """Rows of ``<workdir>/metrics.jsonl`` of the run's current history (``current_rows``)."""
     path = Path(workdir) / "metrics.jsonl"
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return current_rows([json.loads(line) for line in path.read_text().splitlines() if line.strip()])
 
 
 LOG_SCALE = ("loss", "trajectory_mse", "videoqa_ce", "semantic_ce", "geometry_mse")
@@ -301,22 +312,88 @@ def save_checkpoint(checkpointer: Checkpointer, task: Task, step: int, state, da
                       params=task.policy_params(state.params) if policy else None)
 
 
-def _check_policy_unchanged(checkpointer: Checkpointer, task: Task, workdir: Path) -> None:
-    """A resumed run must train the policy it started (model, inputs, tokenizer): what the config
-    does not pin, e.g. the contents of an ``init.llm`` tokenizer file, must not have changed."""
-    if task.policy is None:
-        return
-    try:
-        stored, step = checkpointer.latest_json("policy")
-    except ValueError:
-        return                                   # a run from before policies were saved
+def check_resume(checkpointer: Checkpointer, step: int, config_json: str, task: Task, workdir: Path) -> None:
+    """``ValueError`` when resuming checkpoint ``step`` would change the run: its config differs
+    beyond ``run_dir.RESUMABLE``, or it trained another policy (model, inputs, tokenizer: what the
+    config does not pin, e.g. the contents of an ``init.llm`` tokenizer file, must not have changed)."""
+    stored = checkpointer.read_json(step, "config")
+    changes = [] if stored is None else run_dir.config_changes(stored, json.loads(config_json))
+    if changes:
+        raise ValueError(
+            f"workdir {workdir}: resuming checkpoint {step} with another config ({'; '.join(changes)}); only "
+            f"{', '.join(run_dir.RESUMABLE)} may change on resume: use a new --workdir for a new run")
+    stored = None if task.policy is None else checkpointer.read_json(step, "policy")
+    if stored is None:
+        return                                   # no policy, or a run from before policies were saved
     now = json.loads(json.dumps(task.policy))          # as it reads back from the checkpoint
     if stored != now:
-        checkpointer.close()
         keys = sorted(k for k in stored if stored.get(k) != now.get(k))
         raise ValueError(f"workdir {workdir}: checkpoint {step} trained another policy (different: {', '.join(keys)}); "
                          "a file the run read at its start (a tokenizer, an init checkpoint) has changed: "
                          "restore it, or start a new --workdir")
+
+
+class SkippedStepsError(RuntimeError):
+    """A run's updates were dropped (non-finite loss, gradients or update) too many steps in a row."""
+
+
+def _with_skip_streak(step: Callable[[TrainState, Batch], tuple[TrainState, Metrics]]):
+    """``step`` that also maps the number of consecutive skipped steps before it to the number after it."""
+    def run(state: TrainState, batch: Batch, streak: jax.Array):
+        new, metrics = step(state, batch)
+        return new, metrics, jnp.where(new.skipped > state.skipped, streak + 1, 0)
+
+    return run
+
+
+class SkipWatch:
+    """The consecutive skipped steps of a run, against ``limit`` (``config.max_consecutive_skipped``).
+
+    ``observe`` checks the previous step's count (that step is done or nearly: the one just started is
+    not waited for); ``worth_saving`` checks the current one first. A check that finds ``limit``
+    skipped steps in a row raises ``SkippedStepsError`` (nothing is saved: the latest checkpoint stays
+    the latest). ``checkpoint`` is the step of the latest checkpoint (0: none).
+    """
+
+    def __init__(self, limit: int, checkpoint: int, skipped: int):
+        self.limit = limit
+        self.checkpoint, self._skipped_at_checkpoint = checkpoint, skipped
+        self._pending: tuple[int, jax.Array] | None = None
+
+    def observe(self, step: int, streak: jax.Array) -> None:
+        if self._pending is not None:
+            self._check(*self._pending)
+        self._pending = (step, streak)
+
+    def _check(self, step: int, streak: jax.Array) -> None:
+        count = int(jax.device_get(streak))
+        if count >= self.limit:
+            self._stop(f"steps {step - count + 1}-{step}: {count} steps in a row were skipped (config."
+                       f"max_consecutive_skipped is {self.limit})")
+
+    def _stop(self, what: str) -> None:
+        latest = f"checkpoint {self.checkpoint} stays the latest" if self.checkpoint else "no checkpoint was written"
+        raise SkippedStepsError(
+            f"{what}: their loss, gradients or update were not finite, so the params were not updated; stopping, "
+            f"{latest}. Check optimizer.learning_rate, model.dtype and the data before training again")
+
+    def worth_saving(self, step: int, state: TrainState, *, final: bool) -> bool:
+        """Whether ``state`` (at ``step``) is worth a checkpoint: some step since the latest checkpoint
+        updated its params (else it holds that checkpoint's params, or the initial ones). Raises when
+        the current step ends ``limit`` skipped steps in a row, or ends the run (``final``) with no step
+        of it ever updating the params."""
+        if self._pending is not None:
+            self._check(*self._pending)
+            self._pending = None
+        skipped = int(jax.device_get(state.skipped))
+        if final and skipped == int(jax.device_get(state.step)):
+            self._stop(f"steps 1-{step}: every step of the run was skipped")
+        if skipped - self._skipped_at_checkpoint == step - self.checkpoint:
+            log.warning("step %d: every step since %s was skipped: not saved", step,
+                        f"checkpoint {self.checkpoint}" if self.checkpoint else "the start")
+            return False
+        self.checkpoint, self._skipped_at_checkpoint = step, skipped
+        return True
 
 
 def train(
@@ -328,10 +405,15 @@ def train(
     progress: bool = True,
     devices: list | None = None,
     disconnect: bool = True,
+    restart_after_damage: bool = False,
 ) -> dict:
     """Runs (or resumes) ``config.steps`` steps of ``task`` in ``workdir``.
 
-    ``devices`` restricts the mesh to these devices (default: all).
+    ``devices`` restricts the mesh to these devices (default: all). A workdir whose checkpoints
+    were all moved aside as damaged (``runs.checkpointer``) is refused until ``restart_after_damage``
+    trains it from step 0 (``--restart-after-damage``). ``config.max_consecutive_skipped`` skipped
+    steps in a row stop the run with a ``SkippedStepsError``; no checkpoint is written of a state that
+    only skipped steps since the previous one.
 
     Returns ``{"step", "last_metrics", "stopped_by", "evaluation"}``. With ``evaluate``
     (called on the workdir after the final checkpoint when ``config.eval.at_end``), its
@@ -358,7 +440,8 @@ def train(
         workdir.mkdir(parents=True, exist_ok=True)
     distributed.barrier("workdir")
     with run_dir.RunLock(workdir) if primary else contextlib.nullcontext():
-        result = _train(config, workdir, task, progress=progress and primary, devices=devices)
+        result = _train(config, workdir, task, progress=progress and primary, devices=devices,
+                        restart_after_damage=restart_after_damage)
     if jax.process_count() > 1:
         if disconnect:
             jax.distributed.shutdown()
@@ -390,21 +473,19 @@ def _child_evaluation(workdir: Path) -> dict:
     return json.loads(out.read_text())
 
 
-def _train(config, workdir: Path, task: Task, *, progress: bool, devices) -> dict:
+def _train(config, workdir: Path, task: Task, *, progress: bool, devices, restart_after_damage: bool) -> dict:
     from tqdm import tqdm
 
     config_json = config_lib.to_json(config)
     mesh = mesh_lib.make_mesh(dict(config.mesh), devices)
     checkpointer = Checkpointer(workdir, keep=config.keep_checkpoints)
-    if checkpointer.steps():
-        stored, step = checkpointer.latest_json("config")
-        changes = run_dir.config_changes(stored, json.loads(config_json))
-        if changes:
-            checkpointer.close()
-            raise ValueError(
-                f"workdir {workdir}: resuming checkpoint {step} with another config ({'; '.join(changes)}); only "
-                f"{', '.join(run_dir.RESUMABLE)} may change on resume: use a new --workdir for a new run")
-        _check_policy_unchanged(checkpointer, task, workdir)
+    try:
+        resumed = checkpointer.newest_verified(restart_after_damage=restart_after_damage)
+        if resumed is not None:
+            check_resume(checkpointer, resumed, config_json, task, workdir)
+    except ValueError:
+        checkpointer.close()
+        raise
     if distributed.is_primary():
         run_dir.mark(workdir)
         checkpointer.write_config(config_json)
@@ -415,7 +496,13 @@ def _train(config, workdir: Path, task: Task, *, progress: bool, devices) -> dic
     validate = task.make_validation() if task.make_validation and task.validate_every else None
     with mesh_lib.use_mesh(mesh):
         init, shardings, abstract = create_state(task, mesh, jax.random.key(config.seed))
-        restored = checkpointer.restore(abstract, data)
+        try:
+            restored = checkpointer.restore(abstract, data, restart_after_damage=restart_after_damage)
+            if restored is not None and restored[1] != resumed:          # a newer one did not read
+                check_resume(checkpointer, restored[1], config_json, task, workdir)
+        except ValueError:
+            checkpointer.close()
+            raise
         if restored is None:
             state, start = init(jax.random.key(config.seed)), 0
             if task.warm_start is not None:
@@ -423,8 +510,11 @@ def _train(config, workdir: Path, task: Task, *, progress: bool, devices) -> dic
         else:
             state, start = restored
             log.warning("resuming from %s at step %d", checkpointer.directory / str(start), start)
+        replicated = mesh_lib.replicated(mesh)
         step_fn = None
-        writer = MetricsWriter(workdir, start)
+        streak = jax.jit(lambda: jnp.zeros((), jnp.int32), out_shardings=replicated)()
+        watch = SkipWatch(int(config.max_consecutive_skipped), start, int(jax.device_get(state.skipped)))
+        writer = MetricsWriter(workdir)
         last: dict[str, float] = {}
         stopped_by = None
         bar = tqdm(total=total, initial=start, unit="step", disable=not progress, dynamic_ncols=True)
@@ -434,26 +524,31 @@ def _train(config, workdir: Path, task: Task, *, progress: bool, devices) -> dic
                     batch = global_batch(next(data), mesh)
                     if step_fn is None:
                         step_fn = jax.jit(
-                            task.step,
-                            in_shardings=(shardings, jax.tree.map(lambda x: x.sharding, batch)),
-                            out_shardings=(shardings, mesh_lib.replicated(mesh)),
+                            _with_skip_streak(task.step),
+                            in_shardings=(shardings, jax.tree.map(lambda x: x.sharding, batch), replicated),
+                            out_shardings=(shardings, replicated, replicated),
                             donate_argnums=0,
                         )
-                    state, metrics = step_fn(state, batch)
+                    state, metrics, streak = step_fn(state, batch, streak)
+                    watch.observe(step, streak)
                     done = step == total or stop.requested is not None
                     validated = validate is not None and (step % task.validate_every == 0 or done)
-                    if step % config.log_every == 0 or done or validated:
+                    first = step == start + 1 and writer.continues
+                    if step % config.log_every == 0 or done or validated or first:
                         last = {k: float(v) for k, v in jax.device_get(metrics).items()}
                         if validated:
                             last.update(validate(state.params))
                         writer.write(step, last)
                         bar.set_postfix(loss=f"{last['loss']:.4g}", refresh=False)
                     bar.update(1)
-                    if step % config.checkpoint_every == 0 or done:
+                    saved = ((step % config.checkpoint_every == 0 or done)
+                             and watch.worth_saving(step, state, final=step == total))
+                    if saved:
                         save_checkpoint(checkpointer, task, step, state, data, config_json)
                     if stop.requested is not None:
                         stopped_by = stop.requested
-                        log.warning("%s: saved checkpoint %d, stopping", stopped_by, step)
+                        log.warning("%s: %s, stopping", stopped_by,
+                                    f"saved checkpoint {step}" if saved else "nothing saved")
                         break
         finally:
             bar.close()

@@ -134,7 +134,7 @@ def make_optimizer(config, total_steps: int) -> optax.GradientTransformation:
 def apply_gradients(
     state: TrainState, grads, loss: jax.Array, tx: optax.GradientTransformation
 ) -> tuple[TrainState, dict[str, jax.Array]]:
-    """One optimizer update, dropped entirely when ``loss`` or ``grads`` are non-finite.
+    """One optimizer update, dropped entirely when ``loss``, ``grads`` or the update are non-finite.
 
     A dropped update leaves params and optimizer state bit-identical (so the learning
     rate schedule does not advance either); ``state.step`` counts every step and
@@ -145,12 +145,14 @@ def apply_gradients(
     The gradients count as finite when their global norm is: a NaN or inf anywhere makes the
     norm NaN or inf, and so does a norm beyond float32's range (~1.8e19), which clipping could
     not use either. One norm, computed for the metric anyway, instead of a finiteness
-    reduction per leaf, which doubled XLA:CPU's compile time of the update.
+    reduction per leaf, which doubled XLA:CPU's compile time of the update. The update is checked
+    the same way (by its norm), so that finite gradients scaled by a non-finite learning rate do
+    not reach the params either.
     """
     updates, new_opt_state = tx.update(grads, state.opt_state, state.params)
     new_params = optax.apply_updates(state.params, updates)
-    grad_norm = optax.tree.norm(grads)
-    finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+    grad_norm, update_norm = optax.tree.norm(grads), optax.tree.norm(updates)
+    finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm) & jnp.isfinite(update_norm)
     keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, old)  # noqa: E731
     params = keep(new_params, state.params)
     new_state = state.replace(
@@ -161,7 +163,7 @@ def apply_gradients(
     )
     metrics = {
         "grad_norm": grad_norm,
-        "update_norm": jnp.where(finite, optax.tree.norm(updates), 0.0),
+        "update_norm": jnp.where(finite, update_norm, 0.0),
         "param_norm": optax.tree.norm(params),
         "skipped": new_state.skipped,
     }
