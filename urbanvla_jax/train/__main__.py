@@ -3,14 +3,16 @@
     python -m urbanvla_jax.train --config configs/sft.py[:tiny|small|navfom7b] \
         [--workdir DIR] [--config.key=value ...] [--dry-run [--devices N]]
 
-The workdir defaults to ``runs/<config.name>``. A workdir holding checkpoints resumes.
+The workdir defaults to ``runs/<config.name>``. A workdir holding checkpoints resumes; one whose
+checkpoints were all moved aside as damaged trains again from step 0 only with ``--restart-after-damage``.
 ``config.task`` picks the job (``loop.TASK_MODULES``): ``sft`` (``urbanvla_jax.train.sft``),
 ``rft`` (``urbanvla_jax.train.rft``) or ``perception`` (``urbanvla_jax.train.perception``).
 Every config value is checked (``config.validate``) before anything is written.
 
-Exit status: 0 when the run finished its steps; 2 for a bad argument or config value; 128 + the
-signal's number (130 for SIGINT, 143 for SIGTERM) when a signal stopped it after its checkpoint
-was saved, so that a script can tell a finished run from an interrupted one.
+Exit status: 0 when the run finished its steps; 2 for a bad argument or config value; 1 for a run
+that failed (e.g. ``max_consecutive_skipped`` non-finite steps in a row); 128 + the signal's number
+(130 for SIGINT, 143 for SIGTERM) when a signal stopped it after its checkpoint was saved, so that
+a script can tell a finished run from an interrupted one.
 """
 from __future__ import annotations
 
@@ -25,6 +27,7 @@ from pathlib import Path
 import jax
 
 from urbanvla_jax.parallel.distributed import maybe_initialize
+from urbanvla_jax.runs.checkpointer import RESTART_FLAG
 from urbanvla_jax.train import config as config_lib
 from urbanvla_jax.train import loop
 
@@ -47,6 +50,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--mfu", type=float, default=0.4, help="with --accelerator: model FLOP utilisation assumed")
     parser.add_argument("--no-progress", action="store_true",
                         help="no progress bars (training, dataset collection, evaluation)")
+    parser.add_argument(RESTART_FLAG, action="store_true",
+                        help="train from step 0 a workdir whose checkpoints were all moved to checkpoints_damaged/ "
+                        "(refused without it, on every invocation; they stay there)")
     return parser
 
 
@@ -89,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     result = loop.train(
         config, workdir, task,
         evaluate=module.make_evaluation(config, progress=not args.no_progress),
-        progress=not args.no_progress,
+        progress=not args.no_progress, restart_after_damage=args.restart_after_damage,
     )
     print(json.dumps({"workdir": str(workdir), **result}, indent=2))
     if result["stopped_by"] is not None:

@@ -177,9 +177,9 @@ def from_json(text: str) -> ml_collections.ConfigDict:
 # Run-level values checked before anything is loaded, compiled or written (``validate``). A key
 # absent from a config (another task's, or an older run's) is not checked.
 POSITIVE_INTEGERS = ("steps", "batch_size", "log_every", "checkpoint_every", "keep_checkpoints",
-                     "data.max_tokens", "data.frame_stride", "data.videoqa_max_tokens", "data.scenes",
-                     "data.frames_per_group", "eval.episodes", "eval.batch", "eval.open_loop.episodes",
-                     "eval.open_loop.max_samples")
+                     "max_consecutive_skipped", "data.max_tokens", "data.frame_stride", "data.videoqa_max_tokens",
+                     "data.scenes", "data.frames_per_group", "eval.episodes", "eval.batch",
+                     "eval.open_loop.episodes", "eval.open_loop.max_samples")
 NON_NEGATIVE_INTEGERS = ("seed", "optimizer.warmup_steps", "model.llm_layers", "model.vision_layers",
                          "data.videoqa_episodes", "data.collect_seed", "data.max_steps", "data.read_threads",
                          "data.prefetch_buffer", "data.scene_seed", "data.socialnav_every", "data.rft.expert",
