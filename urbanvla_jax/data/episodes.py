@@ -37,6 +37,8 @@ import msgpack
 import numpy as np
 from array_record.python.array_record_module import ArrayRecordReader, ArrayRecordWriter
 
+from urbanvla_jax.file_modes import umask
+
 SCHEMA_VERSION = 1
 MANIFEST = "manifest.json"
 ROUTES = "routes.json"
@@ -271,13 +273,6 @@ class DatasetInfo:
                    decision_dt_s=float(d["decision_dt_s"]), num_waypoints=int(d["num_waypoints"]),
                    image_codec=d["image_codec"], reward_weights=dict(d["reward_weights"]),
                    attributes=dict(d.get("attributes", {})))
-
-
-def umask() -> int:
-    """The process's umask (read by setting and restoring it)."""
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
 
 
 def _as_created(path: str) -> None:

@@ -23,6 +23,7 @@ from array_record.python.array_record_module import ArrayRecordReader
 from urbanvla_jax import geometry
 from urbanvla_jax.data import collect, video
 from urbanvla_jax.data import episodes as E
+from urbanvla_jax.file_modes import umask
 from urbanvla_jax.policy.transforms import pad_tokens, resize_images
 from urbanvla_jax.route import corners as corners_lib
 from urbanvla_jax.text import chat
@@ -377,7 +378,7 @@ def write_videoqa(root: str, examples: Sequence[VideoQAExample], *, source: str,
                     "max_frames": max((len(ex.frames) for ex in examples), default=0),
                     "answer_distribution": answer_distribution(examples), "attributes": dict(attributes or {})}
         E.atomic_write_json(os.path.join(staging, E.MANIFEST), manifest)
-        os.chmod(staging, 0o777 & ~E.umask())
+        os.chmod(staging, 0o777 & ~umask())
         _move_into_place(staging, root)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)

@@ -34,6 +34,7 @@ from scipy.spatial.transform import Rotation
 from urbanvla_jax import geometry
 from urbanvla_jax.data import episodes as E
 from urbanvla_jax.data import video
+from urbanvla_jax.file_modes import umask
 from urbanvla_jax.route import htl
 
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mkv", ".webm", ".mov")
@@ -224,7 +225,7 @@ def ingest(clips: list[tuple[str, str]], out: str, config: WebVideoConfig = WebV
         if index == 0:
             raise ValueError(f"clips: none of the {len(clips)} clips could be ingested: {skipped[:3]}")
         manifest = writer.finalize(expected_episodes=index, statistics_fn=lambda _: {"skipped_clips": len(skipped)})
-        os.chmod(staging, 0o777 & ~E.umask())
+        os.chmod(staging, 0o777 & ~umask())
         if os.path.isdir(out) and os.listdir(out):
             replaced = f"{out}.replaced-{os.getpid()}"
             os.replace(out, replaced)

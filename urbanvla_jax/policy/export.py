@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from safetensors.numpy import save_file
 
-from urbanvla_jax.data.episodes import umask
+from urbanvla_jax.file_modes import umask
 from urbanvla_jax.models import presets
 from urbanvla_jax.policy import bundle as bundle_lib
 from urbanvla_jax.policy.checkpoint import CheckpointPolicy, PolicyRecord, abstract_params, make_act
