@@ -82,9 +82,9 @@ class Rollout:
         invalid_actions (count)."""
         s, p = self.state, self.params
         steps = int(s.t[b])
-        contacts = np.stack(self._contacts, 1)[b] if self._contacts else np.zeros((0, 4), bool)
-        clearance = np.stack(self._clearance, 1)[b] if self._clearance else np.zeros((0,), np.float32)
-        invalid = np.stack(self._invalid, 1)[b] if self._invalid else np.zeros((0,), bool)
+        contacts = np.stack([c[b] for c in self._contacts]) if self._contacts else np.zeros((0, 4), bool)
+        clearance = np.stack([c[b] for c in self._clearance]) if self._clearance else np.zeros((0,), np.float32)
+        invalid = np.stack([v[b] for v in self._invalid]) if self._invalid else np.zeros((0,), bool)
         completion = float(s.progress_m[b] / p.reference_length_m[b])
         out_of_corridor = bool(s.out_of_corridor[b])
         return dict(
