@@ -249,6 +249,8 @@ class DriftingExpertPolicy:
 
     def __call__(self, observation: env_lib.Observation) -> np.ndarray:
         self.expert_plan = self.expert(observation)
+        if not self.drifting.any():
+            return self.expert_plan
         followed = np.asarray(self.follower(observation), np.float32)
         return np.where(self.drifting[:, None, None], followed, self.expert_plan)
 
