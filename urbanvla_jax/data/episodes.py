@@ -7,6 +7,8 @@ Layout of a dataset directory::
                                      episode: its reference and nav-app routes and its driven path
     shards/episode_000012.array_record   the steps of episode 12, in order
     shards/episode_000012.json           per-episode side file (routes, length, episode info)
+    shards/.partial-episode_000013/      an episode being written step by step (``EpisodeStream``),
+                                         not part of the dataset until committed
 
 A shard and its side file are each written to a temporary name and renamed; the shard is the
 commit marker, so an interrupted writer leaves either a whole episode or nothing. The manifest
@@ -27,6 +29,7 @@ import dataclasses
 import json
 import math
 import os
+import shutil
 import struct
 import tempfile
 import zlib
@@ -45,6 +48,7 @@ ROUTES = "routes.json"
 SHARDS = "shards"
 IMAGE_CODECS = ("png", "jpeg", "raw")
 SOURCES = ("sim", "web", "teleop")
+PARTIAL_PREFIX = ".partial-"  # an EpisodeStream's folder of written, not yet committed steps
 DRIVEN = "driven"  # route kind of an episode's driven path, added by DatasetWriter.finalize
 DEFAULT_REWARD_WEIGHTS = {"completion": 0.5, "collision": 1.0, "deviation": 1.0}
 
@@ -366,6 +370,20 @@ class DatasetWriter:
         if os.path.exists(path):
             os.remove(path)
 
+    def check_step(self, t: int, step: StepRecord, route_ids) -> None:
+        """ValueError naming ``steps[t]`` when its route ids are not among ``route_ids``, or its
+        cameras or trajectories do not have the dataset's shapes."""
+        for rid in (step.reference_route_id, step.nav_route_id):
+            if rid not in route_ids:
+                raise ValueError(f"steps[{t}]: route id {rid!r} not among routes {sorted(route_ids)}")
+        if np.shape(step.images)[0] != len(self.info.cameras):
+            raise ValueError(f"steps[{t}].images: expected {len(self.info.cameras)} cameras, "
+                             f"got {np.shape(step.images)[0]}")
+        for name in ("action", "expert_trajectory"):
+            if np.shape(getattr(step, name)) != (self.info.num_waypoints, 3):
+                raise ValueError(f"steps[{t}].{name}: expected shape ({self.info.num_waypoints}, 3), "
+                                 f"got {np.shape(getattr(step, name))}")
+
     def write_episode(self, index: int, steps: Sequence[StepRecord], routes: Mapping[str, Any],
                       meta: Mapping[str, Any] | None = None) -> None:
         """Commit one episode: `steps` in order, `routes` {route_id: (M, 2) world polyline}.
@@ -375,21 +393,37 @@ class DatasetWriter:
         if not steps:
             raise ValueError(f"steps: episode {index} has no steps")
         routes_json = {str(k): _finite_route(k, v) for k, v in routes.items()}
-        num_cameras = len(self.info.cameras)
         for t, step in enumerate(steps):
-            for rid in (step.reference_route_id, step.nav_route_id):
-                if rid not in routes_json:
-                    raise ValueError(f"steps[{t}]: route id {rid!r} not among routes {sorted(routes_json)}")
-            if np.shape(step.images)[0] != num_cameras:
-                raise ValueError(f"steps[{t}].images: expected {num_cameras} cameras, got {np.shape(step.images)[0]}")
-            for name in ("action", "expert_trajectory"):
-                if np.shape(getattr(step, name)) != (self.info.num_waypoints, 3):
-                    raise ValueError(f"steps[{t}].{name}: expected shape ({self.info.num_waypoints}, 3), "
-                                     f"got {np.shape(getattr(step, name))}")
-        side = {"index": int(index), "num_steps": len(steps), "routes": routes_json, "meta": dict(meta or {})}
+            self.check_step(t, step, routes_json)
+        self._commit(index, [encode_step(step, episode=index, index=t, codec=self.info.image_codec)
+                             for t, step in enumerate(steps)], routes_json, meta)
+
+    def _commit(self, index: int, records: Sequence[bytes], routes_json: dict, meta: Mapping[str, Any] | None):
+        side = {"index": int(index), "num_steps": len(records), "routes": routes_json, "meta": dict(meta or {})}
         atomic_write_json(self.side_path(index), side)
-        atomic_write_records(self.shard_path(index), (
-            encode_step(step, episode=index, index=t, codec=self.info.image_codec) for t, step in enumerate(steps)))
+        atomic_write_records(self.shard_path(index), iter(records))
+
+    def partial_path(self, index: int) -> str:
+        """The folder an ``EpisodeStream`` keeps episode ``index``'s steps in until it commits."""
+        return os.path.join(self.root, SHARDS, PARTIAL_PREFIX + episode_stem(index))
+
+    def stream(self, index: int, routes: Mapping[str, Any]) -> EpisodeStream:
+        """An ``EpisodeStream`` writing episode ``index`` (not yet committed) step by step."""
+        if self.has_episode(index) or os.path.exists(self.partial_path(index)):
+            raise ValueError(f"episode {index}: already in {self.root} (committed or partial)")
+        return EpisodeStream(self, index, routes)
+
+    def recover_partial(self) -> list[int]:
+        """Commits every episode a killed ``EpisodeStream`` left behind, up to its last written
+        step, as a truncated episode (meta ``truncated``, ``recovered``); returns their indices.
+        A folder with no step is removed."""
+        recovered = []
+        for name in sorted(os.listdir(os.path.join(self.root, SHARDS))):
+            if name.startswith(PARTIAL_PREFIX + "episode_"):
+                index = int(name[len(PARTIAL_PREFIX + "episode_"):])
+                if EpisodeStream.reopen(self, index).commit({"truncated": True, "recovered": True}):
+                    recovered.append(index)
+        return recovered
 
     def committed_episodes(self) -> list[int]:
         indices = []
@@ -439,6 +473,79 @@ class DatasetWriter:
             manifest["statistics"].update(statistics_fn(partial))
         atomic_write_json(os.path.join(self.root, MANIFEST), manifest)
         return manifest
+
+
+class EpisodeStream:
+    """One episode written step by step, so that an interrupted writer loses at most the step
+    it was writing: each ``append`` writes the step's record (and a JSON line of extras) into
+    the episode's partial folder, synced to disk; ``commit`` makes the episode's shard and side
+    file of them (as ``write_episode`` does, atomically) and removes the folder. Until then the
+    episode is not part of the dataset; ``DatasetWriter.recover_partial`` commits what a killed
+    writer left."""
+
+    STEP_SUFFIX = ".record"
+    EXTRAS = "extras.jsonl"
+
+    def __init__(self, writer: DatasetWriter, index: int, routes: Mapping[str, Any], *, _reopen: bool = False):
+        self.writer, self.index = writer, int(index)
+        self.folder = writer.partial_path(index)
+        if _reopen:
+            self.routes = load_json(os.path.join(self.folder, ROUTES), "partial episode routes")
+            self.num_steps = len([n for n in os.listdir(self.folder) if n.endswith(self.STEP_SUFFIX)])
+            return
+        self.routes = {str(k): _finite_route(k, v) for k, v in routes.items()}
+        self.num_steps = 0
+        os.makedirs(self.folder)
+        atomic_write_json(os.path.join(self.folder, ROUTES), self.routes)
+
+    @classmethod
+    def reopen(cls, writer: DatasetWriter, index: int) -> EpisodeStream:
+        """The stream of a partial folder left on disk."""
+        return cls(writer, index, {}, _reopen=True)
+
+    def _step_path(self, t: int) -> str:
+        return os.path.join(self.folder, f"step_{t:06d}{self.STEP_SUFFIX}")
+
+    def append(self, step: StepRecord, extras: Mapping[str, Any] | None = None) -> None:
+        """Writes the next step (checked as ``write_episode`` checks them) and its JSON ``extras``
+        (kept per step in the side file's meta, under ``steps``)."""
+        t = self.num_steps
+        self.writer.check_step(t, step, self.routes)
+        record = encode_step(step, episode=self.index, index=t, codec=self.writer.info.image_codec)
+        line = json.dumps(dict(extras or {}), allow_nan=False)
+        with open(os.path.join(self.folder, self.EXTRAS), "a") as f:
+            f.write(line + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        _atomic_write_bytes(self._step_path(t), record)
+        self.num_steps += 1
+
+    def _extras(self) -> list[dict]:
+        path = os.path.join(self.folder, self.EXTRAS)
+        if not os.path.exists(path):
+            return []
+        lines = []
+        with open(path) as f:
+            for line in f:
+                try:
+                    lines.append(json.loads(line))
+                except json.JSONDecodeError:
+                    break                          # a line cut by a kill: the steps after it are lost too
+        return lines
+
+    def commit(self, meta: Mapping[str, Any] | None = None) -> bool:
+        """Commits the written steps as the episode (``meta`` beside the per-step extras) and
+        removes the partial folder; False (and nothing committed) when no step was written."""
+        extras = self._extras()
+        steps = min(self.num_steps, len(extras))
+        records = []
+        for t in range(steps):
+            with open(self._step_path(t), "rb") as f:
+                records.append(f.read())
+        if records:
+            self.writer._commit(self.index, records, self.routes, {**dict(meta or {}), "steps": extras[:steps]})
+        shutil.rmtree(self.folder)
+        return bool(records)
 
 
 # ----------------------------------------------------------------------------- reading

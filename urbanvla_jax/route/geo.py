@@ -212,6 +212,21 @@ def parse_fix(sentence: str) -> Fix | None:
     return None
 
 
+def parse_heading(sentence: str) -> float | None:
+    """The true heading (degrees clockwise from north) of an HDT sentence (a compass or a dual-
+    antenna receiver); None for other sentences, an empty heading, or a bad checksum."""
+    try:
+        message = pynmea2.parse(sentence.strip(), check=True)
+    except (pynmea2.ParseError, ValueError, AttributeError):
+        return None
+    if not isinstance(message, pynmea2.types.talker.HDT) or message.heading in (None, ""):
+        return None
+    try:
+        return float(message.heading)
+    except ValueError:
+        return None
+
+
 def course_to_yaw(course_deg: float) -> float:
     """ENU yaw (radians CCW from east, wrapped to (-pi, pi]) of a course over ground (degrees CW from north)."""
     yaw = math.pi / 2 - math.radians(course_deg)

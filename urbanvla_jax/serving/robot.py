@@ -1,122 +1,97 @@
 """``python -m urbanvla_jax.deploy``: the robot's side of remote driving, one decision every 0.5 s.
 
-    python -m urbanvla_jax.deploy --server ws://GPU_HOST:8000 [--token T] \\
+    python -m urbanvla_jax.deploy --server ws://GPU_HOST:8000 [--token-file F | env URBANVLA_SERVE_TOKEN] \\
         --robot sim [--task pointnav] [--split test] [--route-noise app] [--seed 10000] [--episodes 1]
     python -m urbanvla_jax.deploy --server ws://GPU_HOST:8000 --robot cameras \\
-        --cameras 0,1,2,3 --gnss /dev/ttyUSB0 --route route.gpx [--origin LAT,LON[,ALT]]
+        --cameras 0,1,2,3 --gnss /dev/ttyUSB0 --route route.gpx [--origin LAT,LON[,ALT]] \\
+        [--actuator NAME [--actuator-option KEY=VALUE ...]] [--camera-fov 90] [--heading DEG]
     common: [--gnss NMEA_LOG] [--route route.gpx|route.geojson] [--dry-run] [--record DIR]
             [--rate-hz 2] [--max-step-m 1.5] [--max-decisions K] [--json OUT]
 
 Each decision: read the cameras (front, left, right, rear: OpenCV device indices, video files
 or RTSP URLs; or the simulator's renders with ``--robot sim``) and the GNSS pose (NMEA from a
-serial device or a log, WGS-84 -> the route's ENU frame, heading from the course over ground),
-send them with the route (a GPX or GeoJSON export of a map app; its turn instructions, when
-present, give the next-turn cue instead of corner detection) to the server, and hand the
-trajectory to the actuator. Safety first:
+serial device or a log, WGS-84 -> the route's ENU frame), send them with the route (a GPX or
+GeoJSON export of a map app; its turn instructions, when present, give the next-turn cue) and
+the frames' capture time to the server, and hand the checked, clipped trajectory to the actuator
+with an expiry of one decision plus ``--command-margin-s``.
 
-* a camera frame or GNSS fix older than one decision, no GNSS fix, or no server reply within one
-  decision -> a stop command (and the robot goes on trying; a server that comes back resumes it);
-* every trajectory is clipped to ``max_step_m`` (1.5 m, the step the policy was trained with);
-* ``--dry-run`` prints the commands and executes none.
+The robot stands still (a stop command, with its reason recorded) when:
 
-Actuators are pluggable (``Actuator``: ``command(trajectory)`` / ``stop(reason)``): a logging one and
-the simulator are built in. With ``--record DIR`` every decision (images, poses, route, trajectory,
-timings) is written in the episode format (``data.episodes``, source ``teleop``) with reward terms
-from the recorded route; ``SIGUSR1`` marks a contact at the current decision (the operator's flag).
+* a camera frame or the GNSS fix is older than one decision, or missing;
+* the heading is unknown (no motion yet, no HDT compass sentence, no ``--heading``);
+* the server cannot be reached, answers an error, or replies later than one decision after the
+  frames were captured (the reply is discarded and counted);
+* the trajectory is not (N, 3) finite numbers within ``safety.TrajectoryLimits``;
+* the operator took over (``SIGUSR2`` toggles it; ``SIGUSR1`` marks a contact);
+* the loop ends for any reason: the drive's end, an error, Ctrl-C or SIGTERM (exit 130 / 143).
+
+Without new commands an actuator stops by itself when the last one expires (``serving.actuators``).
+After a stall the loop skips the ticks it missed. ``--dry-run`` prints the commands and executes
+none. ``--record DIR`` writes each decision as it happens (``serving.recording``).
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
 import signal
-import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Protocol
 
-import cv2
 import jax
 import numpy as np
 
-from urbanvla_jax import geometry
 from urbanvla_jax.data import episodes as E
+from urbanvla_jax.keys import IMAGE_TIME_KEY, TURNS_KEY
+from urbanvla_jax.policy.transforms import resize_images
 from urbanvla_jax.route import geo
-from urbanvla_jax.serving.client import PolicyClient, ServerError
+from urbanvla_jax.serving import actuators as actuators_lib
+from urbanvla_jax.serving import recording, safety
+from urbanvla_jax.serving.client import PolicyClient, ServerError, read_token
+from urbanvla_jax.serving.recording import Decision, Recorder
+from urbanvla_jax.serving.sensors import NmeaGnss, OpenCVCamera, Reading, stack_frames
 from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import render as render_lib
 from urbanvla_jax.sim import rollout as rollout_lib
 
-CAMERA_NAMES = ("front", "left", "right", "rear")
+SIGNAL_EXIT = {signal.SIGINT: 130, signal.SIGTERM: 143}
 
 
-def clip_trajectory(trajectory: np.ndarray, max_step_m: float) -> np.ndarray:
-    """(N, 3) egocentric trajectory whose path (origin -> waypoints) is cut at ``max_step_m``
-    metres: the first waypoint beyond moves back along its segment to that length, later ones
-    onto it; yaws are kept."""
-    trajectory = np.asarray(trajectory, np.float64)
-    points = np.concatenate([np.zeros((1, 2)), trajectory[:, :2]])
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
-    if arc[-1] <= max_step_m:
-        return trajectory.astype(np.float32)
-    out = trajectory.copy()
-    k = int(np.searchsorted(arc, max_step_m, side="right"))       # waypoint k-1 is the first beyond
-    fraction = (max_step_m - arc[k - 1]) / max(arc[k] - arc[k - 1], 1e-12)
-    cut = points[k - 1] + fraction * (points[k] - points[k - 1])
-    out[k - 1:, :2] = cut
-    out[k:, 2] = out[k - 1, 2]
-    return out.astype(np.float32)
+class Interrupted(BaseException):
+    """SIGINT or SIGTERM arrived: the loop stops the robot, commits the recording and exits."""
 
-
-@dataclasses.dataclass
-class Reading:
-    """What the robot's sensors give for one decision (world frame: ENU metres, yaw radians)."""
-    images: np.ndarray | None          # (C, H, W, 3) uint8, or None when a camera gave nothing
-    image_stamps: np.ndarray           # (C,) seconds on the loop's clock
-    gnss_pose: np.ndarray | None       # (3,), or None without a fix
-    gnss_stamp: float
-    route: np.ndarray                  # (M, 2)
-    turns: list | None = None          # the app's turns (roadbook.Turn), or None
-
-
-class Actuator(Protocol):
-    def command(self, trajectory: np.ndarray) -> None:
-        """Execute (N, 3) egocentric waypoints (x, y metres, yaw radians), already clipped."""
-
-    def stop(self, reason: str) -> None:
-        """Stand still (brakes on) for this decision."""
-
-
-class LoggingActuator:
-    """Prints one JSON line per command (the ``--dry-run`` actuator)."""
-
-    def __init__(self, stream=None):
-        self.stream = stream
-
-    def command(self, trajectory: np.ndarray) -> None:
-        print(json.dumps({"command": np.round(trajectory, 3).tolist()}), file=self.stream or sys.stdout, flush=True)
-
-    def stop(self, reason: str) -> None:
-        print(json.dumps({"stop": reason}), file=self.stream or sys.stdout, flush=True)
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
 
 
 class SimRobot:
     """One simulator episode (a ``sim.rollout.Rollout`` of one) as a robot: its renders and GNSS
-    pose as sensors, ``command`` / ``stop`` (zero motion) step it, with the loop's clock advancing
-    one decision per step."""
+    pose as sensors and an actuator that holds the latest command (``stop``: stand still);
+    ``advance`` lets one decision pass, executing what it holds. ``events`` lists every command
+    and stop the loop gave it (tick, "command" / "stop", reason)."""
 
     def __init__(self, config: env_lib.EnvConfig, seed: int, num_waypoints: int = 8):
         self.config, self.seed, self.num_waypoints = config, int(seed), num_waypoints
         self.rollout = rollout_lib.Rollout(config, [seed])
         self.done = False
+        self.held = np.zeros((num_waypoints, 3), np.float32)
+        self.last: rollout_lib.Decision | None = None
+        self.events: list[tuple[int, str, str]] = []
 
     @property
     def obs(self) -> env_lib.Observation:
         """The current observation batch (of one)."""
         return self.rollout.obs
+
+    @property
+    def true_pose(self) -> np.ndarray:
+        """(3,) the robot's true world pose (x, y metres, yaw radians)."""
+        return np.asarray(self.rollout.obs.pose[0], np.float64)
 
     def read(self, now: float) -> Reading:
         o = jax.tree.map(lambda x: np.asarray(x[0]), self.rollout.obs)
@@ -125,226 +100,219 @@ class SimRobot:
                        gnss_pose=o.gnss_pose.astype(np.float64), gnss_stamp=now,
                        route=o.nav_route[:n].astype(np.float64))
 
-    def command(self, trajectory: np.ndarray) -> None:
-        self.done = bool(self.rollout.step(np.asarray(trajectory)[None]).done[0])
+    def command(self, trajectory: np.ndarray, valid_for_s: float) -> None:
+        del valid_for_s                       # the simulator advances one decision per command
+        self.held = np.asarray(trajectory, np.float32)
+        self.events.append((self.rollout.t, "command", ""))
 
     def stop(self, reason: str) -> None:
-        del reason
-        self.command(np.zeros((self.num_waypoints, 3), np.float32))      # a path under 5 cm: stand still
+        self.held = np.zeros((self.num_waypoints, 3), np.float32)     # a path under 5 cm: stand still
+        self.events.append((self.rollout.t, "stop", reason))
+
+    def advance(self) -> None:
+        """One decision passes: the simulator executes the held command."""
+        self.last = self.rollout.step(self.held[None])
+        self.done = bool(self.last.done[0])
+
+    def reward_terms(self) -> E.RewardTerms:
+        """The simulator's reward terms of the last decision (collisions from its contacts)."""
+        r = self.last.rewards
+        return E.RewardTerms(float(r["completion"][0]), bool(r["collision"][0] > 0), bool(r["deviation"][0] > 0))
 
     def record(self) -> dict:
         """The episode's outcome (``Rollout.outcome``), as ``evaluate.rollout`` gives it."""
         return self.rollout.outcome(0)
 
 
-class OpenCVCamera:
-    """One camera: an OpenCV device index, a video file or a stream URL, read in its own thread
-    (the newest frame and the loop-clock time it arrived). A video file plays at its frame rate,
-    as a camera would deliver it; at its end the frames age and the loop stops the robot."""
-
-    def __init__(self, source: str, clock):
-        self.source = source
-        self.capture = cv2.VideoCapture(int(source) if source.isdigit() else source)
-        if not self.capture.isOpened():
-            raise ValueError(f"cameras: cannot open {source!r}")
-        fps = self.capture.get(cv2.CAP_PROP_FPS) if Path(source).is_file() else 0.0
-        self.frame_period_s = 1.0 / fps if fps > 0 else 0.0
-        self.clock, self.frame, self.stamp = clock, None, -math.inf
-        self._lock, self._closed = threading.Lock(), threading.Event()
-        self._thread = threading.Thread(target=self._grab, daemon=True, name=f"camera-{source}")
-        self._thread.start()
-
-    def _grab(self) -> None:
-        while not self._closed.is_set():
-            ok, bgr = self.capture.read()
-            if not ok:
-                break
-            with self._lock:
-                self.frame, self.stamp = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), self.clock()
-            self._closed.wait(self.frame_period_s)
-        self.capture.release()
-
-    def close(self) -> None:
-        """Stops reading and releases the device or file."""
-        self._closed.set()
-        self._thread.join(5.0)
-
-    def latest(self) -> tuple[np.ndarray | None, float]:
-        with self._lock:
-            return self.frame, self.stamp
-
-
-class NmeaGnss:
-    """GNSS poses from NMEA sentences: a log file (replayed on the loop's clock from its first fix's
-    UTC time) or a serial device (read in a thread, stamped on arrival). Heading: the course over
-    ground of the latest RMC fix moving faster than ``min_speed_mps`` (else the previous one)."""
-
-    def __init__(self, path: str, origin: geo.Origin, clock, *, replay: bool, min_speed_mps: float = 0.3):
-        self.origin, self.clock, self.min_speed_mps = origin, clock, min_speed_mps
-        self.fixes: list[tuple[float, geo.Fix]] = []
-        self._lock = threading.Lock()
-        if replay:
-            fixes = [f for f in (geo.parse_fix(line) for line in Path(path).read_text(errors="replace").splitlines())
-                     if f]
-            if not fixes:
-                raise ValueError(f"gnss: no valid GGA / RMC fix in {path}")
-            start, t0 = clock(), fixes[0].time_s
-            self.fixes = [(start + (f.time_s - t0), f) for f in fixes]
-        else:
-            threading.Thread(target=self._read, args=(path,), daemon=True, name="gnss").start()
-
-    def _read(self, path: str) -> None:
-        with open(path, errors="replace") as stream:
-            for line in stream:
-                fix = geo.parse_fix(line)
-                if fix is not None:
-                    with self._lock:
-                        self.fixes.append((self.clock(), fix))
-
-    def latest(self, now: float) -> tuple[np.ndarray | None, float]:
-        """(pose (3,) ENU, its stamp) of the newest fix at ``now``; (None, -inf) before any."""
-        with self._lock:
-            seen = [(t, f) for t, f in self.fixes if t <= now + 1e-9]
-        if not seen:
-            return None, -math.inf
-        stamp, fix = seen[-1]
-        yaw = 0.0
-        for _, f in reversed(seen):
-            if f.course_deg is not None and (f.speed_mps or 0.0) >= self.min_speed_mps:
-                yaw = geo.course_to_yaw(f.course_deg)
-                break
-        xy = geo.to_enu(fix.lat_deg, fix.lon_deg, fix.alt_m, self.origin)
-        return np.array([xy[0], xy[1], yaw]), stamp
-
-
-@dataclasses.dataclass
-class Decision:
-    """One tick of the loop: the command sent (or the stop and its reason) and its timings."""
-    index: int
-    time_s: float
-    trajectory: np.ndarray | None
-    stop: str | None
-    round_trip_ms: float | None
-    server_timings_ms: dict | None
-
-
 class Driver:
-    """The robot loop of one drive: sensors -> safety checks -> server -> clipping -> actuator."""
+    """The robot loop of one drive: sensors -> safety checks -> server -> checks -> actuator.
 
-    def __init__(self, client: PolicyClient, actuator: Actuator, *, period_s: float = 0.5, max_step_m: float = 1.5,
-                 num_waypoints: int = 8, dry_run: bool = False, log: Actuator | None = None):
+    Args:
+      client: the server's client (``connect`` gives its metadata: image size, waypoints).
+      actuator: what executes commands (``serving.actuators.Actuator``).
+      period_s: the decision period; frames, fixes and replies older than it are refused.
+      max_step_m: trajectories are cut to this path length.
+      command_margin_s: a command stays valid for ``period_s`` plus this.
+      limits: what a trajectory may hold (``safety.TrajectoryLimits``).
+      dry_run: print the commands (``log``) and execute none.
+    """
+
+    def __init__(self, client: PolicyClient, actuator, *, period_s: float = 0.5, max_step_m: float = 1.5,
+                 command_margin_s: float = 0.25, limits: safety.TrajectoryLimits = safety.TrajectoryLimits(),
+                 dry_run: bool = False, log=None):
         self.client, self.actuator, self.period_s, self.max_step_m = client, actuator, period_s, max_step_m
-        self.num_waypoints, self.dry_run = num_waypoints, dry_run
-        self.log = log or (LoggingActuator() if dry_run else None)
+        self.command_margin_s, self.limits, self.dry_run = command_margin_s, limits, dry_run
+        self.log = log or (actuators_lib.LoggingActuator() if dry_run else None)
         self.decisions: list[Decision] = []
         self.contact_marks: set[int] = set()
+        self.takeover = False
 
     def mark_contact(self) -> None:
         """The operator's flag: a contact at the current decision (recorded as a collision)."""
         self.contact_marks.add(len(self.decisions))
 
-    def _halt(self, index, now, reason) -> Decision:
+    def toggle_takeover(self) -> None:
+        """The operator takes over (the robot is stopped and the loop commands nothing) or hands back."""
+        self.takeover = not self.takeover
+
+    def halt(self, reason: str) -> None:
+        """Stops the robot (only logs it on a dry run)."""
         for target in (self.log,) if self.dry_run else (self.actuator, self.log):
             if target is not None:
                 target.stop(reason)
-        return Decision(index, now, None, reason, None, None)
 
-    def step(self, reading: Reading, now: float) -> Decision:
-        index = len(self.decisions)
-        decision = self._decide(index, reading, now)
+    @property
+    def counts(self) -> dict:
+        """Decisions, stops, discarded late replies and missed ticks so far."""
+        return {"decisions": len(self.decisions), "stops": sum(d.stop is not None for d in self.decisions),
+                "late_replies": sum(d.late for d in self.decisions),
+                "missed_ticks": sum(d.missed_ticks for d in self.decisions)}
+
+    def step(self, reading: Reading, now: float, *, missed_ticks: int = 0) -> Decision:
+        decision = self._decide(len(self.decisions), reading, now, time.perf_counter())
+        decision.missed_ticks = missed_ticks
         self.decisions.append(decision)
         return decision
 
-    def _decide(self, index: int, reading: Reading, now: float) -> Decision:
+    def _stopped(self, index, now, reading, reason, **fields) -> Decision:
+        self.halt(reason)
+        return Decision(index, now, reading.capture_s, None, reason, **fields)
+
+    def _sensor_problem(self, reading: Reading, now: float) -> str | None:
         if reading.images is None:
-            return self._halt(index, now, "camera: no frame")
+            return "camera: no frame"
         ages = now - np.asarray(reading.image_stamps, np.float64)
         if np.any(ages > self.period_s):
             worst = int(np.argmax(ages))
-            return self._halt(index, now,
-                              f"camera {CAMERA_NAMES[worst] if worst < 4 else worst}: frame {ages[worst]:.2f} s old")
+            return f"camera {recording.camera_name(worst)}: frame {ages[worst]:.2f} s old"
         if reading.gnss_pose is None:
-            return self._halt(index, now, "gnss: no fix")
+            return "gnss: no fix"
         if now - reading.gnss_stamp > self.period_s:
-            return self._halt(index, now, f"gnss: fix {now - reading.gnss_stamp:.2f} s old")
-        observation = {"images": reading.images, "gnss_pose": reading.gnss_pose, "nav_route": reading.route,
-                       "nav_route_len": np.int32(len(reading.route))}
-        if reading.turns:
-            observation["turns"] = np.array([[*t.position_xy, 1.0 if t.direction == "left" else -1.0]
-                                             for t in reading.turns], np.float64)
-        start = time.perf_counter()
+            return f"gnss: fix {now - reading.gnss_stamp:.2f} s old"
+        if not np.isfinite(reading.gnss_pose[2]):
+            return "gnss: heading unknown (no motion, no HDT sentence, no --heading yet)"
+        return None
+
+    def _decide(self, index: int, reading: Reading, now: float, started: float) -> Decision:
+        if self.takeover:
+            if not (self.decisions and self.decisions[-1].takeover):
+                self.halt("operator: took over")
+            return Decision(index, now, reading.capture_s, None, None, takeover=True)
+        problem = self._sensor_problem(reading, now)
+        if problem is not None:
+            return self._stopped(index, now, reading, problem)
         try:
+            metadata = self.client.connect()
+            size = tuple(metadata["image_size"])
+            observation = {"images": resize_images(reading.images[None], size)[0], "gnss_pose": reading.gnss_pose,
+                           "nav_route": reading.route, "nav_route_len": np.int32(len(reading.route)),
+                           IMAGE_TIME_KEY: np.float64(reading.capture_s)}
+            if reading.turns:
+                observation[TURNS_KEY] = np.array(_turn_rows(reading.turns), np.float64)
+            asked = time.perf_counter()
             trajectory = self.client.infer(observation)
         except (ConnectionError, TimeoutError, ServerError) as e:
-            return self._halt(index, now, f"server: {e}")
-        round_trip = 1e3 * (time.perf_counter() - start)
-        trajectory = clip_trajectory(trajectory, self.max_step_m)
+            return self._stopped(index, now, reading, f"server: {e}")
+        answered = time.perf_counter()
+        round_trip = round(1e3 * (answered - asked), 3)
+        timings = self.client.last_timings
+        age = (now - reading.capture_s) + (answered - started)
+        if age > self.period_s:
+            return self._stopped(index, now, reading, f"server: reply {age:.2f} s after capture, over one decision "
+                                 f"({self.period_s:.2f} s): discarded", round_trip_ms=round_trip,
+                                 server_timings_ms=timings, late=True)
+        problem = safety.trajectory_problem(trajectory, int(metadata["num_waypoints"]), self.limits)
+        if problem is not None:
+            return self._stopped(index, now, reading, problem, round_trip_ms=round_trip, server_timings_ms=timings)
+        trajectory = safety.clip_trajectory(trajectory, self.max_step_m)
+        valid_for = self.period_s + self.command_margin_s
         if self.log is not None:
-            self.log.command(trajectory)
+            self.log.command(trajectory, valid_for)
         if not self.dry_run:
-            self.actuator.command(trajectory)
-        return Decision(index, now, trajectory, None, round_trip, self.client.last_timings)
+            self.actuator.command(trajectory, valid_for)
+        return Decision(index, now, reading.capture_s, trajectory, None, round_trip, timings)
 
 
-class Recorder:
-    """A drive as one episode of a ``teleop`` dataset (``data.episodes``): images, GNSS poses, the
-    route, the executed trajectory (zeros on a stop) as action and target, and reward terms from
-    the route: completion = progress along it / its length, deviation = beyond ``corridor_m`` of
-    it, collision = the operator's contact marks."""
+# ----------------------------------------------------------------------------- signals and the loop
 
-    def __init__(self, root: str, *, azimuths: Sequence[float], image_size: tuple[int, int], period_s: float,
-                 num_waypoints: int, corridor_m: float = 5.0):
-        cameras = tuple(E.CameraInfo(CAMERA_NAMES[i] if i < 4 else f"camera{i}", float(a), image_size[0],
-                                     image_size[1], 90.0) for i, a in enumerate(azimuths))
-        self.info = E.DatasetInfo(source="teleop", split="train", task="", cameras=cameras, decision_dt_s=period_s,
-                                  num_waypoints=num_waypoints, image_codec="png")
-        self.writer = E.DatasetWriter(root, self.info)
-        self.corridor_m, self.readings = corridor_m, []
+@contextlib.contextmanager
+def signals(driver: Driver):
+    """While driving (main thread only): SIGINT and SIGTERM raise ``Interrupted``, SIGUSR1 marks a
+    contact, SIGUSR2 toggles the operator's takeover; the previous handlers come back after."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
 
-    def add(self, reading: Reading, decision: Decision, true_pose: np.ndarray | None = None) -> None:
-        self.readings.append((reading, decision, true_pose))
+    def interrupt(signum, frame):
+        raise Interrupted(signum)
 
-    def finish(self, episode: int, contact_marks: set[int], meta: dict) -> None:
-        if not self.readings:
-            return
-        route = geometry.check_polyline(self.readings[0][0].route, "route")
-        arc = geometry.arc_length(route)
-        progress = []
-        for reading, _, pose in self.readings:
-            where = pose if pose is not None else reading.gnss_pose
-            progress.append(geometry.project(route, where[:2], arc) if where is not None else None)
-        steps, best = [], 0.0
-        n = self.info.num_waypoints
-        ref, nav = E.route_id(episode, "reference"), E.route_id(episode, "nav")
-        for t, (reading, decision, pose) in enumerate(self.readings):
-            here = progress[t]
-            after = progress[t + 1] if t + 1 < len(progress) else here
-            gain = 0.0 if after is None else max(float(after.arc_m) - best, 0.0)
-            best += gain
-            executed = decision.trajectory if decision.trajectory is not None else np.zeros((n, 3), np.float32)
-            gnss = reading.gnss_pose if reading.gnss_pose is not None else np.full(3, np.nan)
-            steps.append(E.StepRecord(
-                images=reading.images, pose=(pose if pose is not None else np.nan_to_num(gnss)).astype(np.float32),
-                gnss_pose=np.nan_to_num(gnss).astype(np.float32), reference_route_id=ref, nav_route_id=nav,
-                action=executed, expert_trajectory=executed,
-                reward_terms=E.RewardTerms(gain / max(float(arc[-1]), 1e-6), t in contact_marks,
-                                           bool(here is not None and abs(float(here.lateral_m)) > self.corridor_m)),
-                done=t == len(self.readings) - 1, time_s=decision.time_s - self.readings[0][1].time_s))
-        self.writer.write_episode(episode, steps, {ref: route, nav: route}, meta)
-        self.readings = []
+    handlers = {signal.SIGINT: interrupt, signal.SIGTERM: interrupt,
+                signal.SIGUSR1: lambda *_: driver.mark_contact(), signal.SIGUSR2: lambda *_: driver.toggle_takeover()}
+    previous = {s: signal.signal(s, h) for s, h in handlers.items()}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
 
-    def close(self) -> dict:
-        return self.writer.finalize()
+
+@dataclasses.dataclass
+class Clock:
+    """The loop's time: ``now()`` seconds and ``wait_until(t)``. The default is the wall clock
+    (``time.monotonic``); a simulated robot's clock only moves when it waits."""
+    now: Callable[[], float] = time.monotonic
+    wait_until: Callable[[float], None] = lambda t: time.sleep(max(t - time.monotonic(), 0.0))
+
+
+class SimClock:
+    """Simulated time: starts at 0 and jumps to each tick (a simulator waits for nobody)."""
+
+    def __init__(self):
+        self.t = 0.0
+
+    def now(self) -> float:
+        return self.t
+
+    def wait_until(self, t: float) -> None:
+        self.t = max(self.t, t)
+
+
+def drive(driver: Driver, read: Callable[[float], Reading], clock, *, max_decisions: int,
+          finished: Callable[[], bool] = lambda: False, after: Callable[[Reading, Decision], None] = lambda r, d: None,
+          ) -> str:
+    """Runs decisions on the ``clock``'s ticks until ``finished()`` or ``max_decisions`` (0: no
+    limit), skipping missed ticks; ``after(reading, decision)`` follows each. Whatever ends it
+    (the end, an exception, ``Interrupted``), the robot is stopped first. Returns how it ended."""
+    tick, missed, reason = clock.now(), 0, "interrupted"
+    try:
+        with signals(driver):
+            while not finished():
+                if max_decisions and len(driver.decisions) >= max_decisions:
+                    reason = "max_decisions"
+                    break
+                reading = read(tick)
+                decision = driver.step(reading, clock.now(), missed_ticks=missed)
+                after(reading, decision)
+                tick, missed = safety.next_tick(tick, clock.now(), driver.period_s)
+                clock.wait_until(tick)
+            else:
+                reason = "finished"
+    except Interrupted as e:
+        reason = f"signal: {e}"
+        raise
+    except Exception as e:
+        reason = f"error: {type(e).__name__}: {e}"
+        raise
+    finally:
+        driver.halt(f"exit: {reason}")
+    return reason
 
 
 # ----------------------------------------------------------------------------- command line
 
-def _connect(args, timeout_s: float) -> PolicyClient:
-    return PolicyClient(args.server, token=args.token, timeout_s=timeout_s)
-
-
-def drive_sim(args, client: PolicyClient) -> list[dict]:
-    """``--robot sim``: ``--episodes`` episodes from ``--seed``, each one robot; raw records."""
+def drive_sim(args, client: PolicyClient, records: list[dict]) -> None:
+    """``--robot sim``: ``--episodes`` episodes from ``--seed``, each one robot; appends each
+    episode's outcome to ``records`` as it ends (an interrupted one too)."""
     camera = render_lib.CameraConfig(height=args.image_size, width=args.image_size)
     config = env_lib.EnvConfig(task=args.task, split=args.split, route_noise=args.route_noise, camera=camera)
     period = 1.0 / args.rate_hz
@@ -354,77 +322,145 @@ def drive_sim(args, client: PolicyClient) -> list[dict]:
         origin = _origin(args, geo_route)
         route = geo_route.enu(origin)
         if args.gnss:
-            gnss = NmeaGnss(args.gnss, origin, lambda: 0.0, replay=True)
-    records = []
-    recorder = _recorder(args, client, period)
-    for episode, seed in enumerate(range(args.seed, args.seed + args.episodes)):
-        robot = SimRobot(config, seed, num_waypoints=client.metadata["num_waypoints"] if client.metadata else 8)
-        driver = Driver(client, robot, period_s=period, max_step_m=args.max_step_m, dry_run=args.dry_run)
-        _reset(client)
-        for tick in range(args.max_decisions or 10**9):
-            if robot.done:
-                break
-            now = tick * period
-            reading = robot.read(now)
-            if route is not None:
-                reading.route, reading.turns = route
-            if gnss is not None:
-                reading.gnss_pose, reading.gnss_stamp = gnss.latest(now)
-            decision = driver.step(reading, now)
+            gnss = NmeaGnss(args.gnss, origin, lambda: 0.0, replay=True, initial_heading_deg=args.heading)
+    metadata = _metadata(client)
+    num_waypoints = metadata["num_waypoints"] if metadata else 8
+    recorder = None
+    if args.record:
+        recorder = Recorder(args.record, recording.dataset_info(
+            image_shapes=[(camera.height, camera.width)] * len(camera.azimuths), azimuths=camera.azimuths,
+            hfov_deg=[camera.hfov_deg] * len(camera.azimuths), period_s=period, num_waypoints=num_waypoints))
+    try:
+        for seed in range(args.seed, args.seed + args.episodes):
+            robot = SimRobot(config, seed, num_waypoints=num_waypoints)
+            driver = _driver(args, client, robot, period)
+            _reset(client)
             if recorder is not None:
-                recorder.add(reading, decision, np.asarray(robot.obs.pose[0], np.float64))
-        records.append({**robot.record(), "stops": sum(d.stop is not None for d in driver.decisions),
-                        "decisions": len(driver.decisions)})
+                recorder.begin(route[0] if route is not None else robot.read(0.0).route,
+                               {"seed": seed, "model": _model(client), "max_step_m": args.max_step_m,
+                                "turns": _turn_rows(route[1] if route is not None else None)})
+
+            def read(now, robot=robot):
+                reading = robot.read(now)
+                if route is not None:
+                    reading.route, reading.turns = route
+                if gnss is not None:
+                    reading.gnss_pose, reading.gnss_stamp = gnss.latest(now)
+                return reading
+
+            def after(reading, decision, robot=robot, driver=driver):
+                pose = robot.true_pose
+                if not driver.dry_run:
+                    robot.advance()
+                if recorder is not None:
+                    recorder.add(reading, decision, true_pose=pose,
+                                 terms=robot.reward_terms() if robot.last is not None and not driver.dry_run else None)
+
+            reason = "interrupted"
+            try:
+                reason = drive(driver, read, SimClock(), max_decisions=args.max_decisions,
+                               finished=lambda robot=robot: robot.done, after=after)
+            except BaseException as e:
+                reason = f"signal: {e}" if isinstance(e, Interrupted) else f"error: {type(e).__name__}: {e}"
+                raise
+            finally:
+                records.append({**robot.record(), **driver.counts, "end": reason})
+                if recorder is not None:
+                    recorder.end(terminal=robot.done, reason=reason, meta={"stops": driver.counts["stops"]})
+    finally:
         if recorder is not None:
-            recorder.finish(episode, driver.contact_marks, {"seed": seed, "stops": records[-1]["stops"]})
-    if recorder is not None:
-        recorder.close()
-    return records
+            recorder.close()
 
 
-def drive_cameras(args, client: PolicyClient) -> list[dict]:
-    """``--robot cameras``: real sensors at ``--rate-hz`` on the wall clock, the logging actuator."""
+def drive_cameras(args, client: PolicyClient, records: list[dict]) -> None:
+    """``--robot cameras``: real sensors at ``--rate-hz`` on the wall clock, ``--actuator`` executing;
+    appends the drive's counts to ``records`` however it ends."""
     if not (args.cameras and args.gnss and args.route):
         raise SystemExit("--robot cameras needs --cameras, --gnss and --route")
-    period, clock = 1.0 / args.rate_hz, time.monotonic
+    actuator = actuators_lib.Supervised(actuators_lib.load(args.actuator, actuators_lib.parse_options(
+        args.actuator_option)))
+    period, clock = 1.0 / args.rate_hz, Clock()
     geo_route = geo.load_route(args.route)
     origin = _origin(args, geo_route)
     route, turns = geo_route.enu(origin)
-    _reset(client)                                    # connect: the metadata gives the image size
-    cameras = [OpenCVCamera(s, clock) for s in args.cameras.split(",")]
-    gnss = NmeaGnss(args.gnss, origin, clock, replay=Path(args.gnss).is_file() and not args.gnss.startswith("/dev/"))
+    sources = args.cameras.split(",")
+    fov = _camera_fov(args.camera_fov, len(sources))
+    cameras = []
     try:
-        return _camera_loop(args, client, cameras, gnss, route, turns, period, clock)
+        cameras = [OpenCVCamera(s, clock.now) for s in sources]
+        gnss = NmeaGnss(args.gnss, origin, clock.now, replay=Path(args.gnss).is_file() and
+                        not args.gnss.startswith("/dev/"), initial_heading_deg=args.heading)
+        recorder = _camera_recorder(args, client, cameras, fov, period)
+        _camera_loop(args, client, actuator, cameras, gnss, route, turns, period, clock, recorder, records)
     finally:
+        actuator.stop("exit")
+        actuator.close()
         for camera in cameras:
             camera.close()
 
 
-def _camera_loop(args, client, cameras, gnss, route, turns, period, clock) -> list[dict]:
-    driver = Driver(client, LoggingActuator(), period_s=period, max_step_m=args.max_step_m, dry_run=args.dry_run)
-    recorder = _recorder(args, client, period)
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGUSR1, lambda *_: driver.mark_contact())
-    size = tuple(client.metadata["image_size"]) if client.metadata else None
-    next_tick = clock()
-    for _ in range(args.max_decisions or 10**9):
-        now = clock()
-        frames = [c.latest() for c in cameras]
-        images = None
-        if all(f is not None for f, _ in frames):
-            images = np.stack([cv2.resize(f, (size[1], size[0]), interpolation=cv2.INTER_AREA) if size else f
-                               for f, _ in frames])
-        pose, stamp = gnss.latest(now)
-        reading = Reading(images, np.array([s for _, s in frames]), pose, stamp, route, turns)
-        decision = driver.step(reading, now)
-        if recorder is not None and images is not None:
-            recorder.add(reading, decision)
-        next_tick += period
-        time.sleep(max(next_tick - clock(), 0.0))
+def _camera_recorder(args, client, cameras, fov, period) -> Recorder | None:
+    if not args.record:
+        return None
+    metadata = _metadata(client)
+    if metadata is None:
+        raise SystemExit(f"--record: the server at {args.server} is not reachable to read the policy's cameras")
+    deadline = time.monotonic() + 5.0
+    while any(c.latest()[0] is None for c in cameras) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    frames = [c.latest()[0] for c in cameras]
+    if any(f is None for f in frames):
+        raise SystemExit(f"--record: cameras {[c.source for c, f in zip(cameras, frames) if f is None]} gave no "
+                         f"frame within 5 s")
+    shape = stack_frames(frames).shape[1:3]
+    return Recorder(args.record, recording.dataset_info(
+        image_shapes=[shape] * len(cameras), azimuths=metadata["azimuths"][:len(cameras)], hfov_deg=fov,
+        period_s=period, num_waypoints=metadata["num_waypoints"]))
+
+
+def _camera_loop(args, client, actuator, cameras, gnss, route, turns, period, clock, recorder, records) -> None:
+    driver = _driver(args, client, actuator, period)
+    _reset(client)
     if recorder is not None:
-        recorder.finish(0, driver.contact_marks, {"route": str(args.route)})
-        recorder.close()
-    return [{"decisions": len(driver.decisions), "stops": sum(d.stop is not None for d in driver.decisions)}]
+        recorder.begin(route, {"route": str(args.route), "model": _model(client), "max_step_m": args.max_step_m,
+                               "turns": _turn_rows(turns)})
+
+    def read(now: float) -> Reading:
+        frames = [c.latest() for c in cameras]
+        images = stack_frames([f for f, _ in frames]) if all(f is not None for f, _ in frames) else None
+        pose, stamp = gnss.latest(now)
+        return Reading(images, np.array([s for _, s in frames]), pose, stamp, route, turns)
+
+    def after(reading, decision):
+        if recorder is not None:
+            recorder.add(reading, decision, contact=decision.index in driver.contact_marks)
+
+    reason = "interrupted"
+    try:
+        reason = drive(driver, read, clock, max_decisions=args.max_decisions, after=after)
+    except BaseException as e:
+        reason = f"signal: {e}" if isinstance(e, Interrupted) else f"error: {type(e).__name__}: {e}"
+        raise
+    finally:
+        records.append({**driver.counts, "end": reason})
+        if recorder is not None:
+            recorder.end(terminal=False, reason=reason, meta=driver.counts)
+            recorder.close()
+
+
+def _driver(args, client, actuator, period) -> Driver:
+    return Driver(client, actuator, period_s=period, max_step_m=args.max_step_m,
+                  command_margin_s=args.command_margin_s, dry_run=args.dry_run)
+
+
+def _camera_fov(text: str, cameras: int) -> list[float]:
+    values = [float(v) for v in text.split(",")]
+    if len(values) == 1:
+        values *= cameras
+    if len(values) != cameras or not all(0 < v < 360 for v in values):
+        raise SystemExit(f"--camera-fov: expected one horizontal field of view in degrees (0, 360) or one per "
+                         f"camera ({cameras}), got {text!r}")
+    return values
 
 
 def _origin(args, route: geo.GeoRoute) -> geo.Origin:
@@ -436,6 +472,24 @@ def _origin(args, route: geo.GeoRoute) -> geo.Origin:
     return geo.Origin(*parts)
 
 
+def _turn_rows(turns) -> list | None:
+    """The app's turns as ``keys.TURNS_KEY`` rows [x, y metres, +1 left / -1 right], or None."""
+    return [[*map(float, t.position_xy), 1.0 if t.direction == "left" else -1.0] for t in turns] if turns else None
+
+
+def _metadata(client: PolicyClient) -> dict | None:
+    try:
+        return client.connect()
+    except (ConnectionError, TimeoutError):
+        return None
+
+
+def _model(client: PolicyClient) -> dict:
+    """What the server said it serves (policy, model, protocol), for the recording's meta."""
+    metadata = client.metadata or {}
+    return {k: metadata.get(k) for k in ("policy", "model", "protocol")}
+
+
 def _reset(client: PolicyClient) -> None:
     try:
         client.reset()
@@ -443,57 +497,81 @@ def _reset(client: PolicyClient) -> None:
         pass                                 # the first decision reports it and stops the robot
 
 
-def _recorder(args, client: PolicyClient, period: float) -> Recorder | None:
-    if not args.record:
-        return None
-    if client.metadata is None:
-        _reset(client)
-    meta = client.metadata
-    if meta is None:
-        raise SystemExit(f"--record: the server at {args.server} is not reachable to read the policy's cameras")
-    return Recorder(args.record, azimuths=meta["azimuths"], image_size=tuple(meta["image_size"]), period_s=period,
-                    num_waypoints=meta["num_waypoints"])
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m urbanvla_jax.deploy", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--server", required=True, help="ws://HOST:PORT of `python -m urbanvla_jax.serve`")
+    p.add_argument("--token-file", default=None,
+                   help="file holding the server's token (default: $URBANVLA_SERVE_TOKEN, or none)")
+    p.add_argument("--robot", default="sim", choices=("sim", "cameras"))
+    p.add_argument("--cameras", default="", help="front,left,right,rear: device index, video file or URL each")
+    p.add_argument("--camera-fov", default="90", help="horizontal field of view, degrees: one, or one per camera")
+    p.add_argument("--actuator", default="logging",
+                   help=f"what executes commands on --robot cameras: 'logging' or an installed "
+                        f"{actuators_lib.ENTRY_POINT_GROUP!r} entry point")
+    p.add_argument("--actuator-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="keyword argument of the actuator (repeatable)")
+    p.add_argument("--gnss", default="", help="NMEA serial device or log file")
+    p.add_argument("--heading", type=float, default=None,
+                   help="the robot's heading at the start, degrees clockwise from north (until the GNSS gives one)")
+    p.add_argument("--route", default="", help="GPX or GeoJSON route (WGS-84)")
+    p.add_argument("--origin", default="", help="LAT,LON[,ALT] of the ENU frame (default: the route's start)")
+    p.add_argument("--rate-hz", type=float, default=2.0)
+    p.add_argument("--command-margin-s", type=float, default=0.25,
+                   help="a command expires one decision plus this many seconds after it is sent")
+    p.add_argument("--max-step-m", type=float, default=env_lib.EnvConfig().max_step_m,
+                   help="trajectories are cut to this path length, metres")
+    p.add_argument("--max-decisions", type=int, default=0, help="stop after this many decisions (0: none)")
+    p.add_argument("--dry-run", action="store_true", help="print the commands, execute none")
+    p.add_argument("--record", default="", help="write the drive as a teleop episode dataset here")
+    p.add_argument("--json", default="", help="write the per-episode results here")
+    p.add_argument("--task", default="pointnav", choices=env_lib.TASKS)
+    p.add_argument("--split", default="test", choices=env_lib.SPLITS)
+    p.add_argument("--route-noise", default="app", choices=env_lib.ROUTE_NOISES)
+    p.add_argument("--seed", type=int, default=10_000)
+    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument("--image-size", type=int, default=64)
+    return p
 
 
 def main(argv: Sequence[str] | None = None) -> list[dict]:
-    parser = argparse.ArgumentParser(prog="python -m urbanvla_jax.deploy", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--server", required=True, help="ws://HOST:PORT of `python -m urbanvla_jax.serve`")
-    parser.add_argument("--token", default=None)
-    parser.add_argument("--robot", default="sim", choices=("sim", "cameras"))
-    parser.add_argument("--cameras", default="", help="front,left,right,rear: device index, video file or URL each")
-    parser.add_argument("--gnss", default="", help="NMEA serial device or log file")
-    parser.add_argument("--route", default="", help="GPX or GeoJSON route (WGS-84)")
-    parser.add_argument("--origin", default="", help="LAT,LON[,ALT] of the ENU frame (default: the route's start)")
-    parser.add_argument("--rate-hz", type=float, default=2.0)
-    parser.add_argument("--max-step-m", type=float, default=env_lib.EnvConfig().max_step_m,
-                        help="trajectories are cut to this path length, metres")
-    parser.add_argument("--max-decisions", type=int, default=0, help="stop after this many decisions (0: none)")
-    parser.add_argument("--dry-run", action="store_true", help="print the commands, execute none")
-    parser.add_argument("--record", default="", help="write the drive as a teleop episode dataset here")
-    parser.add_argument("--json", default="", help="write the per-episode results here")
-    parser.add_argument("--task", default="pointnav", choices=env_lib.TASKS)
-    parser.add_argument("--split", default="test", choices=env_lib.SPLITS)
-    parser.add_argument("--route-noise", default="app", choices=env_lib.ROUTE_NOISES)
-    parser.add_argument("--seed", type=int, default=10_000)
-    parser.add_argument("--episodes", type=int, default=1)
-    parser.add_argument("--image-size", type=int, default=64)
-    args = parser.parse_args(argv)
-    if args.rate_hz <= 0 or args.episodes < 1 or args.max_step_m <= 0:
-        parser.error("--rate-hz, --max-step-m: expected > 0; --episodes: expected >= 1")
+    """Drives; prints the per-episode summary (and writes ``--json``) however the drive ends.
+    Raises ``SystemExit`` 130 / 143 after SIGINT / SIGTERM, once the robot is stopped and the
+    recording committed."""
+    p = parser()
+    args = p.parse_args(argv)
+    if args.rate_hz <= 0 or args.episodes < 1 or args.max_step_m <= 0 or args.command_margin_s < 0:
+        p.error("--rate-hz, --max-step-m: expected > 0; --command-margin-s: expected >= 0; --episodes: expected >= 1")
     if args.dry_run and not args.max_decisions:
-        parser.error("--dry-run: needs --max-decisions (nothing moves, so no episode ends by itself)")
-    client = _connect(args, timeout_s=1.0 / args.rate_hz)
+        p.error("--dry-run: needs --max-decisions (nothing moves, so no episode ends by itself)")
+    if args.heading is not None and not math.isfinite(args.heading):
+        p.error(f"--heading: expected degrees clockwise from north, got {args.heading}")
+    if args.robot == "cameras":
+        try:
+            actuators_lib.parse_options(args.actuator_option)
+        except ValueError as e:
+            p.error(str(e))
+        if args.actuator not in actuators_lib.available():
+            p.error(f"--actuator: unknown actuator {args.actuator!r}; installed: {sorted(actuators_lib.available())}")
     try:
-        records = drive_sim(args, client) if args.robot == "sim" else drive_cameras(args, client)
+        token = read_token(args.token_file)
+    except ValueError as e:
+        p.error(str(e))
+    client = PolicyClient(args.server, token=token, timeout_s=1.0 / args.rate_hz)
+    records: list[dict] = []
+    try:
+        (drive_sim if args.robot == "sim" else drive_cameras)(args, client, records)
+    except Interrupted as e:
+        _summarise(args, records)
+        raise SystemExit(SIGNAL_EXIT[e.signum]) from None
     finally:
         client.close()
+    _summarise(args, records)
+    return records
+
+
+def _summarise(args, records: list[dict]) -> None:
     summary = [{k: v for k, v in r.items() if not isinstance(v, np.ndarray)} for r in records]
     print(json.dumps(summary))
     if args.json:
         Path(args.json).write_text(json.dumps(summary, indent=1))
-    return records
-
-
-if __name__ == "__main__":
-    main()

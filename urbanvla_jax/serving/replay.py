@@ -1,0 +1,168 @@
+"""``python -m urbanvla_jax.replay``: see what a recorded drive saw and did, and what a policy
+would have done.
+
+    python -m urbanvla_jax.replay DRIVE [--episode 0] [--video drive.mp4]
+        [--policy bundle:DIR|checkpoint:RUN|remote:ws://HOST:PORT] [--json replay.json]
+
+``DRIVE`` is a ``deploy --record`` folder. ``--video`` writes an mp4 with, per decision, the
+cameras above a map of the route (orange, dashed), the path driven so far (red), the executed
+trajectory (blue) and the policy's (magenta), captioned with the decision's stop reason and
+round trip. ``--policy`` plays the episode's observations (frames at their capture times, GNSS
+poses, the route and the app's turns) through the policy with a fresh camera history and
+reports, per decision the robot executed, how far the policy's waypoints lie from the executed
+ones (metres). The summary goes to stdout as JSON.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+from collections.abc import Sequence
+
+import cv2
+import numpy as np
+
+from urbanvla_jax import geometry, viz
+from urbanvla_jax.data import episodes as E
+from urbanvla_jax.keys import IMAGE_TIME_KEY, TURNS_KEY
+from urbanvla_jax.policy import registry
+from urbanvla_jax.serving import safety
+
+MAP_PX = 384
+ROUTE_RGB, PATH_RGB, EXECUTED_RGB, POLICY_RGB = (255, 150, 0), (230, 30, 30), (30, 90, 230), (210, 40, 200)
+
+
+def episode_of(dataset: E.Dataset, episode: int) -> tuple[list[E.StepRecord], np.ndarray, dict]:
+    """(steps, the route (M, 2) world metres, the episode's meta) of a recorded episode."""
+    if not 0 <= episode < dataset.num_episodes:
+        raise ValueError(f"--episode: expected 0..{dataset.num_episodes - 1}, got {episode}")
+    steps = list(dataset.iter_episode(episode))
+    return steps, dataset.route(steps[0].nav_route_id), dataset.episodes[episode]["meta"]
+
+
+def observations(steps: Sequence[E.StepRecord], route: np.ndarray, turns: list | None) -> list[dict]:
+    """One robot's observation per step, as ``deploy`` sent it (batch of 1)."""
+    out = []
+    for step in steps:
+        observation = {"images": step.images[None], "gnss_pose": np.asarray(step.gnss_pose, np.float64)[None],
+                       "nav_route": route[None], "nav_route_len": np.array([len(route)], np.int32),
+                       IMAGE_TIME_KEY: np.array([step.time_s], np.float64)}
+        if turns:
+            observation[TURNS_KEY] = np.asarray(turns, np.float64)[None]
+        out.append(observation)
+    return out
+
+
+def replay_policy(policy, steps, route, turns, max_step_m: float | None = None) -> list[np.ndarray]:
+    """The policy's (N, 3) trajectory at every step, from a fresh camera history, cut at
+    ``max_step_m`` as the robot cut what it executed (``safety.clip_trajectory``)."""
+    policy.reset(1)
+    out = [np.asarray(policy(o))[0] for o in observations(steps, route, turns)]
+    return out if max_step_m is None else [safety.clip_trajectory(t, max_step_m) for t in out]
+
+
+def waypoint_gaps(executed: np.ndarray, replayed: np.ndarray) -> float:
+    """Largest distance (metres) between matching waypoints of two (N, 3) trajectories."""
+    return float(np.max(np.linalg.norm(executed[:, :2] - replayed[:, :2], axis=1)))
+
+
+def _to_world(pose: np.ndarray, trajectory: np.ndarray) -> np.ndarray:
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    return pose[:2] + trajectory[:, :2] @ np.array([[c, s], [-s, c]])
+
+
+def drive_map(route: np.ndarray, path: np.ndarray, pose: np.ndarray, executed: np.ndarray | None,
+              replayed: np.ndarray | None, size_px: int = MAP_PX) -> np.ndarray:
+    """(size, size, 3) uint8 top-down map, north up, framing the route and the driven path:
+    the route, the path so far (``path`` (T, 2) world metres), and the executed and replayed
+    (N, 3) egocentric trajectories drawn from ``pose``."""
+    points = np.concatenate([route, path])
+    lo, hi = points.min(0) - 3.0, points.max(0) + 3.0
+    scale = (size_px - 1) / max(float(np.max(hi - lo)), 1e-6)
+
+    def px(xy):
+        xy = np.asarray(xy, np.float64).reshape(-1, 2)
+        return np.round(np.stack([(xy[:, 0] - lo[0]) * scale, size_px - 1 - (xy[:, 1] - lo[1]) * scale], -1)
+                        ).astype(np.int32).reshape(-1, 1, 2)
+
+    image = np.full((size_px, size_px, 3), 245, np.uint8)
+    cv2.polylines(image, [px(route)], False, ROUTE_RGB, 2, cv2.LINE_AA)
+    if len(path) > 1:
+        cv2.polylines(image, [px(path)], False, PATH_RGB, 2, cv2.LINE_AA)
+    for trajectory, colour in ((executed, EXECUTED_RGB), (replayed, POLICY_RGB)):
+        if trajectory is not None and np.isfinite(pose).all():
+            cv2.polylines(image, [px(np.concatenate([pose[None, :2], _to_world(pose, trajectory)]))], False,
+                          colour, 2, cv2.LINE_AA)
+    if np.isfinite(pose).all():
+        cv2.circle(image, tuple(int(v) for v in px(pose[:2])[0, 0]), 4, (20, 20, 20), -1, cv2.LINE_AA)
+    return image
+
+
+def _caption(image: np.ndarray, lines: Sequence[str]) -> np.ndarray:
+    image = np.ascontiguousarray(image)
+    for i, text in enumerate(lines):
+        y = image.shape[0] - 8 - 16 * (len(lines) - 1 - i)
+        cv2.putText(image, text[:70], (6, y), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+    return image
+
+
+def write_video(path: str, steps, route, extras: list[dict], replayed: list[np.ndarray] | None, fps: float,
+                names: Sequence[str]) -> str:
+    """The mp4 of an episode (``viz.write_episode_video``: the cameras above ``drive_map``)."""
+    maps = []
+    for t, step in enumerate(steps):
+        extra = extras[t] if t < len(extras) else {}
+        executed = None if extra.get("stop") or not np.any(step.action) else step.action
+        pose = np.asarray(step.gnss_pose if step.gnss_pose is not None else step.pose, np.float64)
+        path_so_far = np.stack([np.asarray(s.pose[:2], np.float64) for s in steps[:t + 1]])
+        image = drive_map(route, path_so_far, pose, executed, None if replayed is None else replayed[t])
+        rtt = extra.get("round_trip_ms")
+        maps.append(_caption(image, [f"decision {t}  t={step.time_s:.2f} s" + (f"  rtt {rtt:.0f} ms" if rtt else ""),
+                                     f"stop: {extra['stop']}" if extra.get("stop") else
+                                     ("operator" if extra.get("takeover") else "executed")]))
+    return viz.write_episode_video(path, [s.images for s in steps], maps, fps=fps, names=names)
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(prog="python -m urbanvla_jax.replay", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("drive", help="a folder written by deploy --record")
+    parser.add_argument("--episode", type=int, default=0)
+    parser.add_argument("--video", default="", help="write the episode's mp4 here")
+    parser.add_argument("--policy", default="", help="bundle:DIR | checkpoint:RUN | remote:ws://HOST:PORT")
+    parser.add_argument("--json", default="", help="write the summary here too")
+    args = parser.parse_args(argv)
+    if args.policy and not args.policy.startswith(registry.PREFIXES):
+        parser.error(f"--policy: expected bundle:DIR, checkpoint:RUN or remote:URL, got {args.policy!r}")
+    if not (args.video or args.policy):
+        parser.error("nothing to do: give --video and / or --policy")
+    try:
+        dataset = E.open_dataset(args.drive)
+        steps, route, meta = episode_of(dataset, args.episode)
+    except (E.DatasetError, ValueError) as e:
+        parser.error(str(e))
+    extras = meta.get("steps", [])
+    summary = {"drive": os.path.abspath(args.drive), "episode": args.episode, "decisions": len(steps),
+               "end": meta.get("end"), "truncated": meta.get("truncated"),
+               "stops": sum(1 for e in extras if e.get("stop")), "late_replies": sum(1 for e in extras if e.get("late")),
+               "driven_m": float(geometry.arc_length(np.stack([s.pose[:2] for s in steps]).astype(np.float64))[-1])}
+    replayed = None
+    if args.policy:
+        policy = registry.make_policy(args.policy, num_waypoints=dataset.info.num_waypoints)
+        replayed = replay_policy(policy, steps, route, meta.get("turns"), meta.get("max_step_m"))
+        executed = [t for t, s in enumerate(steps)
+                    if not (t < len(extras) and extras[t].get("stop")) and np.any(s.action)]
+        gaps = [waypoint_gaps(steps[t].action, replayed[t]) for t in executed]
+        summary["policy"] = {"name": args.policy, "compared_decisions": len(gaps),
+                             "max_waypoint_gap_m": max(gaps) if gaps else None,
+                             "mean_max_waypoint_gap_m": float(np.mean(gaps)) if gaps else None}
+    if args.video:
+        names = [c.name for c in dataset.info.cameras]
+        summary["video"] = write_video(args.video, steps, route, extras, replayed, 1.0 / dataset.info.decision_dt_s,
+                                       names)
+    print(json.dumps(summary))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(summary, f, indent=1)
+    return summary

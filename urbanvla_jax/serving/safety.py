@@ -1,0 +1,72 @@
+"""The robot loop's checks on what it is about to execute, and its tick schedule (pure functions).
+
+Trajectories are (N, 3) egocentric waypoints: x forward, y left (metres), yaw (radians).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class TrajectoryLimits:
+    """What a served trajectory may hold before the robot refuses it.
+
+    max_backward_m: how far behind the robot (x < 0) a waypoint may lie; a sidewalk robot that
+      backs up needs an operator.
+    max_reach_m: how far from the robot (|x|, |y|) any waypoint may lie (the policy's
+      trajectories span about 4 m at walking speed; this catches units and scaling errors).
+    max_yaw_rad: largest |yaw| of a waypoint (a heading is an angle in [-pi, pi]).
+    """
+    max_backward_m: float = 0.5
+    max_reach_m: float = 20.0
+    max_yaw_rad: float = math.pi
+
+
+def trajectory_problem(trajectory, num_waypoints: int, limits: TrajectoryLimits = TrajectoryLimits()) -> str | None:
+    """Why ``trajectory`` must not be executed (its shape, a non-finite value, a waypoint out of
+    ``limits``, naming the first offending waypoint), or None when it may."""
+    array = np.asarray(trajectory)
+    if array.shape != (num_waypoints, 3) or array.dtype.kind != "f":
+        return f"trajectory: expected ({num_waypoints}, 3) floats, got {array.shape} {array.dtype}"
+    bad = ~np.isfinite(array).all(axis=1)
+    if bad.any():
+        return f"trajectory: waypoint {int(np.argmax(bad))} is not finite ({array[np.argmax(bad)].tolist()})"
+    checks = ((array[:, 0] < -limits.max_backward_m, f"lies behind the robot (x < -{limits.max_backward_m} m)"),
+              (np.abs(array[:, :2]).max(axis=1) > limits.max_reach_m, f"lies beyond {limits.max_reach_m} m"),
+              (np.abs(array[:, 2]) > limits.max_yaw_rad, f"has |yaw| > {limits.max_yaw_rad:.4f} rad"))
+    for failed, what in checks:
+        if failed.any():
+            k = int(np.argmax(failed))
+            return f"trajectory: waypoint {k} {np.round(array[k], 3).tolist()} {what}"
+    return None
+
+
+def clip_trajectory(trajectory: np.ndarray, max_step_m: float) -> np.ndarray:
+    """(N, 3) egocentric trajectory whose path (origin -> waypoints) is cut at ``max_step_m``
+    metres: the first waypoint beyond moves back along its segment to that length, later ones
+    onto it; yaws are kept."""
+    trajectory = np.asarray(trajectory, np.float64)
+    points = np.concatenate([np.zeros((1, 2)), trajectory[:, :2]])
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+    if arc[-1] <= max_step_m:
+        return trajectory.astype(np.float32)
+    out = trajectory.copy()
+    k = int(np.searchsorted(arc, max_step_m, side="right"))       # waypoint k-1 is the first beyond
+    fraction = (max_step_m - arc[k - 1]) / max(arc[k] - arc[k - 1], 1e-12)
+    cut = points[k - 1] + fraction * (points[k] - points[k - 1])
+    out[k - 1:, :2] = cut
+    out[k:, 2] = out[k - 1, 2]
+    return out.astype(np.float32)
+
+
+def next_tick(scheduled: float, now: float, period_s: float) -> tuple[float, int]:
+    """(the next tick after ``scheduled`` that is not yet past at ``now``, how many ticks were
+    missed): after a stall the loop skips the ticks it missed instead of running them in a burst."""
+    following = scheduled + period_s
+    if following >= now:
+        return following, 0
+    missed = math.ceil((now - following) / period_s)
+    return following + missed * period_s, missed

@@ -1,0 +1,155 @@
+"""The robot's sensors for the drive loop: cameras through OpenCV and GNSS from NMEA.
+
+Every reading is stamped on the loop's clock (seconds, ``time.monotonic`` on a robot) when it
+arrived, so the loop can refuse what is too old. World frame: the route's ENU frame (x east,
+y north, metres), yaw radians counter-clockwise from east.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import threading
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from urbanvla_jax.route import geo
+
+
+@dataclasses.dataclass
+class Reading:
+    """What the sensors give for one decision.
+
+    images: (C, H, W, 3) uint8 at the cameras' native resolution, or None when a camera gave
+      nothing yet; image_stamps (C,) seconds on the loop's clock at which each frame arrived.
+    gnss_pose: (3,) world x, y metres and yaw radians (yaw NaN while the heading is unknown), or
+      None without a fix; gnss_stamp its arrival time.
+    route: (M, 2) world metres; turns: the app's turns (``roadbook.Turn``), or None.
+    """
+    images: np.ndarray | None
+    image_stamps: np.ndarray
+    gnss_pose: np.ndarray | None
+    gnss_stamp: float
+    route: np.ndarray
+    turns: list | None = None
+
+    @property
+    def capture_s(self) -> float:
+        """When the oldest of the frames arrived (loop clock): a decision is as old as that."""
+        return float(np.min(self.image_stamps)) if len(self.image_stamps) else -math.inf
+
+
+class OpenCVCamera:
+    """One camera: an OpenCV device index, a video file or a stream URL, read in its own thread
+    (the newest frame and the loop-clock time it arrived). A video file plays at its frame rate,
+    as a camera would deliver it; at its end the frames age and the loop stops the robot."""
+
+    def __init__(self, source: str, clock):
+        self.source = source
+        self.capture = cv2.VideoCapture(int(source) if source.isdigit() else source)
+        if not self.capture.isOpened():
+            raise ValueError(f"cameras: cannot open {source!r}")
+        fps = self.capture.get(cv2.CAP_PROP_FPS) if Path(source).is_file() else 0.0
+        self.frame_period_s = 1.0 / fps if fps > 0 else 0.0
+        self.clock, self.frame, self.stamp = clock, None, -math.inf
+        self._lock, self._closed = threading.Lock(), threading.Event()
+        self._thread = threading.Thread(target=self._grab, daemon=True, name=f"camera-{source}")
+        self._thread.start()
+
+    def _grab(self) -> None:
+        while not self._closed.is_set():
+            ok, bgr = self.capture.read()
+            if not ok:
+                break
+            with self._lock:
+                self.frame, self.stamp = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), self.clock()
+            self._closed.wait(self.frame_period_s)
+        self.capture.release()
+
+    def close(self) -> None:
+        """Stops reading and releases the device or file."""
+        self._closed.set()
+        self._thread.join(5.0)
+
+    def latest(self) -> tuple[np.ndarray | None, float]:
+        with self._lock:
+            return self.frame, self.stamp
+
+
+def stack_frames(frames: list[np.ndarray]) -> np.ndarray:
+    """(C, H, W, 3) uint8 of the cameras' newest frames, each at its native size when all agree,
+    else each resized (area) to the first camera's."""
+    h, w = frames[0].shape[:2]
+    return np.stack([f if f.shape[:2] == (h, w) else cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA)
+                     for f in frames])
+
+
+class NmeaGnss:
+    """GNSS poses from NMEA sentences: a log file (replayed on the loop's clock from its first fix's
+    UTC time) or a serial device (read in a thread, stamped on arrival).
+
+    Heading, newest first: an HDT sentence (a compass or dual-antenna receiver), or the course
+    over ground of an RMC fix moving at ``min_speed_mps`` or faster; before either, the user's
+    ``initial_heading_deg`` (degrees clockwise from north) if given. Otherwise the heading is
+    unknown and the pose's yaw is NaN: a robot standing still reports a course (271 degrees,
+    say) that says nothing of where it faces, and the loop must not drive on it.
+    """
+
+    def __init__(self, path: str, origin: geo.Origin, clock, *, replay: bool, min_speed_mps: float = 0.3,
+                 initial_heading_deg: float | None = None):
+        self.origin, self.clock, self.min_speed_mps = origin, clock, min_speed_mps
+        self.initial_heading_deg = initial_heading_deg
+        self.fixes: list[tuple[float, geo.Fix]] = []
+        self.headings: list[tuple[float, float]] = []       # (stamp, degrees CW from north)
+        self._lock = threading.Lock()
+        if replay:
+            lines = Path(path).read_text(errors="replace").splitlines()
+            self._replay(lines, clock())
+            if not self.fixes:
+                raise ValueError(f"gnss: no valid GGA / RMC fix in {path}")
+        else:
+            threading.Thread(target=self._read, args=(path,), daemon=True, name="gnss").start()
+
+    def _replay(self, lines: list[str], start: float) -> None:
+        t0, last = None, None
+        for line in lines:
+            fix = geo.parse_fix(line)
+            if fix is not None:
+                t0 = fix.time_s if t0 is None else t0
+                last = start + (fix.time_s - t0)
+                self.fixes.append((last, fix))
+                continue
+            heading = geo.parse_heading(line)
+            if heading is not None and last is not None:       # a heading is as old as the fix before it
+                self.headings.append((last, heading))
+
+    def _read(self, path: str) -> None:
+        with open(path, errors="replace") as stream:
+            for line in stream:
+                fix, heading = geo.parse_fix(line), geo.parse_heading(line)
+                with self._lock:
+                    if fix is not None:
+                        self.fixes.append((self.clock(), fix))
+                    elif heading is not None:
+                        self.headings.append((self.clock(), heading))
+
+    def _heading_deg(self, now: float, fixes: list[tuple[float, geo.Fix]]) -> float | None:
+        compass = [(t, h) for t, h in self.headings if t <= now + 1e-9]
+        moving = [(t, f.course_deg) for t, f in fixes
+                  if f.course_deg is not None and (f.speed_mps or 0.0) >= self.min_speed_mps]
+        known = sorted(compass[-1:] + moving[-1:], key=lambda th: th[0])
+        return known[-1][1] if known else self.initial_heading_deg
+
+    def latest(self, now: float) -> tuple[np.ndarray | None, float]:
+        """(pose (3,) ENU, yaw NaN while the heading is unknown; its stamp) of the newest fix at
+        ``now``; (None, -inf) before any."""
+        with self._lock:
+            seen = [(t, f) for t, f in self.fixes if t <= now + 1e-9]
+            if not seen:
+                return None, -math.inf
+            heading = self._heading_deg(now, seen)
+        stamp, fix = seen[-1]
+        yaw = math.nan if heading is None else geo.course_to_yaw(heading)
+        xy = geo.to_enu(fix.lat_deg, fix.lon_deg, fix.alt_m, self.origin)
+        return np.array([xy[0], xy[1], yaw]), stamp
