@@ -7,6 +7,7 @@ import pytest
 
 from urbanvla_jax.data import episodes as E
 from urbanvla_jax.data import pipeline as P
+from urbanvla_jax.keys import IMAGE_TIME_KEY
 from urbanvla_jax.policy import transforms
 from urbanvla_jax.policy.runtime import RuntimePolicy
 from urbanvla_jax.policy.transforms import CameraHistory
@@ -17,15 +18,19 @@ from urbanvla_jax.train import recipe
 STEPS, DT = 9, 0.5
 # A nav-app route with a right turn 12 m ahead (the roadbook's text then holds a turn cue).
 NAV = np.array([[-2.0, 0.4], [12.0, 0.4], [12.0, -30.0]])
+# Capture times of a robot whose frames come with jitter, one tick (2.5 s) skipped: seconds.
+JITTERED = np.array([0.0, 0.47, 1.06, 1.49, 2.03, 3.02, 3.51, 3.98, 4.52])
 
 
 def _pose(step):
     return np.array([0.8 * step, 0.05 * np.sin(step), -0.02 * step])
 
 
-def _write_episode(root, num_waypoints, azimuths, rng):
+def _write_episode(root, num_waypoints, azimuths, rng, clock=None):
     """One recorded episode: textured frames of 4 cameras at 50x70 (not the model's size), GNSS
-    poses off the true ones, times a decision apart."""
+    poses off the true ones, captured at ``clock`` (STEPS,) seconds on the robot's clock (None: a
+    decision apart) and recorded, as ``serving.robot`` records them, at ``time_s = clock - clock[0]``."""
+    clock = DT * np.arange(STEPS) if clock is None else clock
     info = E.DatasetInfo(source="sim", split="test", num_waypoints=num_waypoints, decision_dt_s=DT,
                          cameras=tuple(E.CameraInfo(f"cam{i}", a, 50, 70, 90.0) for i, a in enumerate(azimuths)))
     writer = E.DatasetWriter(str(root), info)
@@ -35,36 +40,106 @@ def _write_episode(root, num_waypoints, azimuths, rng):
         gnss_pose=(_pose(t) + [0.3, -0.2, 0.04]).astype(np.float32), reference_route_id=E.route_id(0, "reference"),
         nav_route_id=E.route_id(0, "nav"), action=np.zeros((num_waypoints, 3), np.float32),
         expert_trajectory=np.zeros((num_waypoints, 3), np.float32), reward_terms=E.RewardTerms(0.0, False, False),
-        done=t == STEPS - 1, time_s=DT * t) for t in range(STEPS)]
+        done=t == STEPS - 1, time_s=float(clock[t] - clock[0])) for t in range(STEPS)]
     writer.write_episode(0, records, routes)
     writer.finalize(expected_episodes=1)
     return E.open_dataset(str(root)), records
 
 
-@pytest.mark.parametrize("preset", ["tiny", "small"])
-@pytest.mark.parametrize("roadbook_token", [False, True])
-def test_a_training_sample_is_what_the_runtime_policy_builds(preset, roadbook_token, tmp_path):
+def _spec(preset, roadbook_token):
+    """(InputSpec of the preset with frames 2 decisions apart, its tokenizer)."""
     config = config_lib.load_config(f"configs/sft.py:{preset}")
     tokenizer, chat_format = recipe.text_setup(config)
     spec = dataclasses.replace(recipe.input_spec(config, recipe.model_config(config), chat_format),
                                roadbook_token=roadbook_token, frame_stride=2)
-    dataset, records = _write_episode(tmp_path / "ds", spec.num_waypoints, spec.azimuths, np.random.default_rng(0))
+    return spec, tokenizer
+
+
+def _replay(spec, tokenizer, root, clock=None, *, image_time=False):
+    """[(training sample, served inputs with the batch axis)] of every step of a recorded episode
+    (``_write_episode``) served by a ``RuntimePolicy``; with ``image_time``, each observation
+    carries its step's capture time ``clock[t]``."""
+    dataset, records = _write_episode(root, spec.num_waypoints, spec.azimuths, np.random.default_rng(0), clock)
     pipe = P.PipelineConfig(inputs=spec, datasets=((dataset.root, 1.0),), htl_probability=0.0, shuffle=False,
                             tokenizer_json=tokenizer.to_json())
     sampler = P.NavigationSampler(dataset, pipe, tokenizer)
     policy = RuntimePolicy(spec, Tokenizer.from_json(tokenizer.to_json()), act=None)
     policy.reset(1)
     route = dataset.route(E.route_id(0, "nav"))
+    pairs = []
     for step, record in enumerate(records):
-        served = policy.inputs({"images": record.images[None], "gnss_pose": record.gnss_pose[None],
-                                "nav_route": route[None], "nav_route_len": np.array([len(route)])})
-        trained = sampler.sample(step, np.random.default_rng(step))
+        observation = {"images": record.images[None], "gnss_pose": record.gnss_pose[None],
+                       "nav_route": route[None], "nav_route_len": np.array([len(route)])}
+        if image_time:
+            observation[IMAGE_TIME_KEY] = np.array([clock[step]])
+        pairs.append((sampler.sample(step, np.random.default_rng(step)), policy.inputs(observation)))
+    return pairs
+
+
+def _assert_equal(trained, served, keys, step):
+    for key in keys:
+        np.testing.assert_array_equal(trained[key], served[key][0], err_msg=f"{key} at step {step}")
+        assert trained[key].dtype == served[key].dtype, key
+
+
+@pytest.mark.parametrize("preset", ["tiny", "small"])
+@pytest.mark.parametrize("roadbook_token", [False, True])
+def test_a_training_sample_is_what_the_runtime_policy_builds(preset, roadbook_token, tmp_path):
+    spec, tokenizer = _spec(preset, roadbook_token)
+    pairs = _replay(spec, tokenizer, tmp_path / "ds")
+    for step, (trained, served) in enumerate(pairs):
         assert set(trained) - {"trajectory"} == set(served) == set(spec.model_keys)
-        for key in spec.model_keys:
-            np.testing.assert_array_equal(trained[key], served[key][0], err_msg=f"{key} at step {step}")
-            assert trained[key].dtype == served[key].dtype, key
+        _assert_equal(trained, served, spec.model_keys, step)
     assert served["frame_mask"][0].sum() == spec.num_frames          # the window was full at the end
     assert not np.array_equal(served["images"][0, -1], served["images"][0, -2])
+
+
+# The robot's clock: from the episode's start, or an uptime / epoch clock (recorded time_s are
+# then differences of its readings, as the served frame times are).
+@pytest.mark.parametrize("origin", [0.0, 3_871.25, 1.7e9])
+def test_jittered_frames_are_served_at_their_recorded_times(origin, tmp_path):
+    spec, tokenizer = _spec("small", True)
+    clock = origin + JITTERED
+    pairs = _replay(spec, tokenizer, tmp_path / "ds", clock, image_time=True)
+    nominal = transforms.nominal_frame_times(spec.num_frames, spec.frame_stride, spec.decision_dt_s)
+    for step, (trained, served) in enumerate(pairs):
+        _assert_equal(trained, served, spec.model_keys, step)
+    assert served["frame_mask"][0].all()
+    np.testing.assert_allclose(served["frame_time"][0], JITTERED[[2, 4, 6, 8]] - JITTERED[8], atol=1e-5)
+    assert not np.array_equal(served["frame_time"][0], nominal)       # the test can fail
+
+
+def test_without_image_time_frames_stay_at_their_nominal_times(tmp_path):
+    spec, tokenizer = _spec("small", True)
+    pairs = _replay(spec, tokenizer, tmp_path / "ds", 100.0 + JITTERED)
+    nominal = transforms.nominal_frame_times(spec.num_frames, spec.frame_stride, spec.decision_dt_s)
+    for step, (trained, served) in enumerate(pairs):
+        np.testing.assert_array_equal(served["frame_time"][0], nominal, err_msg=f"step {step}")
+        _assert_equal(trained, served, set(spec.model_keys) - {"frame_time"}, step)
+    assert not np.array_equal(trained["frame_time"], nominal)         # training saw the jitter
+
+
+def test_a_frame_is_at_its_capture_time_only_when_it_and_the_newest_have_one():
+    nominal = transforms.nominal_frame_times(4, 1, 0.5)
+    mask = np.array([False, True, True, True])
+    times = transforms.frame_times(nominal, np.array([9.0, 10.2, np.nan, 11.0]), mask)
+    assert times.dtype == np.float32
+    np.testing.assert_array_equal(times, np.array([-1.5, np.float32(10.2 - 11.0), -0.5, 0.0], np.float32))
+    np.testing.assert_array_equal(transforms.frame_times(nominal, np.array([9.0, 10.2, 10.6, np.nan]), mask),
+                                  nominal)
+
+
+def test_the_camera_history_keeps_each_frame_s_capture_time(input_spec):
+    spec = input_spec(num_frames=3, frame_stride=1)
+    history = CameraHistory(spec)
+    history.reset(2)
+    frames = np.zeros((2, 4, 64, 64, 3), np.uint8)
+    history.push(frames)                                  # no capture times
+    history.push(frames, np.array([5.0, 7.0]))
+    np.testing.assert_array_equal(history.window_times(), [[np.nan, np.nan, 5.0], [np.nan, np.nan, 7.0]])
+    after = history.pushed(frames, np.array([5.4, 7.6]))
+    np.testing.assert_array_equal(history.window_times()[:, -1], [5.0, 7.0])   # left as it was
+    np.testing.assert_array_equal(after.window_times(), [[np.nan, 5.0, 5.4], [np.nan, 7.0, 7.6]])
 
 
 def test_a_rejected_observation_leaves_the_camera_history_as_it_was(input_spec):
@@ -81,13 +156,19 @@ def test_a_rejected_observation_leaves_the_camera_history_as_it_was(input_spec):
     history = CameraHistory(spec)
     history.reset(1)
     transforms.decision_inputs(spec, tokenizer, history, obs(frames[0]))
-    before = history.images.copy()
+    before, times = history.images.copy(), history.times.copy()
     for bad, problem in [({"nav_route": np.zeros((1, 16, 2))}, "at least 2 distinct points"),
                          ({"gnss_pose": np.array([["0", "0", "0"]])}, "observation.gnss_pose: expected numbers"),
-                         ({"nav_route_len": np.array([np.nan])}, "observation.nav_route_len: expected finite")]:
+                         ({"nav_route_len": np.array([np.nan])}, "observation.nav_route_len: expected finite"),
+                         ({"image_time": np.array([1.0, 1.5])}, r"observation.image_time: expected \(1,\) float"),
+                         ({"image_time": np.array([3])}, r"observation.image_time: expected \(1,\) float"),
+                         ({"image_time": 2.5}, r"observation.image_time: expected \(1,\) float"),
+                         ({"image_time": [[1.0], [2.0, 3.0]]}, "observation.image_time: expected .* ragged"),
+                         ({"image_time": np.array([np.inf])}, "observation.image_time: expected finite")]:
         with pytest.raises(ValueError, match=problem):
             transforms.decision_inputs(spec, tokenizer, history, obs(frames[1], **bad))
         np.testing.assert_array_equal(history.images, before)
+        np.testing.assert_array_equal(history.times, times)
         assert history.seen.tolist() == [1]
     inputs = transforms.decision_inputs(spec, tokenizer, history, obs(frames[2]))
     np.testing.assert_array_equal(inputs["images"][0, :, :4], np.stack([frames[0][0], frames[2][0]]))

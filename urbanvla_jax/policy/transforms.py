@@ -6,8 +6,9 @@ the run, so what the model saw in training is what it sees on the robot (no trai
 ``tests/policy/test_transforms.py`` replays a recorded episode through both):
 
 * the frame window: T frames ``frame_stride`` decisions apart, ending at the newest; frames
-  before the episode start are zeros, masked, at the times they would have had (a deployed
-  policy's frames are at their nominal times, a dataset's at their recorded ones);
+  before the episode start are zeros, masked, at the times they would have had. A frame sits at
+  its time relative to the newest frame when both are known (a dataset's recorded ``time_s``, a
+  deployed policy's ``image_time`` capture times, ``frame_times``), at its nominal time otherwise;
 * images resized to the model's (H, W) with area interpolation;
 * cameras: their azimuths (radians, CCW from the heading) padded to the model's C with a mask;
 * the roadbook at the (GNSS) pose: its text tokenized and right-padded to L tokens, and its
@@ -26,7 +27,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from urbanvla_jax.keys import INPUT_KEYS, OBSERVATION_KEYS, ROADBOOK_KEY, TURNS_KEY
+from urbanvla_jax.keys import IMAGE_TIME_KEY, INPUT_KEYS, OBSERVATION_KEYS, ROADBOOK_KEY, TURNS_KEY
 from urbanvla_jax.route.roadbook import Turn, make_roadbook
 from urbanvla_jax.text import chat
 from urbanvla_jax.text.tokenizer import Tokenizer
@@ -137,6 +138,24 @@ def nominal_frame_times(num_frames: int, stride: int, decision_dt_s: float) -> n
     return (-(num_frames - 1 - np.arange(num_frames)) * stride * decision_dt_s).astype(np.float32)
 
 
+def frame_times(nominal: np.ndarray, capture_times: np.ndarray, frame_mask: np.ndarray) -> np.ndarray:
+    """(T,) float32 seconds of the window's frames relative to the newest, the training pipeline's
+    rule: a frame that exists and whose capture time and the newest frame's are both known is at
+    ``float32(time - newest_time)`` (a float64 difference, as ``data.pipeline`` takes
+    ``rec.time_s - current.time_s``), any other at its nominal time. Capture times on the robot's
+    clock give a recorded drive's numbers bit for bit when its ``time_s`` are those readings less
+    the first (the differences are exact: Sterbenz).
+
+    Args:
+      nominal: (T,) float32 nominal seconds (``nominal_frame_times``).
+      capture_times: (T,) float64 seconds on any one clock, oldest first; NaN where unknown.
+      frame_mask: (T,) bool, which frames exist.
+    """
+    capture_times = np.asarray(capture_times, np.float64)
+    known = np.asarray(frame_mask, bool) & np.isfinite(capture_times) & np.isfinite(capture_times[-1])
+    return np.where(known, (capture_times - capture_times[-1]).astype(np.float32), nominal).astype(np.float32)
+
+
 def resize_images(images: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """(..., h, w, 3) uint8 -> (..., H, W, 3) with area interpolation (identity when equal)."""
     if images.shape[-3:-1] == tuple(size):
@@ -225,7 +244,26 @@ def observation_arrays(observation, num_cameras: int) -> dict[str, np.ndarray]:
         if turns.ndim != 3 or turns.shape[0] != b or turns.shape[2] != 3:
             raise ValueError(f"observation.turns: expected ({b}, K, 3) x, y metres and +1 / -1, got {turns.shape}")
         arrays[TURNS_KEY] = turns
+    image_time = get(IMAGE_TIME_KEY)
+    if image_time is not None:
+        arrays[IMAGE_TIME_KEY] = _checked_image_time(image_time, b)
     return arrays
+
+
+def _checked_image_time(value, batch: int) -> np.ndarray:
+    """``image_time`` of an observation as (B,) float64 seconds; anything but ``batch`` finite
+    floats is a ``ValueError`` naming the field."""
+    try:
+        times = np.asarray(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"observation.{IMAGE_TIME_KEY}: expected ({batch},) float seconds, got a ragged or "
+                         f"mixed {type(value).__name__}") from None
+    if times.dtype.kind != "f" or times.shape != (batch,):
+        raise ValueError(f"observation.{IMAGE_TIME_KEY}: expected ({batch},) float seconds, "
+                         f"got {times.shape} {times.dtype}")
+    if not np.all(np.isfinite(times)):
+        raise ValueError(f"observation.{IMAGE_TIME_KEY}: expected finite values")
+    return times.astype(np.float64)
 
 
 def app_turns(rows: np.ndarray) -> list[Turn] | None:
@@ -236,56 +274,77 @@ def app_turns(rows: np.ndarray) -> list[Turn] | None:
 
 
 class CameraHistory:
-    """The last (T-1)·stride + 1 decisions' camera images of a batch of episodes (numpy, host side:
-    the compiled act stays stateless). ``push`` adds the newest frame; ``window`` gives the
-    model's T frames and their mask, as ``window_steps`` picks them in training."""
+    """The last (T-1)·stride + 1 decisions' camera images of a batch of episodes and their capture
+    times (numpy, host side: the compiled act stays stateless). ``push`` adds the newest frame;
+    ``window`` gives the model's T frames and their mask, as ``window_steps`` picks them in
+    training, ``window_times`` their capture times.
+
+    Attributes:
+      images: (B, span, C_obs, H, W, 3) uint8, oldest first (None before the first push or reset).
+      times: (B, span) float64 capture seconds of those frames on the robot's clock, NaN unknown.
+      seen: (B,) int frames pushed since each episode's start.
+    """
 
     def __init__(self, spec: InputSpec):
         self.spec = spec
         self.span = (spec.num_frames - 1) * spec.frame_stride + 1
         self.images: np.ndarray | None = None
+        self.times: np.ndarray | None = None
         self.seen = np.zeros((0,), np.int64)
 
     def reset(self, batch_size: int) -> None:
         """Forgets everything: new episodes in all ``batch_size`` slots."""
         h, w = self.spec.image_size
         self.images = np.zeros((batch_size, self.span, len(self.spec.azimuths), h, w, 3), np.uint8)
+        self.times = np.full((batch_size, self.span), np.nan)
         self.seen = np.zeros((batch_size,), np.int64)
 
-    def pushed(self, images: np.ndarray) -> CameraHistory:
+    def pushed(self, images: np.ndarray, times: np.ndarray | None = None) -> CameraHistory:
         """A new history: this one with the newest frame (B, C_obs, h, w, 3) uint8 of every
-        episode added (resized to (H, W)); this one is left as it is."""
+        episode added (resized to (H, W)), captured at ``times`` (B,) seconds on the robot's clock
+        (None: unknown, NaN); this one is left as it is."""
         after = CameraHistory(self.spec)
         if self.images is None or self.images.shape[0] != images.shape[0]:
             after.reset(images.shape[0])
         else:
-            after.images, after.seen = self.images, self.seen
+            after.images, after.times, after.seen = self.images, self.times, self.seen
         after.images = np.roll(after.images, -1, axis=1)
         after.images[:, -1] = resize_images(images, self.spec.image_size)
+        after.times = np.roll(after.times, -1, axis=1)
+        after.times[:, -1] = np.nan if times is None else times
         after.seen = after.seen + 1
         return after
 
     def assign(self, other: CameraHistory) -> None:
-        """Takes the frames of ``other`` (a ``pushed`` history of this one)."""
-        self.images, self.seen = other.images, other.seen
+        """Takes the frames and times of ``other`` (a ``pushed`` history of this one)."""
+        self.images, self.times, self.seen = other.images, other.times, other.seen
 
-    def push(self, images: np.ndarray) -> None:
-        """Adds the newest frame (B, C_obs, h, w, 3) uint8 of every episode (resized to (H, W))."""
-        self.assign(self.pushed(images))
+    def push(self, images: np.ndarray, times: np.ndarray | None = None) -> None:
+        """Adds the newest frame (B, C_obs, h, w, 3) uint8 of every episode (resized to (H, W)),
+        captured at ``times`` (B,) seconds (None: unknown)."""
+        self.assign(self.pushed(images, times))
 
-    def window(self) -> tuple[np.ndarray, np.ndarray]:
-        """(images (B, T, C_obs, H, W, 3) uint8, frame_mask (B, T) bool) ending at the newest frame."""
+    def _window_slots(self) -> tuple[np.ndarray, np.ndarray]:
+        """(slot (B, T) int in the history of each window frame, frame_mask (B, T) bool)."""
         spec = self.spec
-        frames, masks = [], []
+        slots, masks = [], []
         for seen in self.seen:
             newest = int(seen) - 1
             steps, valid = window_steps(newest, spec.num_frames, spec.frame_stride)
-            frames.append(np.clip(self.span - 1 - (newest - steps), 0, self.span - 1))
+            slots.append(np.clip(self.span - 1 - (newest - steps), 0, self.span - 1))
             masks.append(valid)
-        index = np.stack(frames)
-        picked = np.take_along_axis(self.images, index[:, :, None, None, None, None], axis=1)
-        mask = np.stack(masks)
+        return np.stack(slots), np.stack(masks)
+
+    def window(self) -> tuple[np.ndarray, np.ndarray]:
+        """(images (B, T, C_obs, H, W, 3) uint8, frame_mask (B, T) bool) ending at the newest frame."""
+        slots, mask = self._window_slots()
+        picked = np.take_along_axis(self.images, slots[:, :, None, None, None, None], axis=1)
         return np.where(mask[:, :, None, None, None, None], picked, 0).astype(np.uint8), mask
+
+    def window_times(self) -> np.ndarray:
+        """(B, T) float64 capture seconds of ``window``'s frames; NaN where unknown or not a frame."""
+        slots, mask = self._window_slots()
+        return np.where(mask, np.take_along_axis(self.times, slots, axis=1), np.nan)
 
 
 def model_inputs(spec: InputSpec, tokenizer: Tokenizer, *, images: np.ndarray, frame_mask: np.ndarray,
@@ -324,12 +383,15 @@ def model_inputs(spec: InputSpec, tokenizer: Tokenizer, *, images: np.ndarray, f
 def policy_inputs(spec: InputSpec, tokenizer: Tokenizer, history: CameraHistory,
                   arrays: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     """The model inputs (``spec.model_keys``, batch first) of a decision: ``model_inputs`` of each
-    episode's history window (the newest frame already pushed, frames at their nominal times) and
-    the roadbook of its nav-app route at its GNSS pose."""
+    episode's history window (the newest frame already pushed; frames at their capture times
+    relative to the newest where the history has them, else nominal: ``frame_times``) and the
+    roadbook of its nav-app route at its GNSS pose."""
     images, frame_mask = history.window()
-    frame_time = nominal_frame_times(spec.num_frames, spec.frame_stride, spec.decision_dt_s)
+    nominal = nominal_frame_times(spec.num_frames, spec.frame_stride, spec.decision_dt_s)
+    capture_times = history.window_times()
     turns = arrays.get(TURNS_KEY)
-    rows = [model_inputs(spec, tokenizer, images=images[b], frame_mask=frame_mask[b], frame_time=frame_time,
+    rows = [model_inputs(spec, tokenizer, images=images[b], frame_mask=frame_mask[b],
+                         frame_time=frame_times(nominal, capture_times[b], frame_mask[b]),
                          azimuths=spec.azimuths, pose=pose, route_xy=route[: max(int(n), 2)],
                          turns=None if turns is None else app_turns(turns[b]))
             for b, (route, n, pose) in enumerate(zip(arrays["nav_route"], arrays["nav_route_len"],
@@ -343,11 +405,11 @@ def next_inputs(spec: InputSpec, tokenizer: Tokenizer, history: CameraHistory, o
     the observation's newest frames pushed; ``history`` itself is not touched, so a request that
     fails here or later leaves it as it was (``history.assign`` the returned one once the decision
     is made). The observation is checked first (``observation_arrays``; with ``batch_size``, also
-    its batch)."""
+    its batch); its ``image_time`` (B,) seconds, when given, are the new frames' capture times."""
     arrays = observation_arrays(observation, len(spec.azimuths))
     if batch_size is not None and len(arrays["images"]) != batch_size:
         raise ValueError(f"observation.images: expected a batch of {batch_size}, got {len(arrays['images'])}")
-    after = history.pushed(arrays["images"])
+    after = history.pushed(arrays["images"], arrays.get(IMAGE_TIME_KEY))
     return policy_inputs(spec, tokenizer, after, arrays), after
 
 
