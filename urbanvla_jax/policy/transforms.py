@@ -144,7 +144,8 @@ def frame_times(nominal: np.ndarray, capture_times: np.ndarray, frame_mask: np.n
     ``float32(time - newest_time)`` (a float64 difference, as ``data.pipeline`` takes
     ``rec.time_s - current.time_s``), any other at its nominal time. Capture times on the robot's
     clock give a recorded drive's numbers bit for bit when its ``time_s`` are those readings less
-    the first (the differences are exact: Sterbenz).
+    the first and the readings lie within a factor 2 of each other (an epoch or uptime clock): the
+    subtractions are then exact (Sterbenz).
 
     Args:
       nominal: (T,) float32 nominal seconds (``nominal_frame_times``).
