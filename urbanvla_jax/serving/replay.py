@@ -145,7 +145,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     extras = meta.get("steps", [])
     summary = {"drive": os.path.abspath(args.drive), "episode": args.episode, "decisions": len(steps),
                "end": meta.get("end"), "truncated": meta.get("truncated"),
-               "stops": sum(1 for e in extras if e.get("stop")), "late_replies": sum(1 for e in extras if e.get("late")),
+               "stops": sum(1 for e in extras if e.get("stop")),
+               "late_replies": sum(1 for e in extras if e.get("late")),
                "driven_m": float(geometry.arc_length(np.stack([s.pose[:2] for s in steps]).astype(np.float64))[-1])}
     replayed = None
     if args.policy:
