@@ -3,6 +3,10 @@ import datetime
 import io
 import json
 import math
+import os
+import signal
+import socket
+import time
 
 import cv2
 import numpy as np
@@ -15,7 +19,7 @@ from urbanvla_jax.data import pipeline
 from urbanvla_jax.evaluation import closed_loop
 from urbanvla_jax.policy import checkpoint as policy_checkpoint
 from urbanvla_jax.route import geo
-from urbanvla_jax.serving import robot, server
+from urbanvla_jax.serving import actuators, replay, robot, server
 from urbanvla_jax.serving.client import PolicyClient
 from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import render as render_lib
@@ -31,15 +35,6 @@ def served(sft_run):
     thread.stop()
 
 
-def test_clip_trajectory_by_hand():
-    # 1 m straight, then 1 m to the left: cut at 1.5 m, halfway up the second leg.
-    trajectory = np.array([[1.0, 0.0, 0.0], [1.0, 1.0, 1.57], [1.0, 2.0, 1.57]])
-    np.testing.assert_allclose(robot.clip_trajectory(trajectory, 1.5),
-                               [[1.0, 0.0, 0.0], [1.0, 0.5, 1.57], [1.0, 0.5, 1.57]], atol=1e-6)
-    short = np.array([[0.5, 0.0, 0.0], [1.0, 0.0, 0.0]])
-    np.testing.assert_allclose(robot.clip_trajectory(short, 1.5), short)
-
-
 def _reading(now, **changes):
     values = dict(images=np.zeros((4, 64, 64, 3), np.uint8), image_stamps=np.full(4, now),
                   gnss_pose=np.zeros(3), gnss_stamp=now, route=np.array([[0.0, 0.0], [30.0, 0.0]]))
@@ -50,11 +45,23 @@ class _Recording:
     def __init__(self):
         self.events = []
 
-    def command(self, trajectory):
-        self.events.append(("command", trajectory))
+    def command(self, trajectory, valid_for_s):
+        self.events.append(("command", trajectory, valid_for_s))
 
     def stop(self, reason):
         self.events.append(("stop", reason))
+
+
+class _Spy(PolicyClient):
+    """A client that keeps what it sends."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.sent = []
+
+    def infer(self, observation):
+        self.sent.append(observation)
+        return super().infer(observation)
 
 
 def test_stale_or_missing_sensors_stop_the_robot_before_asking_the_server():
@@ -65,6 +72,8 @@ def test_stale_or_missing_sensors_stop_the_robot_before_asking_the_server():
     cases = [(_reading(10.0, image_stamps=stamps), "camera right: frame 0.80 s old"),
              (_reading(10.0, gnss_pose=None), "gnss: no fix"),
              (_reading(10.0, gnss_stamp=9.3), "gnss: fix 0.70 s old"),
+             (_reading(10.0, gnss_pose=np.array([1.0, 2.0, np.nan])),
+              "gnss: heading unknown (no motion, no HDT sentence, no --heading yet)"),
              (_reading(10.0, images=None), "camera: no frame")]
     for reading, reason in cases:
         assert driver.step(reading, 10.0).stop == reason
@@ -73,25 +82,33 @@ def test_stale_or_missing_sensors_stop_the_robot_before_asking_the_server():
 
 
 def test_a_server_killed_mid_drive_stops_the_robot_within_a_decision_and_it_resumes(sft_run):
-    thread = server.PolicyServer(policy_checkpoint.load_policy(sft_run[0]), port=0, max_batch=1).start_in_thread()
-    port = thread.server.port
-    client = PolicyClient(thread.url, timeout_s=30.0, backoff_s=(0.05, 0.1))
-    client.reset()
+    # The server is down when the robot starts: its native 128x128 frames must still go out at the
+    # policy's 64x64 once the server is there (the size is read from each connection's metadata).
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    client = _Spy(f"ws://127.0.0.1:{port}", timeout_s=0.5, backoff_s=(0.05, 0.1))
     actuator = _Recording()
     driver = robot.Driver(client, actuator, period_s=0.5)
-    assert driver.step(_reading(0.0), 0.0).stop is None                    # compiled, commanded
-    client.timeout_s = 0.5
+    native = np.zeros((4, 128, 128, 3), np.uint8)
+    assert driver.step(_reading(0.0, images=native), 0.0).stop.startswith("server:")
+    thread = server.PolicyServer(policy_checkpoint.load_policy(sft_run[0]), port=port, max_batch=1).start_in_thread()
+    time.sleep(0.2)                                                         # past the client's back-off
+    decision = driver.step(_reading(0.5, images=native), 0.5)
+    assert decision.stop is None and actuator.events[-1][0] == "command"
+    assert client.sent[-1]["images"].shape == (4, 64, 64, 3)
+    assert actuator.events[-1][2] == pytest.approx(0.75)                   # one decision + the margin
     thread.stop()
-    decision = driver.step(_reading(0.5), 0.5)
+    decision = driver.step(_reading(1.0), 1.0)
     assert decision.stop.startswith("server:") and actuator.events[-1][0] == "stop"
     thread = server.PolicyServer(policy_checkpoint.load_policy(sft_run[0]), port=port, max_batch=1).start_in_thread()
-    client.timeout_s = 30.0
     resumed = None
-    for tick in range(2, 40):
+    for tick in range(3, 40):
         decision = driver.step(_reading(0.5 * tick), 0.5 * tick)
         if decision.stop is None:
             resumed = tick
             break
+        time.sleep(0.05)
     thread.stop()
     client.close()
     assert resumed is not None and actuator.events[-1][0] == "command"
@@ -200,21 +217,31 @@ def test_gpx_route_and_nmea_log_drive_the_sim_robot_dry_run(served, tmp_path, ca
     # Fixes from 0 to 2 s, decisions every 20 s: at 0 s and 20 s the newest fix is under one
     # decision old (0 s, 18 s), from 40 s on it is stale.
     assert len(commands) == 2 and all(np.shape(c["command"]) == (8, 3) for c in commands)
-    assert [s["stop"] for s in stops] == [f"gnss: fix {age:.2f} s old" for age in range(38, 140, 20)]
+    assert [s["stop"] for s in stops] == [f"gnss: fix {age:.2f} s old" for age in range(38, 140, 20)] + [
+        "exit: max_decisions"]
     assert records[0]["steps"] == 0 and records[0]["decisions"] == 8        # nothing executed
 
 
 def test_a_recorded_drive_is_a_valid_teleop_dataset_the_rft_pipeline_reads(served, tmp_path, input_spec):
     root = tmp_path / "drive"
+    # Seed 20 cut after 6 decisions (truncated), then seed 11 driven to its end (12 decisions, done).
     robot.main(["--server", served.url, "--robot", "sim", "--seed", "20", "--max-decisions", "6",
                  "--rate-hz", "0.05", "--record", str(root)])
+    records = robot.main(["--server", served.url, "--robot", "sim", "--seed", "11", "--rate-hz", "0.05",
+                          "--max-step-m", "1000", "--record", str(root)])
     E.validate(str(root))
     dataset = E.open_dataset(str(root))
-    assert dataset.info.source == "teleop" and dataset.num_episodes == 1 and dataset.episode_length(0) == 6
-    steps = list(dataset.iter_episode(0))
-    assert steps[-1].done and not any(s.done for s in steps[:-1])
-    completion = sum(s.reward_terms.completion for s in steps)
-    assert 0.0 <= completion <= 1.0
+    assert dataset.info.source == "teleop" and dataset.num_episodes == 2 and dataset.episode_length(0) == 6
+    cut, ended = list(dataset.iter_episode(0)), list(dataset.iter_episode(1))
+    assert not any(s.done for s in cut) and dataset.episodes[0]["meta"]["truncated"]
+    assert dataset.episodes[0]["meta"]["end"] == "max_decisions"
+    assert ended[-1].done and not any(s.done for s in ended[:-1]) and len(ended) == records[0]["steps"]
+    assert dataset.episodes[1]["meta"]["truncated"] is False and dataset.episodes[1]["meta"]["end"] == "finished"
+    assert dataset.episodes[1]["meta"]["model"]["policy"] == "checkpoint:tiny"
+    # The simulator's own reward terms: collisions are its contacts, completion its progress.
+    contacts = records[0]["contacts"].any(axis=1)
+    assert [s.reward_terms.collision for s in ended] == contacts.tolist()
+    assert sum(s.reward_terms.completion for s in ended) == pytest.approx(records[0]["route_completion"], abs=1e-5)
     config = pipeline.PipelineConfig(inputs=input_spec(num_frames=2, trajectory_scale=(8.0, 8.0, math.pi)),
                                      datasets=((str(root), 1.0),), mode="iql", batch_size=2, htl_probability=0.0,
                                      num_epochs=1, shuffle=False)
@@ -224,8 +251,11 @@ def test_a_recorded_drive_is_a_valid_teleop_dataset_the_rft_pipeline_reads(serve
 
 def test_the_logging_actuator_prints_json():
     out = io.StringIO()
-    robot.LoggingActuator(out).stop("gnss: no fix")
-    assert json.loads(out.getvalue()) == {"stop": "gnss: no fix"}
+    logging_actuator = actuators.LoggingActuator(out)
+    logging_actuator.stop("gnss: no fix")
+    logging_actuator.command(np.array([[1.0, 0.25, 0.1]]), 0.75)
+    assert [json.loads(line) for line in out.getvalue().splitlines()] == [
+        {"stop": "gnss: no fix"}, {"command": [[1.0, 0.25, 0.1]], "valid_for_s": 0.75}]
 
 
 def test_video_files_nmea_and_gpx_drive_the_camera_robot_dry_run(served, tmp_path, capsys):
@@ -246,4 +276,217 @@ def test_video_files_nmea_and_gpx_drive_the_camera_robot_dry_run(served, tmp_pat
     commands = [line["command"] for line in lines if "command" in line]
     # The first decision may come before the cameras' first frames; then the robot drives.
     assert len(commands) >= 3 and all(np.shape(c) == (8, 3) for c in commands)
-    assert all("camera" in line["stop"] for line in lines if "stop" in line)
+    stops = [line["stop"] for line in lines if "stop" in line]
+    assert all("camera" in stop for stop in stops[:-1]) and stops[-1] == "exit: max_decisions"
+
+
+class _Faulty:
+    """The tiny policy behind a server, with a fault switched on by the test: NaN waypoints,
+    (N, 2) trajectories, or a reply delayed by ``delay_s``."""
+
+    def __init__(self, policy):
+        self.policy, self.fault, self.delay_s = policy, None, 0.0
+        self.spec, self.tokenizer, self.source = policy.spec, policy.tokenizer, getattr(policy, "source", {})
+
+    def run(self, inputs):
+        trajectories = np.asarray(self.policy.run(inputs))
+        time.sleep(self.delay_s)
+        if self.fault == "nan":
+            return np.full_like(trajectories, np.nan)
+        if self.fault == "shape":
+            return trajectories[..., :2]
+        return trajectories
+
+
+@pytest.fixture(scope="module")
+def faulty(sft_run):
+    policy = _Faulty(policy_checkpoint.load_policy(sft_run[0]))
+    thread = server.PolicyServer(policy, name="checkpoint:faulty", port=0, max_batch=1).start_in_thread()
+    yield thread, policy
+    thread.stop()
+
+
+class _SimRobots:
+    """Every ``SimRobot`` ``robot.main`` builds, with optional faults: cameras whose frames stop
+    arriving after ``frozen_after_s`` (loop clock), frames captured ``capture_lag_s`` before the
+    tick, and ``on_advance(t)`` called as each decision passes (to send signals mid-drive)."""
+
+    def __init__(self, monkeypatch, *, frozen_after_s=math.inf, capture_lag_s=0.0, on_advance=None):
+        self.built = []
+        outer = self
+
+        class Robot(robot.SimRobot):
+            def __init__(self, *args, **kwargs):
+                super().__init__(*args, **kwargs)
+                outer.built.append(self)
+
+            def read(self, now):
+                reading = super().read(now)
+                reading.image_stamps = np.full(len(reading.images), min(now, frozen_after_s) - capture_lag_s)
+                return reading
+
+            def advance(self):
+                super().advance()
+                if on_advance is not None:
+                    on_advance(self.rollout.t)
+
+        monkeypatch.setattr(robot, "SimRobot", Robot)
+
+
+FAULTS = {
+    # fault: (policy fault, delay s, rate Hz, robot faults, the reason of every decision's stop)
+    "nan": ("nan", 0.0, 0.05, {}, "trajectory: waypoint 0 is not finite"),
+    "shape": ("shape", 0.0, 0.05, {}, "trajectory: expected (8, 3) floats, got (8, 2)"),
+    "timeout": (None, 1.0, 2.0, {}, "server: "),
+    "late": (None, 0.3, 1.0, {"capture_lag_s": 0.9}, "server: reply "),
+    "camera": (None, 0.0, 0.05, {"frozen_after_s": -1.0}, "camera front: frame "),
+}
+
+
+@pytest.mark.parametrize("name", list(FAULTS))
+def test_a_fault_stops_the_robot_every_decision_and_the_recording_keeps_each_step(faulty, tmp_path, monkeypatch,
+                                                                                 name):
+    thread, policy = faulty
+    fault, delay, rate, robot_faults, reason = FAULTS[name]
+    robots = _SimRobots(monkeypatch, **robot_faults)
+    policy.fault, policy.delay_s = fault, delay
+    try:
+        records = robot.main(["--server", thread.url, "--robot", "sim", "--seed", "30", "--max-decisions", "4",
+                              "--rate-hz", str(rate), "--record", str(tmp_path / "drive")])
+    finally:
+        policy.fault, policy.delay_s = None, 0.0
+    events = robots.built[0].events
+    # The camera fault: the first decision's frames are 1 s old, the next ones over a decision (20 s).
+    first = 1 if name == "camera" else 0
+    stops = events[first:-1]
+    assert len(stops) == 4 - first and all(kind == "stop" and why.startswith(reason) for _, kind, why in stops)
+    assert events[-1][1:] == ("stop", "exit: max_decisions")
+    assert records[0]["stops"] == 4 - first and records[0]["late_replies"] == (4 if name == "late" else 0)
+    dataset = E.open_dataset(str(tmp_path / "drive"))
+    meta = dataset.episodes[0]["meta"]
+    assert dataset.episode_length(0) == 4 and meta["truncated"] and meta["end"] == "max_decisions"
+    assert all(s["stop"].startswith(reason) for s in meta["steps"][first:])
+    assert [s["late"] for s in meta["steps"]] == [name == "late"] * 4
+    assert all(not np.any(s.action) for s in list(dataset.iter_episode(0))[first:])
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_mid_drive_stops_the_robot_and_commits_the_recording(served, tmp_path, monkeypatch, signum, capsys):
+    before = signal.getsignal(signum)
+
+    def send(t):
+        if t == 3:
+            os.kill(os.getpid(), signum)
+    robots = _SimRobots(monkeypatch, on_advance=send)
+    with pytest.raises(SystemExit) as exited:
+        robot.main(["--server", served.url, "--robot", "sim", "--seed", "31", "--episodes", "2", "--rate-hz", "0.05",
+                    "--record", str(tmp_path / "drive")])
+    name = signal.Signals(signum).name
+    assert exited.value.code == {signal.SIGINT: 130, signal.SIGTERM: 143}[signum]
+    assert len(robots.built) == 1 and robots.built[0].events[-1][1:] == ("stop", f"exit: signal: {name}")
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary[0]["end"] == f"signal: {name}" and summary[0]["decisions"] == 3
+    E.validate(str(tmp_path / "drive"))
+    dataset = E.open_dataset(str(tmp_path / "drive"))
+    meta = dataset.episodes[0]["meta"]
+    # Decisions 0 and 1 are on disk; the signal came while decision 2 was being executed.
+    assert dataset.num_episodes == 1 and dataset.episode_length(0) == 2
+    assert meta["truncated"] and meta["end"] == f"signal: {name}"
+    assert signal.getsignal(signum) is before                # the loop's handlers are gone
+
+
+def test_an_operator_takeover_stops_the_robot_once_and_the_loop_commands_nothing(served, tmp_path, monkeypatch):
+    def toggle(t):
+        if t in (2, 4):
+            os.kill(os.getpid(), signal.SIGUSR2)
+    robots = _SimRobots(monkeypatch, on_advance=toggle)
+    robot.main(["--server", served.url, "--robot", "sim", "--seed", "32", "--max-decisions", "6", "--rate-hz", "0.05",
+                "--max-step-m", "1000", "--record", str(tmp_path / "drive")])
+    kinds = [(t, kind, why) for t, kind, why in robots.built[0].events]
+    assert [k for _, k, _ in kinds] == ["command", "command", "stop", "command", "command", "stop"]
+    assert kinds[2][2] == "operator: took over" and kinds[-1][2] == "exit: max_decisions"
+    steps = E.open_dataset(str(tmp_path / "drive")).episodes[0]["meta"]["steps"]
+    assert [s["takeover"] for s in steps] == [False, False, True, True, False, False]
+
+
+def _standing_nmea(path, origin, seconds=200):
+    lines = []
+    lat, lon, _ = origin
+    lat_s, lon_s = f"{int(lat):02d}{(lat % 1) * 60:07.4f}", f"{int(lon):03d}{(lon % 1) * 60:07.4f}"
+    for i in range(0, seconds, 10):
+        stamp = datetime.time(12, i // 60, i % 60).strftime("%H%M%S.00")
+        lines.append(str(pynmea2.RMC("GP", "RMC", (stamp, "A", lat_s, "N", lon_s, "E", "0.00", "271.0", "161226", "",
+                                                    ""))))
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_an_unknown_heading_does_not_drive_until_the_user_gives_one(served, tmp_path, capsys):
+    _gpx(tmp_path / "r.gpx", ORIGIN)
+    _standing_nmea(tmp_path / "standing.nmea", ORIGIN)
+    common = ["--server", served.url, "--robot", "sim", "--route", str(tmp_path / "r.gpx"), "--gnss",
+              str(tmp_path / "standing.nmea"), "--dry-run", "--max-decisions", "3", "--rate-hz", "0.1"]
+    robot.main(common)
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
+    assert [line.get("stop", "").split(" (")[0] for line in lines] == ["gnss: heading unknown"] * 3 + [
+        "exit: max_decisions"]
+    robot.main(common + ["--heading", "0"])                    # facing north, as the route starts
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
+    assert sum("command" in line for line in lines) == 3
+
+
+def test_a_plugged_in_actuator_drives_the_camera_robot_and_is_stopped_at_the_end(served, tmp_path, monkeypatch):
+    (tmp_path / "test_base.py").write_text(
+        "EVENTS = []\n"
+        "class Base:\n"
+        "    def __init__(self, label='?'):\n        self.label = label\n"
+        "    def command(self, trajectory, valid_for_s):\n        EVENTS.append(('command', self.label, valid_for_s))\n"
+        "    def stop(self, reason):\n        EVENTS.append(('stop', self.label, reason))\n")
+    info = tmp_path / "test_base-1.0.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: test-base\nVersion: 1.0\n")
+    (info / "entry_points.txt").write_text(f"[{actuators.ENTRY_POINT_GROUP}]\ntest_base = test_base:Base\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    videos = []
+    for c in range(4):                                   # 4 s of 10 fps 96x128 video per camera
+        path = tmp_path / f"camera{c}.avi"
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (128, 96))
+        for f in range(40):
+            writer.write(np.full((96, 128, 3), (40 * c + 3 * f) % 256, np.uint8))
+        writer.release()
+        videos.append(str(path))
+    _gpx(tmp_path / "r.gpx", ORIGIN)
+    _nmea_walk(tmp_path / "walk.nmea", ORIGIN, seconds=5.0)
+    robot.main(["--server", served.url, "--robot", "cameras", "--cameras", ",".join(videos), "--gnss",
+                str(tmp_path / "walk.nmea"), "--route", str(tmp_path / "r.gpx"), "--actuator", "test_base",
+                "--actuator-option", "label=left-base", "--max-decisions", "4", "--record", str(tmp_path / "drive"),
+                "--camera-fov", "120"])
+    import test_base
+    commands = [e for e in test_base.EVENTS if e[0] == "command"]
+    assert len(commands) >= 2 and all(e[1:] == ("left-base", 0.75) for e in commands)
+    assert test_base.EVENTS[-1][0] == "stop" and test_base.EVENTS[-1][2].startswith("exit")
+    dataset = E.open_dataset(str(tmp_path / "drive"))              # native frames, the given field of view
+    assert [(c.height, c.width, c.hfov_deg) for c in dataset.info.cameras] == [(96, 128, 120.0)] * 4
+    assert next(dataset.iter_episode(0)).images.shape == (4, 96, 128, 3)
+    with pytest.raises(SystemExit):
+        robot.main(["--server", served.url, "--robot", "cameras", "--cameras", ",".join(videos), "--gnss",
+                    str(tmp_path / "walk.nmea"), "--route", str(tmp_path / "r.gpx"), "--actuator", "os:system"])
+
+
+def test_a_recorded_drive_replays_through_its_policy_and_as_a_video(served, sft_run, tmp_path, capsys):
+    root = tmp_path / "drive"
+    robot.main(["--server", served.url, "--robot", "sim", "--seed", "33", "--max-decisions", "5", "--rate-hz", "0.05",
+                "--record", str(root)])
+    capsys.readouterr()
+    summary = replay.main([str(root), "--policy", f"checkpoint:{sft_run[0]}", "--video", str(tmp_path / "d.mp4")])
+    # The same checkpoint at batch 1, fed the recorded frames at their capture times: what the robot executed.
+    assert summary["decisions"] == 5 and summary["policy"]["compared_decisions"] == 5
+    assert summary["policy"]["max_waypoint_gap_m"] < 1e-4 and summary["truncated"] is True
+    video = cv2.VideoCapture(summary["video"])
+    assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 5 and video.read()[0]
+    video.release()
+    other = replay.main([str(root), "--policy", "remote:" + served.url])       # through the server: the same
+    assert other["policy"]["max_waypoint_gap_m"] < 1e-4
+    with pytest.raises(SystemExit):
+        replay.main([str(root), "--policy", "expert"])                 # needs the simulator's privileged state
+    with pytest.raises(SystemExit):
+        replay.main([str(root), "--episode", "3", "--video", str(tmp_path / "x.mp4")])
