@@ -216,11 +216,12 @@ class BundlePolicy(RuntimePolicy):
 
     ``act(inputs)`` is the compiled call alone, inputs checked against the exported shapes."""
 
-    def __init__(self, root: Path, manifest: dict, spec: InputSpec, tokenizer: Tokenizer, exported, params):
+    def __init__(self, root: Path, manifest: dict, spec: InputSpec, tokenizer: Tokenizer, exported, params, *,
+                 source: dict | None = None):
         self.root, self.manifest, self.exported, self.params = root, manifest, exported, params
         self._call = jax.jit(exported.call)
         self._shapes = {k: (tuple(shape), dtype) for k, (shape, dtype) in manifest["input_shapes"].items()}
-        super().__init__(spec, tokenizer, self.compiled_act, batch_size=int(manifest["batch_size"]))
+        super().__init__(spec, tokenizer, self.compiled_act, batch_size=int(manifest["batch_size"]), source=source)
 
     def compiled_act(self, inputs: dict[str, np.ndarray]) -> np.ndarray:
         """The exported act on model inputs of exactly the exported shapes."""
@@ -275,6 +276,16 @@ class BundlePolicy(RuntimePolicy):
         return deviation
 
 
+def describe(root: Path, manifest: dict) -> dict:
+    """What the bundle at ``root`` is (``RuntimePolicy.source``): ``{"kind": "bundle", "path",
+    "bundle_sha256"`` (of its manifest, which lists the sha256 of every other file), ``"step",
+    "run"}`` (the source run and step its manifest records, else None)."""
+    source = manifest.get("source")
+    source = source if isinstance(source, dict) else {}
+    return {"kind": "bundle", "path": str(root), "bundle_sha256": sha256(root / MANIFEST),
+            "step": source.get("step"), "run": source.get("workdir")}
+
+
 def load_bundle(path: str | Path, *, platform: str | None = None, check_jax_version: bool = True,
                 check_example: bool = True) -> BundlePolicy:
     """The policy of the bundle at ``path``, on ``platform`` (default: jax's default backend).
@@ -307,7 +318,7 @@ def load_bundle(path: str | Path, *, platform: str | None = None, check_jax_vers
     params_tree, param_avals = _check_act(root, act_file(platform), exported, manifest)
     params = jax.device_put(_read_params(root, _verified(root, manifest, PARAMS), params_tree, param_avals))
     tokenizer = Tokenizer(tokenizers.Tokenizer.from_file(str(_verified(root, manifest, TOKENIZER))))
-    policy = BundlePolicy(root, manifest, spec, tokenizer, exported, params)
+    policy = BundlePolicy(root, manifest, spec, tokenizer, exported, params, source=describe(root, manifest))
     if check_example:
         policy.check_example(platform)
     return policy

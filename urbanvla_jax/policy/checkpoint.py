@@ -128,14 +128,16 @@ def restore(workdir: str | Path, mesh=None, *, field: str = "workdir") -> tuple[
 class CheckpointPolicy(RuntimePolicy):
     """A run's policy: its record and params, the act jit-compiled once (reused every step)."""
 
-    def __init__(self, record: PolicyRecord, params):
+    def __init__(self, record: PolicyRecord, params, *, source: dict | None = None):
         self.record, self.params = record, params
         act = jax.jit(make_act(record.model))
-        super().__init__(record.inputs, record.tokenizer(), lambda inputs: np.asarray(act(params, inputs)))
+        super().__init__(record.inputs, record.tokenizer(), lambda inputs: np.asarray(act(params, inputs)),
+                         source=source)
 
 
 def load_policy(workdir: str | Path) -> CheckpointPolicy:
-    """The policy of the newest checkpoint of training run ``workdir`` (SFT or RFT)."""
-    record, params, _ = restore(workdir)
-    return CheckpointPolicy(record, params)
+    """The policy of the newest checkpoint of training run ``workdir`` (SFT or RFT); its
+    ``source`` is ``{"kind": "checkpoint", "run": workdir, "step": the restored step}``."""
+    record, params, step = restore(workdir)
+    return CheckpointPolicy(record, params, source={"kind": "checkpoint", "run": str(workdir), "step": int(step)})
 

@@ -27,15 +27,18 @@ class RuntimePolicy:
         ``policy.transforms.policy_inputs``.
       batch_size: the act's fixed batch (an exported function), or None for any batch. A smaller
         batch is padded with copies of its first row, a larger one is split.
+      source: what the act is, JSON-able (``kind`` "bundle" or "checkpoint", its path, run and
+        step); the policy server reports it in its metadata. Empty when not told.
 
     ``timings`` holds the seconds of the last call's stages: ``inputs`` (history, resize,
     roadbook, tokens) and ``compute`` (the act, until its result is on the host).
     """
 
     def __init__(self, spec: InputSpec, tokenizer: Tokenizer, act: Callable[[dict], np.ndarray], *,
-                 batch_size: int | None = None):
+                 batch_size: int | None = None, source: dict | None = None):
         self.spec, self.tokenizer, self.act = spec, tokenizer, act
         self.batch_size = batch_size
+        self.source: dict = dict(source or {})
         self.history = CameraHistory(spec)
         self.timings: dict[str, float] = {}
 
