@@ -1,28 +1,36 @@
 """A light client of the policy server (``urbanvla_jax.serve``): numpy, msgpack and websockets only.
 
-    client = PolicyClient("ws://gpu-box:8000", token="...", timeout_s=0.5)
+    client = PolicyClient("ws://gpu-box:8000", token=read_token("~/.urbanvla-token"), timeout_s=0.5)
+    metadata = client.connect()          # image size, cameras, frames, decision rate, the model
     trajectory = client.infer({"images": ..., "gnss_pose": ..., "nav_route": ..., "nav_route_len": ...})
 
-``infer`` sends one robot's observation (arrays with or without the leading batch axis of 1)
-and returns its (N, 3) trajectory (egocentric x, y metres, yaw radians). Each call is bounded by
-``timeout_s``; a reply that comes later is recognised by its id and dropped. A lost connection
-is re-opened on the next call, no sooner than an exponentially growing back-off after the last
-failed attempt, so a robot loop never blocks on a dead server: it gets a ``ConnectionError`` and
-stops. ``RemotePolicy`` puts one client per episode behind the ``Policy`` protocol.
+``infer`` sends one robot's observation (arrays with or without the leading batch axis of 1;
+``turns`` and ``image_time`` too when present) and returns its (N, 3) trajectory (egocentric x,
+y metres, yaw radians). Each call, connecting and reading the server's metadata included, is
+bounded by one deadline of ``timeout_s`` from its start; a reply that comes later is
+recognised by its id and dropped. A lost connection is re-opened on the next call, no sooner
+than an exponentially growing back-off after the last failed attempt, so a robot loop never
+blocks on a dead server: it gets a ``ConnectionError`` and stops. A server of another protocol
+version is a ``ProtocolError``. ``RemotePolicy`` puts one client per episode behind the
+``Policy`` protocol.
 """
 from __future__ import annotations
 
 import concurrent.futures
 import contextlib
 import itertools
+import os
 import time
+from collections.abc import Mapping
+from pathlib import Path
 
 import numpy as np
 from websockets.exceptions import WebSocketException
 from websockets.sync.client import ClientConnection, connect
 
-from urbanvla_jax.keys import OBSERVATION_KEYS, OBSERVATION_NDIM, TURNS_KEY
+from urbanvla_jax.keys import OBSERVATION_KEYS, OBSERVATION_NDIM, OPTIONAL_OBSERVATION_KEYS
 from urbanvla_jax.serving import wire
+from urbanvla_jax.serving.wire import PROTOCOL
 
 TOKEN_ENV = "URBANVLA_SERVE_TOKEN"      # where the server and ``remote:URL`` policies read the token
 
@@ -35,13 +43,58 @@ class ServerError(RuntimeError):
         self.field = field
 
 
+class ProtocolError(ConnectionError):
+    """The server speaks another protocol version than this client (``wire.PROTOCOL``)."""
+
+
+def read_token(token_file: str | None) -> str | None:
+    """The server's token: the stripped content of ``token_file`` when given, else
+    ``$URBANVLA_SERVE_TOKEN``, else None (no token). A file that cannot be read, is empty or
+    holds more than one word is a ``ValueError`` naming it."""
+    if token_file is None:
+        return os.environ.get(TOKEN_ENV, "").strip() or None
+    try:
+        token = Path(token_file).expanduser().read_text().strip()
+    except (OSError, UnicodeDecodeError) as e:
+        raise ValueError(f"token file {token_file}: cannot be read ({type(e).__name__}: {e})") from None
+    if not token:
+        raise ValueError(f"token file {token_file}: empty (expected the token)")
+    if any(c.isspace() for c in token):
+        raise ValueError(f"token file {token_file}: expected one token, got text with spaces or line breaks")
+    return token
+
+
+def observation_fields(observation) -> dict[str, np.ndarray]:
+    """The fields of an observation (mapping keys, or attributes as the simulator's ``Observation``
+    has them) as arrays: ``OBSERVATION_KEYS``, and those of ``OPTIONAL_OBSERVATION_KEYS`` present
+    and not None. A missing field is a ``ValueError`` naming it."""
+    get = observation.get if isinstance(observation, Mapping) else lambda k: getattr(observation, k, None)
+    values = {k: get(k) for k in (*OBSERVATION_KEYS, *OPTIONAL_OBSERVATION_KEYS)}
+    missing = [k for k in OBSERVATION_KEYS if values[k] is None]
+    if missing:
+        raise ValueError(f"observation: missing fields {missing} (expected {OBSERVATION_KEYS})")
+    return {k: np.asarray(v) for k, v in values.items() if v is not None}
+
+
+def with_batch_axis(observation: Mapping) -> dict:
+    """One robot's observation with the leading batch axis of 1 added to each field of
+    ``OBSERVATION_NDIM`` given without it (a number or array of that field's own dimensions);
+    everything else as it is."""
+    def batched(key, value):
+        number = isinstance(value, (np.ndarray, np.generic, int, float)) and not isinstance(value, bool)
+        return np.asarray(value)[None] if number and np.ndim(value) == OBSERVATION_NDIM.get(key) else value
+
+    return {k: batched(k, v) for k, v in observation.items()}
+
+
 class PolicyClient:
     """One robot's connection to a policy server.
 
     Args:
       url: ``ws://host:port``.
-      token: bearer token the server requires, or None.
-      timeout_s: bound on each ``infer`` / ``reset`` round trip (and on connecting).
+      token: bearer token the server requires, or None (see ``read_token``).
+      timeout_s: bound on each ``infer`` / ``reset`` / ``connect``, from the call's start to its
+        reply, connecting and the server's metadata included.
       backoff_s: (first, longest) wait between reconnection attempts, seconds.
       max_message_bytes: largest reply accepted.
     """
@@ -64,7 +117,16 @@ class PolicyClient:
 
     # ------------------------------------------------------------------ connection
 
-    def _connect(self) -> ClientConnection:
+    def connect(self) -> dict:
+        """The server's metadata (its ``"type": "metadata"`` message: protocol, policy, model,
+        input_spec, cameras, image size, ...), connecting first when not connected, within
+        ``timeout_s``. Raises ``ConnectionError`` (``ProtocolError`` for another protocol version)."""
+        self._connect(time.monotonic() + self.timeout_s)
+        return self.metadata
+
+    def _connect(self, deadline: float) -> ClientConnection:
+        """The open connection, opened (and its metadata read and checked) by ``deadline``
+        (``time.monotonic()``) when there is none."""
         if self._connection is not None:
             return self._connection
         now = time.monotonic()
@@ -73,15 +135,22 @@ class PolicyClient:
         headers = {"Authorization": f"Bearer {self.token}"} if self.token else None
         try:
             connection = self._open.enter_context(connect(
-                self.url, additional_headers=headers, open_timeout=self.timeout_s, max_size=self.max_message_bytes,
-                compression=None, proxy=None))
-            metadata = wire.unpack(connection.recv(timeout=self.timeout_s))
+                self.url, additional_headers=headers, open_timeout=max(deadline - now, 1e-3),
+                max_size=self.max_message_bytes, compression=None, proxy=None))
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise TimeoutError(f"no metadata within {self.timeout_s} s")
+            metadata = wire.unpack(connection.recv(timeout=remaining))
         except (OSError, TimeoutError, WebSocketException, wire.WireError) as e:
             self._failed()
             raise ConnectionError(f"{self.url}: cannot connect ({type(e).__name__}: {e})") from None
         if not isinstance(metadata, dict) or metadata.get("type") != "metadata":
             self._failed()
             raise ConnectionError(f"{self.url}: the server did not introduce itself with metadata")
+        if metadata.get("protocol") != PROTOCOL:
+            self._failed()
+            raise ProtocolError(f"{self.url}: the server speaks protocol {metadata.get('protocol')!r}, this client "
+                                f"protocol {PROTOCOL} (install the same urbanvla_jax version on both sides)")
         self._connection, self.metadata, self._failures = connection, metadata, 0
         return connection
 
@@ -104,11 +173,19 @@ class PolicyClient:
     # ------------------------------------------------------------------ calls
 
     def _call(self, message: dict) -> dict:
-        connection = self._connect()
-        request_id = next(self._ids)
+        """The reply to ``message`` (an envelope without id and protocol), all of it within
+        ``timeout_s``; an infer request carries what is left of that as its ``timeout_ms``."""
         deadline = time.monotonic() + self.timeout_s
+        connection = self._connect(deadline)
+        request_id = next(self._ids)
+        request = {**message, "id": request_id, "protocol": PROTOCOL}
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise TimeoutError(f"{self.url}: connecting took the whole {self.timeout_s} s")
+        if message["type"] == "infer":
+            request["timeout_ms"] = 1e3 * left
         try:
-            connection.send(wire.pack({**message, "id": request_id}))
+            connection.send(wire.pack(request))
             while True:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
@@ -125,25 +202,17 @@ class PolicyClient:
             raise ServerError(reply.get("message", "error"), reply.get("field", ""))
         return reply
 
-    def infer(self, observation: dict) -> np.ndarray:
-        """(N, 3) float32 trajectory for one robot's observation (fields ``OBSERVATION_KEYS``)."""
-        missing = [k for k in OBSERVATION_KEYS if k not in observation]
-        if missing:
-            raise ValueError(f"observation: missing fields {missing} (expected {OBSERVATION_KEYS})")
-        keys = OBSERVATION_KEYS + ((TURNS_KEY,) if observation.get(TURNS_KEY) is not None else ())
-        batched = {k: _batched(k, np.asarray(observation[k])) for k in keys}
-        reply = self._call({"type": "infer", "observation": batched, "timeout_ms": 1e3 * self.timeout_s})
+    def infer(self, observation) -> np.ndarray:
+        """(N, 3) float32 trajectory for one robot's observation (``observation_fields``: those of
+        ``OBSERVATION_KEYS`` and the ``OPTIONAL_OBSERVATION_KEYS`` present)."""
+        batched = with_batch_axis(observation_fields(observation))
+        reply = self._call({"type": "infer", "observation": batched})
         self.last_timings, self.last_batch = reply.get("timings_ms"), reply.get("batch")
         return np.asarray(reply["trajectory"], np.float32)
 
     def reset(self) -> None:
         """A new episode: the server forgets this robot's camera history."""
         self._call({"type": "reset"})
-
-
-def _batched(key: str, value: np.ndarray) -> np.ndarray:
-    """The field with its leading batch axis of 1 (added when absent)."""
-    return value[None] if value.ndim == OBSERVATION_NDIM[key] else value
 
 
 class RemotePolicy:
@@ -162,10 +231,9 @@ class RemotePolicy:
         list(self._pool.map(PolicyClient.reset, self.clients[:batch_size]))
 
     def __call__(self, observation) -> np.ndarray:
-        """(B, N, 3) trajectories: slot b's observation sent by its client (the fields
-        ``OBSERVATION_KEYS`` and ``turns`` when present, as attributes or mapping keys)."""
-        get = observation.get if isinstance(observation, dict) else lambda k: getattr(observation, k, None)
-        arrays = {k: np.asarray(get(k)) for k in (*OBSERVATION_KEYS, TURNS_KEY) if get(k) is not None}
+        """(B, N, 3) trajectories: slot b's observation sent by its client (``observation_fields``:
+        those of ``OBSERVATION_KEYS`` and the ``OPTIONAL_OBSERVATION_KEYS`` present)."""
+        arrays = observation_fields(observation)
         slots = range(len(arrays["images"]))
         return np.stack(list(self._pool.map(
             lambda b: self.clients[b].infer({k: v[b] for k, v in arrays.items()}), slots)))

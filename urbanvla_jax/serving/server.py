@@ -1,32 +1,41 @@
 """``python -m urbanvla_jax.serve``: a policy behind a websocket, for robots that drive remotely.
 
     python -m urbanvla_jax.serve --policy bundle:DIR|checkpoint:RUN [--host 127.0.0.1] [--port 8000] \\
-        [--token SECRET | env URBANVLA_SERVE_TOKEN] [--max-batch 8] [--batch-wait-ms 5] [--max-message-mb 16] \\
-        [--no-example-check]
+        [--token-file PATH | env URBANVLA_SERVE_TOKEN] [--max-batch 8] [--batch-wait-ms 5] \\
+        [--max-message-mb 16] [--no-example-check]
 
-Protocol (messages in ``serving.wire``, msgpack with raw numpy arrays). A connection is one
-robot, with its own camera history. On connect the server sends
-``{"type": "metadata", ...}``: the policy spec, camera azimuths, image size, frames, stride,
+Protocol 2 (messages in ``serving.wire``: msgpack with raw numpy arrays, openpi's layout). A
+connection is one robot, with its own camera history. On connect the server sends
+``{"type": "metadata", "protocol": 2, ...}``: the policy's name, the model it runs (``model``:
+``{"kind": "bundle", "path", "bundle_sha256", "step", "run"}`` or ``{"kind": "checkpoint",
+"run", "step"}``), the input spec (``input_spec``), camera azimuths, image size, frames, stride,
 decision rate, waypoints. Then each request gets one reply:
 
-    {"type": "infer", "id": ID, "timeout_ms": T (optional: drop the request if not computed by
-     then), "observation": {images (1, C, H, W, 3) uint8, gnss_pose (1, 3), nav_route (1, M, 2),
-     nav_route_len (1,), turns (1, K, 3) optional}}  ->  {"type": "trajectory", "id": ID,
-     "trajectory": (N, 3) float32 (egocentric x, y metres, yaw radians), "batch": k,
-     "timings_ms": {decode, inputs, queue, compute, encode}}
-    {"type": "reset", "id": ID}  ->  {"type": "reset", "id": ID}     (a new episode: history cleared)
+    {"type": "infer", "id": ID, "protocol": 2, "timeout_ms": T (optional: drop the request if
+     not computed by then), "observation": {images (1, C, H, W, 3) uint8, gnss_pose (1, 3),
+     nav_route (1, M, 2), nav_route_len (1,), turns (1, K, 3) and image_time (1,) optional}}
+     ->  {"type": "trajectory", "id": ID, "trajectory": (N, 3) float32 (egocentric x, y metres,
+     yaw radians), "batch": k, "timings_ms": {decode, inputs, queue, compute, encode}}
+    {"type": "reset", "id": ID, "protocol": 2}  ->  {"type": "reset", "id": ID}     (a new episode)
+
+A request of another ``protocol`` (or none) gets an error naming both versions. openpi's
+clients (``openpi_client.websocket_client_policy``) work unchanged: a map without ``type`` is
+the observation itself (the fields above, with or without the batch axis of 1), answered with
+``{"actions": (N, 3), "trajectory": (N, 3), "batch", "server_timing": {"infer_ms"},
+"timings_ms"}``, and its errors are a text frame naming the field, as openpi's server sends them.
 
 A request that is malformed or of the wrong shape gets ``{"type": "error", "id", "field", "message"}``
-and the connection goes on; other robots never notice. A request answered with an error (or
-dropped) leaves the connection's camera history as it was: only frames of requests answered
-with a trajectory are in it. A message over ``--max-message-mb`` closes
-that connection only (websocket code 1009). Requests from several robots that arrive together
-are stacked into one call of the compiled act (up to ``--max-batch``, waiting at most
-``--batch-wait-ms`` for company), padded to the next power of two so that only log2(max batch)
-programs exist, each compiled before the server accepts its first robot; inputs are built and
-the act runs in worker threads, so the event loop only moves bytes. With ``--token`` (or
-``URBANVLA_SERVE_TOKEN``) a client must send ``Authorization: Bearer <token>``. The server binds
-to localhost unless ``--host`` says otherwise.
+(a text frame for an openpi-style one) and the connection goes on; other robots never notice. A
+request answered with an error (or dropped) leaves the connection's camera history as it was:
+only frames of requests answered with a trajectory are in it. A message over
+``--max-message-mb`` closes that connection only (websocket code 1009). Requests from several
+robots that arrive together are stacked into one call of the compiled act (up to
+``--max-batch``, waiting at most ``--batch-wait-ms`` for company), padded to the next power of
+two so that only log2(max batch) programs exist, each compiled before the server accepts its
+first robot; inputs are built and the act runs in worker threads, so the event loop only moves
+bytes. With a token (the content of ``--token-file``, else ``$URBANVLA_SERVE_TOKEN``) a client
+must send ``Authorization: Bearer <token>`` (or openpi's ``Api-Key <token>``); ``GET /healthz``
+answers 200 without one. The server binds to localhost unless ``--host`` says otherwise.
 """
 from __future__ import annotations
 
@@ -37,7 +46,6 @@ import dataclasses
 import hmac
 import http
 import logging
-import os
 import threading
 import time
 from collections.abc import Sequence
@@ -49,10 +57,12 @@ from urbanvla_jax.policy import registry, transforms
 from urbanvla_jax.policy.runtime import RuntimePolicy
 from urbanvla_jax.policy.transforms import CameraHistory
 from urbanvla_jax.serving import wire
-from urbanvla_jax.serving.client import TOKEN_ENV
+from urbanvla_jax.serving.client import TOKEN_ENV, read_token, with_batch_axis
+from urbanvla_jax.serving.wire import PROTOCOL
 
 log = logging.getLogger(__name__)
-PROTOCOL = 1
+HEALTH_PATH = "/healthz"                 # answered 200 "OK" without a token, as openpi's server does
+AUTH_SCHEMES = ("bearer", "api-key")     # ours, and openpi's clients' ``Api-Key <key>``
 
 
 @dataclasses.dataclass
@@ -106,22 +116,24 @@ class PolicyServer:
             self.policy.run({k: np.repeat(v, size, axis=0) for k, v in blank.items()})
 
     def metadata(self) -> dict:
+        """The first message of every connection (module doc)."""
         spec = self.policy.spec
-        return {"type": "metadata", "protocol": PROTOCOL, "policy": self.name,
-                "azimuths": list(spec.azimuths), "cameras": len(spec.azimuths), "image_size": list(spec.image_size),
-                "frames": spec.num_frames, "frame_stride": spec.frame_stride, "decision_hz": 1.0 / spec.decision_dt_s,
-                "num_waypoints": spec.num_waypoints, "max_batch": self.max_batch}
+        return {"type": "metadata", "protocol": PROTOCOL, "policy": self.name, "model": dict(self.policy.source),
+                "input_spec": spec.to_dict(), "azimuths": list(spec.azimuths), "cameras": len(spec.azimuths),
+                "image_size": list(spec.image_size), "frames": spec.num_frames, "frame_stride": spec.frame_stride,
+                "decision_hz": 1.0 / spec.decision_dt_s, "num_waypoints": spec.num_waypoints,
+                "max_batch": self.max_batch}
 
     # ------------------------------------------------------------------ connections
 
-    def _authorize(self, connection: ServerConnection, request):
-        if self.token is None:
+    def _process_request(self, connection: ServerConnection, request):
+        """The health check, and the token check of every other request (None: go on)."""
+        if request.path == HEALTH_PATH:
+            return connection.respond(http.HTTPStatus.OK, "OK\n")
+        if self.token is None or authorized(request.headers.get("Authorization", ""), self.token):
             return None
-        given = request.headers.get("Authorization", "")
-        if not hmac.compare_digest(given.encode(), f"Bearer {self.token}".encode()):
-            return connection.respond(http.HTTPStatus.UNAUTHORIZED,
-                                      "a valid 'Authorization: Bearer <token>' is required\n")
-        return None
+        return connection.respond(http.HTTPStatus.UNAUTHORIZED,
+                                  "a valid 'Authorization: Bearer <token>' (or 'Api-Key <token>') is required\n")
 
     async def _handle(self, connection: ServerConnection) -> None:
         history = CameraHistory(self.policy.spec)
@@ -131,40 +143,56 @@ class PolicyServer:
             reply = await self._reply(message, history)
             await connection.send(reply)
 
-    async def _reply(self, message, history: CameraHistory) -> bytes:
+    async def _reply(self, message, history: CameraHistory) -> bytes | str:
+        """The reply frame to one message: msgpack bytes, or the text of an openpi-style
+        request's error (module doc)."""
         start = time.perf_counter()
-        request_id = None
+        request_id, bare = None, False
         try:
             request = wire.unpack(message)
-            if not isinstance(request, dict) or request.get("type") not in ("infer", "reset"):
-                raise wire.WireError("expected a map with type 'infer' or 'reset'", "type")
-            request_id = request.get("id")
-            if request["type"] == "reset":
-                history.reset(1)
-                return wire.pack({"type": "reset", "id": request_id})
-            observation = request.get("observation")
+            if not isinstance(request, dict):
+                raise wire.WireError("expected a map: a request with type 'infer' or 'reset', or an observation",
+                                     "type")
+            bare = "type" not in request
+            if not bare:
+                request_id = request.get("id")
+                check_envelope(request)
+                if request["type"] == "reset":
+                    history.reset(1)
+                    return wire.pack({"type": "reset", "id": request_id})
+            observation = request if bare else request.get("observation")
             if not isinstance(observation, dict):
                 raise wire.WireError("expected a map of arrays", "observation")
+            deadline = float("inf") if bare else _deadline(start, request.get("timeout_ms"))
             decoded = time.perf_counter()
-            loop = asyncio.get_running_loop()
-            inputs, after = await loop.run_in_executor(self._inputs, self._build_inputs, history, observation)
-            built = time.perf_counter()
-            future = loop.create_future()
-            budget = request.get("timeout_ms")
-            deadline = start + float(budget) / 1e3 if isinstance(budget, (int, float)) and budget > 0 else float("inf")
-            await self._queue.put(_Request(inputs, future, built, deadline))
-            trajectory, batch, queue_s, compute_s = await future
-            history.assign(after)                # only a request answered with a trajectory is history
-            body = {"type": "trajectory", "id": request_id, "trajectory": trajectory, "batch": batch}
+            trajectory, batch, stages = await self._infer(history, with_batch_axis(observation), deadline)
+            body = ({"actions": trajectory, "trajectory": trajectory, "batch": batch,
+                     "server_timing": {"infer_ms": round(1e3 * sum(stages.values()), 3)}} if bare
+                    else {"type": "trajectory", "id": request_id, "trajectory": trajectory, "batch": batch})
             encode_start = time.perf_counter()
             wire.pack(body)
-            encode_s = time.perf_counter() - encode_start
-            timings = {"decode": decoded - start, "inputs": built - decoded, "queue": queue_s, "compute": compute_s,
-                       "encode": encode_s}
+            timings = {"decode": decoded - start, **stages, "encode": time.perf_counter() - encode_start}
             return wire.pack({**body, "timings_ms": {k: round(1e3 * v, 3) for k, v in timings.items()}})
         except (wire.WireError, ValueError) as e:
+            if bare:
+                return str(e)
             field = getattr(e, "field", "") or _field_of(str(e))
             return wire.pack({"type": "error", "id": request_id, "field": field, "message": str(e)})
+
+    async def _infer(self, history: CameraHistory, observation: dict,
+                     deadline: float) -> tuple[np.ndarray, int, dict[str, float]]:
+        """(trajectory (N, 3), requests in its batch, seconds of its stages inputs / queue /
+        compute) of one robot's observation, computed unless ``deadline`` (``perf_counter``)
+        passes in the queue; ``history`` takes the observation's frames only then."""
+        loop = asyncio.get_running_loop()
+        started = time.perf_counter()
+        inputs, after = await loop.run_in_executor(self._inputs, self._build_inputs, history, observation)
+        built = time.perf_counter()
+        future = loop.create_future()
+        await self._queue.put(_Request(inputs, future, built, deadline))
+        trajectory, batch, queue_s, compute_s = await future
+        history.assign(after)                # only a request answered with a trajectory is history
+        return trajectory, batch, {"inputs": built - started, "queue": queue_s, "compute": compute_s}
 
     def _build_inputs(self, history: CameraHistory, observation: dict) -> tuple[dict, CameraHistory]:
         """One robot's inputs (one robot per connection: a batch of 1) and its history with the
@@ -217,7 +245,7 @@ class PolicyServer:
         self._queue = asyncio.Queue()
         await asyncio.get_running_loop().run_in_executor(self._compute, self.warm_up)
         batcher = asyncio.create_task(self._batcher())
-        async with serve(self._handle, self.host, self.port, process_request=self._authorize,
+        async with serve(self._handle, self.host, self.port, process_request=self._process_request,
                          max_size=self.max_message_bytes, compression=None) as server:
             self._server = server
             self.port = server.sockets[0].getsockname()[1]
@@ -261,6 +289,36 @@ class ServerThread(threading.Thread):
         self.join(timeout_s)
 
 
+def authorized(header: str, token: str) -> bool:
+    """Whether an ``Authorization`` header value carries ``token``: ``Bearer <token>`` or
+    openpi's ``Api-Key <token>`` (the scheme in any case), compared in constant time."""
+    scheme, _, given = header.partition(" ")
+    match = hmac.compare_digest(given.encode("utf-8", "surrogateescape"), token.encode("utf-8", "surrogateescape"))
+    return match and scheme.lower() in AUTH_SCHEMES
+
+
+def check_envelope(request: dict) -> None:
+    """A ``WireError`` naming the field unless ``request`` is an infer or reset request of this
+    server's protocol version."""
+    if request.get("type") not in ("infer", "reset"):
+        raise wire.WireError(f"type: expected 'infer' or 'reset', got {request.get('type')!r}", "type")
+    given = request.get("protocol")
+    if given != PROTOCOL:
+        raise wire.WireError(f"protocol: this server speaks protocol {PROTOCOL}, the request "
+                             f"{'gives none' if given is None else f'gives {given!r}'} (update the client)",
+                             "protocol")
+
+
+def _deadline(start: float, budget) -> float:
+    """``perf_counter`` time after which nobody waits for a request received at ``start`` with
+    ``timeout_ms`` ``budget`` (inf without one; a number > 0 expected)."""
+    if budget is None:
+        return float("inf")
+    if isinstance(budget, bool) or not isinstance(budget, (int, float, np.number)) or not budget > 0:
+        raise wire.WireError(f"timeout_ms: expected a number of milliseconds > 0, got {budget!r}", "timeout_ms")
+    return start + float(budget) / 1e3
+
+
 def _field_of(message: str) -> str:
     """The field an error message starts with (``observation.images: ...``), else ''."""
     head = message.split(":", 1)[0]
@@ -268,12 +326,14 @@ def _field_of(message: str) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m urbanvla_jax.serve", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m urbanvla_jax.serve", description=__doc__, allow_abbrev=False,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policy", required=True, help="bundle:DIR | checkpoint:RUN")
     parser.add_argument("--host", default="127.0.0.1", help="interface to bind (default: localhost only)")
     parser.add_argument("--port", type=int, default=8000)
-    parser.add_argument("--token", default=None, help=f"required bearer token (default: ${TOKEN_ENV}, or none)")
+    parser.add_argument("--token-file", default=None, metavar="PATH",
+                        help=f"file holding the token clients must send (default: ${TOKEN_ENV}, or none); "
+                             "not the token itself: a command line is visible to every user in ps")
     parser.add_argument("--max-batch", type=int, default=8)
     parser.add_argument("--batch-wait-ms", type=float, default=5.0)
     parser.add_argument("--max-message-mb", type=float, default=16.0)
@@ -282,11 +342,15 @@ def main(argv: Sequence[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if not args.policy.startswith(registry.LEARNED):
         parser.error(f"--policy: expected bundle:DIR or checkpoint:RUN (a learned policy), got {args.policy!r}")
+    try:
+        token = read_token(args.token_file)
+    except ValueError as e:
+        parser.error(f"--token-file: {e}")
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     policy = registry.make_policy(args.policy, check_example=not args.no_example_check)
-    server = PolicyServer(policy, name=args.policy, host=args.host, port=args.port,
-                          token=args.token or os.environ.get(TOKEN_ENV) or None, max_batch=args.max_batch,
-                          batch_wait_s=args.batch_wait_ms / 1e3, max_message_bytes=int(args.max_message_mb * 2**20))
+    server = PolicyServer(policy, name=args.policy, host=args.host, port=args.port, token=token,
+                          max_batch=args.max_batch, batch_wait_s=args.batch_wait_ms / 1e3,
+                          max_message_bytes=int(args.max_message_mb * 2**20))
     asyncio.run(server.serve_forever())
 
 
