@@ -81,7 +81,7 @@ class PolicyServer:
         (batch padding / splitting included) computes stacked batches.
       name: the policy spec, reported in the metadata.
       host, port: where to listen (port 0: any free port, see ``port`` once started).
-      token: required bearer token, or None.
+      token: the token clients must send (``authorized``), or None.
       max_batch: most requests stacked into one compiled call.
       batch_wait_s: longest a request waits for others to join its batch.
       max_message_bytes: largest accepted message.
