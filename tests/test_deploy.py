@@ -25,6 +25,10 @@ from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import render as render_lib
 
 ORIGIN = (48.1372, 11.5756, 520.0)          # a pavement in Munich
+# The tiny run's params are random: its waypoints lie anywhere, behind the robot too. Where it
+# must drive, the range checks are lifted (they have their own tests).
+ANYWHERE = ["--max-backward-m", "1000", "--max-reach-m", "1000"]
+UNCHECKED = robot.safety.TrajectoryLimits(max_backward_m=1000.0, max_reach_m=1000.0)
 
 
 @pytest.fixture(scope="module")
@@ -89,7 +93,7 @@ def test_a_server_killed_mid_drive_stops_the_robot_within_a_decision_and_it_resu
         port = probe.getsockname()[1]
     client = _Spy(f"ws://127.0.0.1:{port}", timeout_s=0.5, backoff_s=(0.05, 0.1))
     actuator = _Recording()
-    driver = robot.Driver(client, actuator, period_s=0.5)
+    driver = robot.Driver(client, actuator, period_s=0.5, limits=UNCHECKED)
     native = np.zeros((4, 128, 128, 3), np.uint8)
     assert driver.step(_reading(0.0, images=native), 0.0).stop.startswith("server:")
     thread = server.PolicyServer(policy_checkpoint.load_policy(sft_run[0]), port=port, max_batch=1).start_in_thread()
@@ -119,7 +123,7 @@ def test_sim_through_the_server_equals_in_process_evaluate(served, sft_run):
     # A 20 s reply budget (the sim's clock is simulated). The untrained policy's paths are longer
     # than 1.5 m and the env executes only 1.5 m of them; cutting them (the default) changes that
     # motion by ~1e-6 m, which an untrained policy's zigzag amplifies, so the cut is lifted here.
-    records = robot.main(["--server", served.url, "--robot", "sim", "--seed", "10", "--episodes", "3",
+    records = robot.main([*ANYWHERE, "--server", served.url, "--robot", "sim", "--seed", "10", "--episodes", "3",
                            "--rate-hz", "0.05", "--max-step-m", "1000"])
     env = env_lib.EnvConfig(task="pointnav", split="test", route_noise="app",
                             camera=render_lib.CameraConfig(height=64, width=64))
@@ -208,7 +212,7 @@ def test_nmea_fixes_give_enu_poses_with_heading_from_the_course(tmp_path):
 def test_gpx_route_and_nmea_log_drive_the_sim_robot_dry_run(served, tmp_path, capsys):
     _gpx(tmp_path / "r.gpx", ORIGIN)
     _nmea_walk(tmp_path / "walk.nmea", ORIGIN, seconds=2.0)
-    records = robot.main(["--server", served.url, "--robot", "sim", "--route", str(tmp_path / "r.gpx"),
+    records = robot.main([*ANYWHERE, "--server", served.url, "--robot", "sim", "--route", str(tmp_path / "r.gpx"),
                            "--gnss", str(tmp_path / "walk.nmea"), "--dry-run", "--max-decisions", "8",
                            "--rate-hz", "0.05"])
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
@@ -225,9 +229,9 @@ def test_gpx_route_and_nmea_log_drive_the_sim_robot_dry_run(served, tmp_path, ca
 def test_a_recorded_drive_is_a_valid_teleop_dataset_the_rft_pipeline_reads(served, tmp_path, input_spec):
     root = tmp_path / "drive"
     # Seed 20 cut after 6 decisions (truncated), then seed 11 driven to its end (12 decisions, done).
-    robot.main(["--server", served.url, "--robot", "sim", "--seed", "20", "--max-decisions", "6",
+    robot.main([*ANYWHERE, "--server", served.url, "--robot", "sim", "--seed", "20", "--max-decisions", "6",
                  "--rate-hz", "0.05", "--record", str(root)])
-    records = robot.main(["--server", served.url, "--robot", "sim", "--seed", "11", "--rate-hz", "0.05",
+    records = robot.main([*ANYWHERE, "--server", served.url, "--robot", "sim", "--seed", "11", "--rate-hz", "0.05",
                           "--max-step-m", "1000", "--record", str(root)])
     E.validate(str(root))
     dataset = E.open_dataset(str(root))
@@ -269,7 +273,7 @@ def test_video_files_nmea_and_gpx_drive_the_camera_robot_dry_run(served, tmp_pat
         videos.append(str(path))
     _gpx(tmp_path / "r.gpx", ORIGIN)
     _nmea_walk(tmp_path / "walk.nmea", ORIGIN, seconds=4.0)
-    robot.main(["--server", served.url, "--robot", "cameras", "--cameras", ",".join(videos),
+    robot.main([*ANYWHERE, "--server", served.url, "--robot", "cameras", "--cameras", ",".join(videos),
                  "--gnss", str(tmp_path / "walk.nmea"), "--route", str(tmp_path / "r.gpx"), "--dry-run",
                  "--max-decisions", "4"])
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
@@ -351,7 +355,8 @@ def test_a_fault_stops_the_robot_every_decision_and_the_recording_keeps_each_ste
     robots = _SimRobots(monkeypatch, **robot_faults)
     policy.fault, policy.delay_s = fault, delay
     try:
-        records = robot.main(["--server", thread.url, "--robot", "sim", "--seed", "30", "--max-decisions", "4",
+        records = robot.main([*ANYWHERE, "--server", thread.url, "--robot", "sim", "--seed", "30",
+                              "--max-decisions", "4",
                               "--rate-hz", str(rate), "--record", str(tmp_path / "drive")])
     finally:
         policy.fault, policy.delay_s = None, 0.0
@@ -379,7 +384,8 @@ def test_a_signal_mid_drive_stops_the_robot_and_commits_the_recording(served, tm
             os.kill(os.getpid(), signum)
     robots = _SimRobots(monkeypatch, on_advance=send)
     with pytest.raises(SystemExit) as exited:
-        robot.main(["--server", served.url, "--robot", "sim", "--seed", "31", "--episodes", "2", "--rate-hz", "0.05",
+        robot.main([*ANYWHERE, "--server", served.url, "--robot", "sim", "--seed", "31",
+                "--episodes", "2", "--rate-hz", "0.05",
                     "--record", str(tmp_path / "drive")])
     name = signal.Signals(signum).name
     assert exited.value.code == {signal.SIGINT: 130, signal.SIGTERM: 143}[signum]
@@ -400,7 +406,8 @@ def test_an_operator_takeover_stops_the_robot_once_and_the_loop_commands_nothing
         if t in (2, 4):
             os.kill(os.getpid(), signal.SIGUSR2)
     robots = _SimRobots(monkeypatch, on_advance=toggle)
-    robot.main(["--server", served.url, "--robot", "sim", "--seed", "32", "--max-decisions", "6", "--rate-hz", "0.05",
+    robot.main([*ANYWHERE, "--server", served.url, "--robot", "sim", "--seed", "32",
+                "--max-decisions", "6", "--rate-hz", "0.05",
                 "--max-step-m", "1000", "--record", str(tmp_path / "drive")])
     kinds = [(t, kind, why) for t, kind, why in robots.built[0].events]
     assert [k for _, k, _ in kinds] == ["command", "command", "stop", "command", "command", "stop"]
@@ -423,7 +430,7 @@ def _standing_nmea(path, origin, seconds=200):
 def test_an_unknown_heading_does_not_drive_until_the_user_gives_one(served, tmp_path, capsys):
     _gpx(tmp_path / "r.gpx", ORIGIN)
     _standing_nmea(tmp_path / "standing.nmea", ORIGIN)
-    common = ["--server", served.url, "--robot", "sim", "--route", str(tmp_path / "r.gpx"), "--gnss",
+    common = [*ANYWHERE, "--server", served.url, "--robot", "sim", "--route", str(tmp_path / "r.gpx"), "--gnss",
               str(tmp_path / "standing.nmea"), "--dry-run", "--max-decisions", "3", "--rate-hz", "0.1"]
     robot.main(common)
     lines = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
@@ -456,7 +463,7 @@ def test_a_plugged_in_actuator_drives_the_camera_robot_and_is_stopped_at_the_end
         videos.append(str(path))
     _gpx(tmp_path / "r.gpx", ORIGIN)
     _nmea_walk(tmp_path / "walk.nmea", ORIGIN, seconds=5.0)
-    robot.main(["--server", served.url, "--robot", "cameras", "--cameras", ",".join(videos), "--gnss",
+    robot.main([*ANYWHERE, "--server", served.url, "--robot", "cameras", "--cameras", ",".join(videos), "--gnss",
                 str(tmp_path / "walk.nmea"), "--route", str(tmp_path / "r.gpx"), "--actuator", "test_base",
                 "--actuator-option", "label=left-base", "--max-decisions", "4", "--record", str(tmp_path / "drive"),
                 "--camera-fov", "120"])
@@ -468,13 +475,14 @@ def test_a_plugged_in_actuator_drives_the_camera_robot_and_is_stopped_at_the_end
     assert [(c.height, c.width, c.hfov_deg) for c in dataset.info.cameras] == [(96, 128, 120.0)] * 4
     assert next(dataset.iter_episode(0)).images.shape == (4, 96, 128, 3)
     with pytest.raises(SystemExit):
-        robot.main(["--server", served.url, "--robot", "cameras", "--cameras", ",".join(videos), "--gnss",
+        robot.main([*ANYWHERE, "--server", served.url, "--robot", "cameras", "--cameras", ",".join(videos), "--gnss",
                     str(tmp_path / "walk.nmea"), "--route", str(tmp_path / "r.gpx"), "--actuator", "os:system"])
 
 
 def test_a_recorded_drive_replays_through_its_policy_and_as_a_video(served, sft_run, tmp_path, capsys):
     root = tmp_path / "drive"
-    robot.main(["--server", served.url, "--robot", "sim", "--seed", "33", "--max-decisions", "5", "--rate-hz", "0.05",
+    robot.main([*ANYWHERE, "--server", served.url, "--robot", "sim", "--seed", "33",
+                "--max-decisions", "5", "--rate-hz", "0.05",
                 "--record", str(root)])
     capsys.readouterr()
     summary = replay.main([str(root), "--policy", f"checkpoint:{sft_run[0]}", "--video", str(tmp_path / "d.mp4")])

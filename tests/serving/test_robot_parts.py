@@ -168,13 +168,13 @@ def _info(num_cameras=2, h=6, w=10):
 
 def _step_reading(t, north):
     images = np.full((2, 6, 10, 3), 10 * t, np.uint8)
-    return Reading(images, np.full(2, 100.0 + 0.5 * t), np.array([0.0, north, math.pi / 2]), 100.0 + 0.5 * t,
+    capture = 100.0 + 0.5 * t + 0.01 * (t % 2)                 # 10 ms late on odd decisions
+    return Reading(images, np.array([capture, capture + 0.002]), np.array([0.0, north, math.pi / 2]), capture,
                    np.array([[0.0, 0.0], [0.0, 20.0]]))
 
 
 def _decision(t, stop=None):
-    return Decision(t, 100.0 + 0.5 * t, 100.0 + 0.5 * t + 0.01 * (t % 2), None if stop else _straight(), stop,
-                    round_trip_ms=None if stop else 40.0 + t)
+    return Decision(t, 100.0 + 0.5 * t, None if stop else _straight(), stop, round_trip_ms=None if stop else 40.0 + t)
 
 
 def test_a_killed_recording_keeps_every_step_written_before_the_kill(tmp_path):

@@ -36,15 +36,14 @@ def camera_name(i: int) -> str:
 class Decision:
     """One tick of the loop.
 
-    index: decisions before it; time_s: the tick (loop clock, seconds); capture_s: when its
-    frames arrived; trajectory: the (N, 3) command executed, or None; stop: why the robot was
-    stopped instead, or None; round_trip_ms: the server's reply time, when asked;
+    index: decisions before it; time_s: the tick (loop clock, seconds); trajectory: the (N, 3)
+    command executed, or None; stop: why the robot was stopped instead, or None;
+    round_trip_ms: the server's reply time, when asked;
     server_timings_ms: its stages; late: a reply discarded for coming after one decision from
     capture; takeover: the operator had taken over; missed_ticks: ticks skipped before it.
     """
     index: int
     time_s: float
-    capture_s: float
     trajectory: np.ndarray | None
     stop: str | None
     round_trip_ms: float | None = None
@@ -124,7 +123,7 @@ class Recorder:
         if reading.images is None:
             return
         if self._first_capture is None:
-            self._first_capture = decision.capture_s
+            self._first_capture = reading.capture_time
         self._write_pending(self._progress(true_pose if true_pose is not None else reading.gnss_pose), done=False)
         self._pending = (reading, decision, true_pose, terms, contact)
 
@@ -147,7 +146,7 @@ class Recorder:
             images=reading.images, pose=np.asarray(pose, np.float32), gnss_pose=np.asarray(gnss, np.float32),
             reference_route_id=self._ids[0], nav_route_id=self._ids[1], action=executed,
             expert_trajectory=executed, reward_terms=terms, done=done,
-            time_s=decision.capture_s - self._first_capture), decision.extras())
+            time_s=reading.capture_time - self._first_capture), decision.extras())
         self._pending = None
 
     def end(self, *, terminal: bool, reason: str, meta: Mapping | None = None) -> None:

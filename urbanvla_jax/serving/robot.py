@@ -98,7 +98,7 @@ class SimRobot:
         n = int(o.nav_route_len)
         return Reading(images=o.images, image_stamps=np.full(len(o.images), now),
                        gnss_pose=o.gnss_pose.astype(np.float64), gnss_stamp=now,
-                       route=o.nav_route[:n].astype(np.float64))
+                       route=o.nav_route[:n].astype(np.float64), image_time=self.rollout.t / self.config.decision_hz)
 
     def command(self, trajectory: np.ndarray, valid_for_s: float) -> None:
         del valid_for_s                       # the simulator advances one decision per command
@@ -176,7 +176,7 @@ class Driver:
 
     def _stopped(self, index, now, reading, reason, **fields) -> Decision:
         self.halt(reason)
-        return Decision(index, now, reading.capture_s, None, reason, **fields)
+        return Decision(index, now, None, reason, **fields)
 
     def _sensor_problem(self, reading: Reading, now: float) -> str | None:
         if reading.images is None:
@@ -197,7 +197,7 @@ class Driver:
         if self.takeover:
             if not (self.decisions and self.decisions[-1].takeover):
                 self.halt("operator: took over")
-            return Decision(index, now, reading.capture_s, None, None, takeover=True)
+            return Decision(index, now, None, None, takeover=True)
         problem = self._sensor_problem(reading, now)
         if problem is not None:
             return self._stopped(index, now, reading, problem)
@@ -206,7 +206,7 @@ class Driver:
             size = tuple(metadata["image_size"])
             observation = {"images": resize_images(reading.images[None], size)[0], "gnss_pose": reading.gnss_pose,
                            "nav_route": reading.route, "nav_route_len": np.int32(len(reading.route)),
-                           IMAGE_TIME_KEY: np.float64(reading.capture_s)}
+                           IMAGE_TIME_KEY: np.float64(reading.capture_time)}
             if reading.turns:
                 observation[TURNS_KEY] = np.array(_turn_rows(reading.turns), np.float64)
             asked = time.perf_counter()
@@ -230,7 +230,7 @@ class Driver:
             self.log.command(trajectory, valid_for)
         if not self.dry_run:
             self.actuator.command(trajectory, valid_for)
-        return Decision(index, now, reading.capture_s, trajectory, None, round_trip, timings)
+        return Decision(index, now, trajectory, None, round_trip, timings)
 
 
 # ----------------------------------------------------------------------------- signals and the loop
@@ -329,7 +329,8 @@ def drive_sim(args, client: PolicyClient, records: list[dict]) -> None:
     if args.record:
         recorder = Recorder(args.record, recording.dataset_info(
             image_shapes=[(camera.height, camera.width)] * len(camera.azimuths), azimuths=camera.azimuths,
-            hfov_deg=[camera.hfov_deg] * len(camera.azimuths), period_s=period, num_waypoints=num_waypoints))
+            hfov_deg=[camera.hfov_deg] * len(camera.azimuths), period_s=1.0 / config.decision_hz,
+            num_waypoints=num_waypoints))
     try:
         for seed in range(args.seed, args.seed + args.episodes):
             robot = SimRobot(config, seed, num_waypoints=num_waypoints)
@@ -377,8 +378,8 @@ def drive_cameras(args, client: PolicyClient, records: list[dict]) -> None:
     appends the drive's counts to ``records`` however it ends."""
     if not (args.cameras and args.gnss and args.route):
         raise SystemExit("--robot cameras needs --cameras, --gnss and --route")
-    actuator = actuators_lib.Supervised(actuators_lib.load(args.actuator, actuators_lib.parse_options(
-        args.actuator_option)))
+    actuator = None if args.dry_run else actuators_lib.Supervised(actuators_lib.load(
+        args.actuator, actuators_lib.parse_options(args.actuator_option)))
     period, clock = 1.0 / args.rate_hz, Clock()
     geo_route = geo.load_route(args.route)
     origin = _origin(args, geo_route)
@@ -393,8 +394,9 @@ def drive_cameras(args, client: PolicyClient, records: list[dict]) -> None:
         recorder = _camera_recorder(args, client, cameras, fov, period)
         _camera_loop(args, client, actuator, cameras, gnss, route, turns, period, clock, recorder, records)
     finally:
-        actuator.stop("exit")
-        actuator.close()
+        if actuator is not None:                  # stopped on every path, before the loop ran too
+            actuator.stop("exit")
+            actuator.close()
         for camera in cameras:
             camera.close()
 
@@ -450,7 +452,8 @@ def _camera_loop(args, client, actuator, cameras, gnss, route, turns, period, cl
 
 def _driver(args, client, actuator, period) -> Driver:
     return Driver(client, actuator, period_s=period, max_step_m=args.max_step_m,
-                  command_margin_s=args.command_margin_s, dry_run=args.dry_run)
+                  command_margin_s=args.command_margin_s, dry_run=args.dry_run,
+                  limits=safety.TrajectoryLimits(max_backward_m=args.max_backward_m, max_reach_m=args.max_reach_m))
 
 
 def _camera_fov(text: str, cameras: int) -> list[float]:
@@ -521,6 +524,10 @@ def parser() -> argparse.ArgumentParser:
                    help="a command expires one decision plus this many seconds after it is sent")
     p.add_argument("--max-step-m", type=float, default=env_lib.EnvConfig().max_step_m,
                    help="trajectories are cut to this path length, metres")
+    p.add_argument("--max-backward-m", type=float, default=safety.TrajectoryLimits.max_backward_m,
+                   help="refuse a trajectory with a waypoint further behind the robot than this, metres")
+    p.add_argument("--max-reach-m", type=float, default=safety.TrajectoryLimits.max_reach_m,
+                   help="refuse a trajectory with a waypoint further away (|x| or |y|) than this, metres")
     p.add_argument("--max-decisions", type=int, default=0, help="stop after this many decisions (0: none)")
     p.add_argument("--dry-run", action="store_true", help="print the commands, execute none")
     p.add_argument("--record", default="", help="write the drive as a teleop episode dataset here")
@@ -540,8 +547,10 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     recording committed."""
     p = parser()
     args = p.parse_args(argv)
-    if args.rate_hz <= 0 or args.episodes < 1 or args.max_step_m <= 0 or args.command_margin_s < 0:
-        p.error("--rate-hz, --max-step-m: expected > 0; --command-margin-s: expected >= 0; --episodes: expected >= 1")
+    if (args.rate_hz <= 0 or args.episodes < 1 or args.max_step_m <= 0 or args.command_margin_s < 0
+            or not args.max_backward_m >= 0 or not args.max_reach_m > 0):
+        p.error("--rate-hz, --max-step-m, --max-reach-m: expected > 0; --command-margin-s, --max-backward-m: "
+                "expected >= 0; --episodes: expected >= 1")
     if args.dry_run and not args.max_decisions:
         p.error("--dry-run: needs --max-decisions (nothing moves, so no episode ends by itself)")
     if args.heading is not None and not math.isfinite(args.heading):

@@ -26,6 +26,8 @@ class Reading:
     gnss_pose: (3,) world x, y metres and yaw radians (yaw NaN while the heading is unknown), or
       None without a fix; gnss_stamp its arrival time.
     route: (M, 2) world metres; turns: the app's turns (``roadbook.Turn``), or None.
+    image_time: when the frames were captured on the robot's own clock, where that is not the
+      loop's (a simulator's time); None: ``capture_s``.
     """
     images: np.ndarray | None
     image_stamps: np.ndarray
@@ -33,11 +35,17 @@ class Reading:
     gnss_stamp: float
     route: np.ndarray
     turns: list | None = None
+    image_time: float | None = None
 
     @property
     def capture_s(self) -> float:
         """When the oldest of the frames arrived (loop clock): a decision is as old as that."""
         return float(np.min(self.image_stamps)) if len(self.image_stamps) else -math.inf
+
+    @property
+    def capture_time(self) -> float:
+        """The frames' capture time the policy is told and the recording keeps (seconds)."""
+        return self.capture_s if self.image_time is None else float(self.image_time)
 
 
 class OpenCVCamera:
