@@ -1,5 +1,6 @@
 """Imports run one way down the layers (read from the source, so no import is executed)."""
 import ast
+import sys
 from pathlib import Path
 
 import pytest
@@ -61,9 +62,10 @@ def test_the_robot_side_client_needs_no_jax():
     for name in ("serving/client.py", "serving/wire.py"):
         imported = [m for m, _ in _imports(PACKAGE / name)]
         assert not [m for m in imported if m.startswith(("jax", "flax", "urbanvla_jax.policy", "urbanvla_jax.models"))]
-        assert all(m.startswith(("numpy", "msgpack", "websockets", "urbanvla_jax.serving.wire", "urbanvla_jax.keys",
-                                 "concurrent", "contextlib", "itertools", "time", "__future__", "typing"))
-                   for m in imported), imported
+        outside = [m for m in imported if m.split(".")[0] not in sys.stdlib_module_names
+                   and not m.startswith(("numpy", "msgpack", "websockets", "urbanvla_jax.serving.wire",
+                                         "urbanvla_jax.keys"))]
+        assert not outside, f"{name} imports {outside}: beyond the standard library, numpy, msgpack, websockets"
 
 
 def test_the_package_imports_its_own_modules_at_module_level_only():
