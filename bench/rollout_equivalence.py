@@ -78,8 +78,12 @@ def probe(out_path: str, episodes: int) -> None:
                 break
             if decision % 7 == 3:
                 robot.stop("probe")
+            elif hasattr(robot, "advance"):  # an actuator holding commands with their expiry (issue 26)
+                robot.command(np.asarray(follower(robot.obs))[0], 0.75)
             else:
                 robot.command(np.asarray(follower(robot.obs))[0])
+            if hasattr(robot, "advance"):
+                robot.advance()
         record = robot.record()
         keep = ("seed", "steps", "route_completion", "out_of_corridor", "reached_goal", "driven_length_m",
                 "reference_length_m", "contacts", "road_steps", "min_pedestrian_distance_m", "invalid_actions")
