@@ -29,6 +29,7 @@ import pytest
 from urbanvla_jax.parallel import mesh as mesh_lib
 from urbanvla_jax.policy.transforms import InputSpec
 from urbanvla_jax.runs.checkpointer import Checkpointer
+from urbanvla_jax.serving import actuators
 from urbanvla_jax.train import config as config_lib
 from urbanvla_jax.train import loop, sft
 
@@ -89,3 +90,17 @@ def observation():
 @pytest.fixture
 def save_run():
     return _save_run
+
+
+@pytest.fixture
+def install_actuator(tmp_path, monkeypatch):
+    """``install_actuator(name, source)``: a real installed distribution, its module ``source`` and
+    a dist-info on ``sys.path``, declaring ``name = name:Base`` in the actuators' entry-point group."""
+    def install(name: str, source: str) -> None:
+        (tmp_path / f"{name}.py").write_text(source)
+        info = tmp_path / f"{name}-1.0.dist-info"
+        info.mkdir()
+        (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {name}\nVersion: 1.0\n")
+        (info / "entry_points.txt").write_text(f"[{actuators.ENTRY_POINT_GROUP}]\n{name} = {name}:Base\n")
+        monkeypatch.syspath_prepend(str(tmp_path))
+    return install

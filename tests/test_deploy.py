@@ -262,15 +262,21 @@ def test_the_logging_actuator_prints_json():
         {"stop": "gnss: no fix"}, {"command": [[1.0, 0.25, 0.1]], "valid_for_s": 0.75}]
 
 
-def test_video_files_nmea_and_gpx_drive_the_camera_robot_dry_run(served, tmp_path, capsys):
-    videos = []
-    for c in range(4):                                   # 3 s of 10 fps video per camera
+def _videos(tmp_path, size, frames):
+    """Four camera videos (MJPG, 10 fps) of ``frames`` frames of (H, W) ``size``, each its own grey ramp."""
+    paths = []
+    for c in range(4):
         path = tmp_path / f"camera{c}.avi"
-        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (64, 64))
-        for f in range(30):
-            writer.write(np.full((64, 64, 3), (40 * c + 3 * f) % 256, np.uint8))
+        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (size[1], size[0]))
+        for f in range(frames):
+            writer.write(np.full((*size, 3), (40 * c + 3 * f) % 256, np.uint8))
         writer.release()
-        videos.append(str(path))
+        paths.append(str(path))
+    return paths
+
+
+def test_video_files_nmea_and_gpx_drive_the_camera_robot_dry_run(served, tmp_path, capsys):
+    videos = _videos(tmp_path, (64, 64), frames=30)                  # 3 s per camera
     _gpx(tmp_path / "r.gpx", ORIGIN)
     _nmea_walk(tmp_path / "walk.nmea", ORIGIN, seconds=4.0)
     robot.main([*ANYWHERE, "--server", served.url, "--robot", "cameras", "--cameras", ",".join(videos),
@@ -441,26 +447,15 @@ def test_an_unknown_heading_does_not_drive_until_the_user_gives_one(served, tmp_
     assert sum("command" in line for line in lines) == 3
 
 
-def test_a_plugged_in_actuator_drives_the_camera_robot_and_is_stopped_at_the_end(served, tmp_path, monkeypatch):
-    (tmp_path / "test_base.py").write_text(
-        "EVENTS = []\n"
-        "class Base:\n"
-        "    def __init__(self, label='?'):\n        self.label = label\n"
-        "    def command(self, trajectory, valid_for_s):\n        EVENTS.append(('command', self.label, valid_for_s))\n"
-        "    def stop(self, reason):\n        EVENTS.append(('stop', self.label, reason))\n")
-    info = tmp_path / "test_base-1.0.dist-info"
-    info.mkdir()
-    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: test-base\nVersion: 1.0\n")
-    (info / "entry_points.txt").write_text(f"[{actuators.ENTRY_POINT_GROUP}]\ntest_base = test_base:Base\n")
-    monkeypatch.syspath_prepend(str(tmp_path))
-    videos = []
-    for c in range(4):                                   # 4 s of 10 fps 96x128 video per camera
-        path = tmp_path / f"camera{c}.avi"
-        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (128, 96))
-        for f in range(40):
-            writer.write(np.full((96, 128, 3), (40 * c + 3 * f) % 256, np.uint8))
-        writer.release()
-        videos.append(str(path))
+def test_a_plugged_in_actuator_drives_the_camera_robot_and_is_stopped_at_the_end(served, tmp_path,
+                                                                                  install_actuator):
+    install_actuator("test_base", "EVENTS = []\n"
+                     "class Base:\n"
+                     "    def __init__(self, label='?'):\n        self.label = label\n"
+                     "    def command(self, trajectory, valid_for_s):\n"
+                     "        EVENTS.append(('command', self.label, valid_for_s))\n"
+                     "    def stop(self, reason):\n        EVENTS.append(('stop', self.label, reason))\n")
+    videos = _videos(tmp_path, (96, 128), frames=40)
     _gpx(tmp_path / "r.gpx", ORIGIN)
     _nmea_walk(tmp_path / "walk.nmea", ORIGIN, seconds=5.0)
     robot.main([*ANYWHERE, "--server", served.url, "--robot", "cameras", "--cameras", ",".join(videos), "--gnss",

@@ -103,18 +103,11 @@ def test_a_command_expires_by_itself_when_no_new_one_comes():
         actuator.close()
 
 
-def test_actuators_come_from_entry_points_and_nothing_else(tmp_path, monkeypatch):
-    # A real installed distribution (a dist-info on sys.path) declaring an actuator.
-    (tmp_path / "my_base.py").write_text(
-        "class Base:\n"
-        "    def __init__(self, port='none'):\n        self.port, self.calls = port, []\n"
-        "    def command(self, trajectory, valid_for_s):\n        self.calls.append(('command', valid_for_s))\n"
-        "    def stop(self, reason):\n        self.calls.append(('stop', reason))\n")
-    info = tmp_path / "my_base-1.0.dist-info"
-    info.mkdir()
-    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: my-base\nVersion: 1.0\n")
-    (info / "entry_points.txt").write_text(f"[{actuators.ENTRY_POINT_GROUP}]\nmy_base = my_base:Base\n")
-    monkeypatch.syspath_prepend(str(tmp_path))
+def test_actuators_come_from_entry_points_and_nothing_else(install_actuator):
+    install_actuator("my_base", "class Base:\n"
+                                "    def __init__(self, port='none'):\n        self.port = port\n"
+                                "    def command(self, trajectory, valid_for_s):\n        pass\n"
+                                "    def stop(self, reason):\n        pass\n")
     assert {"logging", "my_base"} <= set(actuators.available())
     base = actuators.load("my_base", actuators.parse_options(["port=/dev/ttyACM0"]))
     assert type(base).__name__ == "Base" and base.port == "/dev/ttyACM0"
