@@ -493,3 +493,43 @@ def test_a_recorded_drive_replays_through_its_policy_and_as_a_video(served, sft_
         replay.main([str(root), "--policy", "expert"])                 # needs the simulator's privileged state
     with pytest.raises(SystemExit):
         replay.main([str(root), "--episode", "3", "--video", str(tmp_path / "x.mp4")])
+
+
+def test_a_server_killed_mid_drive_of_the_sim_robot_stops_it_until_the_end(sft_run, tmp_path, monkeypatch):
+    thread = server.PolicyServer(policy_checkpoint.load_policy(sft_run[0]), name="checkpoint:tiny", port=0,
+                                 max_batch=1).start_in_thread()
+
+    def kill(t):
+        if t == 2:
+            thread.stop()
+    robots = _SimRobots(monkeypatch, on_advance=kill)
+    records = robot.main([*ANYWHERE, "--server", thread.url, "--robot", "sim", "--seed", "34", "--max-decisions", "5",
+                          "--rate-hz", "2", "--record", str(tmp_path / "drive")])
+    events = robots.built[0].events
+    assert [kind for _, kind, _ in events] == ["command", "command", "stop", "stop", "stop", "stop"]
+    assert all(why.startswith("server: ") for _, _, why in events[2:5]) and events[-1][2] == "exit: max_decisions"
+    assert records[0]["stops"] == 3
+    meta = E.open_dataset(str(tmp_path / "drive")).episodes[0]["meta"]
+    assert [s["stop"] is None for s in meta["steps"]] == [True, True, False, False, False]
+    assert meta["model"]["policy"] == "checkpoint:tiny" and meta["model"]["model"]["kind"] == "checkpoint"
+
+
+def test_the_loop_skips_the_ticks_a_stall_missed():
+    class Stalling:
+        """A driver whose third decision takes 1.3 decisions (0.65 s) of the clock."""
+        period_s, decisions, halted = 0.5, [], []
+
+        def step(self, reading, now, *, missed_ticks=0):
+            self.decisions.append((now, missed_ticks))
+            if len(self.decisions) == 3:
+                clock.t += 0.65
+            return None
+
+        def halt(self, reason):
+            self.halted.append(reason)
+
+    clock, driver = robot.SimClock(), Stalling()
+    assert robot.drive(driver, lambda t: None, clock, max_decisions=5) == "max_decisions"
+    # Ticks at 0, 0.5, 1.0; the stall runs to 1.65, so 1.5 is skipped and the loop goes on at 2.0.
+    assert driver.decisions == [(0.0, 0), (0.5, 0), (1.0, 0), (2.0, 1), (2.5, 0)]
+    assert driver.halted == ["exit: max_decisions"]
