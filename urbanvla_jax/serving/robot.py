@@ -236,24 +236,37 @@ class Driver:
 # ----------------------------------------------------------------------------- signals and the loop
 
 @contextlib.contextmanager
-def signals(driver: Driver):
-    """While driving (main thread only): SIGINT and SIGTERM raise ``Interrupted``, SIGUSR1 marks a
-    contact, SIGUSR2 toggles the operator's takeover; the previous handlers come back after."""
+def _handled(handlers: dict):
+    """``handlers`` {signal: handler} installed (main thread only), the previous ones back after."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-
-    def interrupt(signum, frame):
-        raise Interrupted(signum)
-
-    handlers = {signal.SIGINT: interrupt, signal.SIGTERM: interrupt,
-                signal.SIGUSR1: lambda *_: driver.mark_contact(), signal.SIGUSR2: lambda *_: driver.toggle_takeover()}
     previous = {s: signal.signal(s, h) for s, h in handlers.items()}
     try:
         yield
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
+
+
+def interruptible():
+    """While deploying: the first SIGINT or SIGTERM raises ``Interrupted`` wherever the program is
+    (between episodes too), later ones are ignored so that the cleanup (stopping the robot,
+    committing the recording) runs to its end."""
+    raised = []
+
+    def interrupt(signum, frame):
+        if not raised:
+            raised.append(signum)
+            raise Interrupted(signum)
+
+    return _handled({signal.SIGINT: interrupt, signal.SIGTERM: interrupt})
+
+
+def operator_signals(driver: Driver):
+    """While driving: SIGUSR1 marks a contact, SIGUSR2 toggles the operator's takeover."""
+    return _handled({signal.SIGUSR1: lambda *_: driver.mark_contact(),
+                     signal.SIGUSR2: lambda *_: driver.toggle_takeover()})
 
 
 @dataclasses.dataclass
@@ -285,7 +298,7 @@ def drive(driver: Driver, read: Callable[[float], Reading], clock, *, max_decisi
     (the end, an exception, ``Interrupted``), the robot is stopped first. Returns how it ended."""
     tick, missed, reason = clock.now(), 0, "interrupted"
     try:
-        with signals(driver):
+        with operator_signals(driver):
             while not finished():
                 if max_decisions and len(driver.decisions) >= max_decisions:
                     reason = "max_decisions"
@@ -333,44 +346,50 @@ def drive_sim(args, client: PolicyClient, records: list[dict]) -> None:
             num_waypoints=num_waypoints))
     try:
         for seed in range(args.seed, args.seed + args.episodes):
-            robot = SimRobot(config, seed, num_waypoints=num_waypoints)
-            driver = _driver(args, client, robot, period)
-            _reset(client)
-            if recorder is not None:
-                recorder.begin(route[0] if route is not None else robot.read(0.0).route,
-                               {"seed": seed, "model": _model(client), "max_step_m": args.max_step_m,
-                                "turns": _turn_rows(route[1] if route is not None else None)})
-
-            def read(now, robot=robot):
-                reading = robot.read(now)
-                if route is not None:
-                    reading.route, reading.turns = route
-                if gnss is not None:
-                    reading.gnss_pose, reading.gnss_stamp = gnss.latest(now)
-                return reading
-
-            def after(reading, decision, robot=robot, driver=driver):
-                pose = robot.true_pose
-                if not driver.dry_run:
-                    robot.advance()
-                if recorder is not None:
-                    recorder.add(reading, decision, true_pose=pose,
-                                 terms=robot.reward_terms() if robot.last is not None and not driver.dry_run else None)
-
-            reason = "interrupted"
-            try:
-                reason = drive(driver, read, SimClock(), max_decisions=args.max_decisions,
-                               finished=lambda robot=robot: robot.done, after=after)
-            except BaseException as e:
-                reason = f"signal: {e}" if isinstance(e, Interrupted) else f"error: {type(e).__name__}: {e}"
-                raise
-            finally:
-                records.append({**robot.record(), **driver.counts, "end": reason})
-                if recorder is not None:
-                    recorder.end(terminal=robot.done, reason=reason, meta={"stops": driver.counts["stops"]})
+            _sim_episode(args, client, SimRobot(config, seed, num_waypoints=num_waypoints), period, route, gnss,
+                         recorder, records)
     finally:
         if recorder is not None:
             recorder.close()
+
+
+def _sim_episode(args, client, robot: SimRobot, period, route, gnss, recorder, records) -> None:
+    """One simulated episode through the server; its outcome appended to ``records`` and its
+    recording ended however the episode ends."""
+    driver = _driver(args, client, robot, period)
+
+    def read(now):
+        reading = robot.read(now)
+        if route is not None:
+            reading.route, reading.turns = route
+        if gnss is not None:
+            reading.gnss_pose, reading.gnss_stamp = gnss.latest(now)
+        return reading
+
+    def after(reading, decision):
+        pose = robot.true_pose
+        if not driver.dry_run:
+            robot.advance()
+        if recorder is not None:
+            recorder.add(reading, decision, true_pose=pose,
+                         terms=robot.reward_terms() if robot.last is not None and not driver.dry_run else None)
+
+    reason = "interrupted"
+    try:
+        _reset(client)
+        if recorder is not None:
+            recorder.begin(route[0] if route is not None else robot.read(0.0).route,
+                           {"seed": robot.seed, "model": _model(client), "max_step_m": args.max_step_m,
+                            "turns": _turn_rows(route[1] if route is not None else None)})
+        reason = drive(driver, read, SimClock(), max_decisions=args.max_decisions, finished=lambda: robot.done,
+                       after=after)
+    except BaseException as e:
+        reason = f"signal: {e}" if isinstance(e, Interrupted) else f"error: {type(e).__name__}: {e}"
+        raise
+    finally:
+        records.append({**robot.record(), **driver.counts, "end": reason})
+        if recorder is not None:
+            recorder.end(terminal=robot.done, reason=reason, meta={"stops": driver.counts["stops"]})
 
 
 def drive_cameras(args, client: PolicyClient, records: list[dict]) -> None:
@@ -501,7 +520,7 @@ def _reset(client: PolicyClient) -> None:
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m urbanvla_jax.deploy", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m urbanvla_jax.deploy", description=__doc__, allow_abbrev=False,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--server", required=True, help="ws://HOST:PORT of `python -m urbanvla_jax.serve`")
     p.add_argument("--token-file", default=None,
@@ -569,7 +588,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     client = PolicyClient(args.server, token=token, timeout_s=1.0 / args.rate_hz)
     records: list[dict] = []
     try:
-        (drive_sim if args.robot == "sim" else drive_cameras)(args, client, records)
+        with interruptible():
+            (drive_sim if args.robot == "sim" else drive_cameras)(args, client, records)
     except Interrupted as e:
         _summarise(args, records)
         raise SystemExit(SIGNAL_EXIT[e.signum]) from None
