@@ -223,3 +223,16 @@ def test_a_recorded_drive_labels_its_end_its_stops_and_native_cameras(tmp_path):
     assert steps[1].images.shape == (2, 6, 10, 3) and int(steps[1].images[0, 0, 0, 0]) == 10
     with pytest.raises(ValueError, match="cameras"):
         Recorder(root, _info(h=12))                                     # another rig into the same folder
+
+
+def test_a_failed_write_is_raised_by_the_recorder_s_next_call(tmp_path, monkeypatch):
+    recorder = Recorder(str(tmp_path / "drive"), _info())
+    recorder.begin(np.array([[0.0, 0.0], [0.0, 20.0]]))
+
+    def full(self, step, extras=None):
+        raise OSError(28, "No space left on device")
+    monkeypatch.setattr(E.EpisodeStream, "append", full)
+    recorder.add(_step_reading(0, 0.0), _decision(0))
+    recorder.add(_step_reading(1, 2.0), _decision(1))          # writes decision 0: fails in the writer
+    with pytest.raises(RuntimeError, match="writing failed: .*No space left on device"):
+        recorder.end(terminal=False, reason="max_decisions")

@@ -16,8 +16,11 @@ killed, at the next recording into the same folder.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
-from collections.abc import Mapping, Sequence
+import queue
+import threading
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -60,15 +63,16 @@ class Decision:
 
 
 def dataset_info(*, image_shapes: Sequence[tuple[int, int]], azimuths: Sequence[float], hfov_deg: Sequence[float],
-                 period_s: float, num_waypoints: int) -> E.DatasetInfo:
-    """The teleop dataset's info: one camera per azimuth, at its native (H, W) and field of view."""
+                 period_s: float, num_waypoints: int, image_codec: str = "png") -> E.DatasetInfo:
+    """The teleop dataset's info: one camera per azimuth, at its native (H, W) and field of view;
+    frames stored in ``image_codec`` (``data.episodes.IMAGE_CODECS``)."""
     if not len(image_shapes) == len(azimuths) == len(hfov_deg):
         raise ValueError(f"cameras: {len(image_shapes)} image sizes, {len(azimuths)} azimuths and "
                          f"{len(hfov_deg)} fields of view; expected one of each per camera")
     cameras = tuple(E.CameraInfo(camera_name(i), float(a), int(h), int(w), float(f))
                     for i, ((h, w), a, f) in enumerate(zip(image_shapes, azimuths, hfov_deg)))
     return E.DatasetInfo(source="teleop", split="train", task="", cameras=cameras, decision_dt_s=period_s,
-                         num_waypoints=num_waypoints, image_codec="png")
+                         num_waypoints=num_waypoints, image_codec=image_codec)
 
 
 def _check_existing(root: str, info: E.DatasetInfo) -> None:
@@ -84,9 +88,15 @@ def _check_existing(root: str, info: E.DatasetInfo) -> None:
 
 
 class Recorder:
-    """Writes drives into ``root`` as episodes (numbered after those already there)."""
+    """Writes drives into ``root`` as episodes (numbered after those already there).
 
-    def __init__(self, root: str, info: E.DatasetInfo, *, corridor_m: float = 5.0):
+    The writing (image encoding, syncing to disk) runs in a thread of its own, so the loop never
+    waits for it: PNG-encoding four 1080p frames takes about 0.3 s of a 2-core CPU, most of a
+    decision. At most ``max_queued`` decisions wait to be written (then ``add`` waits); ``end``
+    and ``close`` return once everything before them is on disk. A write that fails is raised
+    by the next call."""
+
+    def __init__(self, root: str, info: E.DatasetInfo, *, corridor_m: float = 5.0, max_queued: int = 16):
         _check_existing(root, info)
         self.info, self.corridor_m = info, corridor_m
         self.writer = E.DatasetWriter(root, info)
@@ -95,9 +105,42 @@ class Recorder:
             self.writer.invalidate()
         self._stream: E.EpisodeStream | None = None
         self._pending: tuple | None = None
+        self._jobs: queue.Queue = queue.Queue(max_queued)
+        self._failure: BaseException | None = None
+        self._worker = threading.Thread(target=self._work, daemon=True, name="recorder")
+        self._worker.start()
+
+    def _work(self) -> None:
+        while True:
+            job = self._jobs.get()
+            try:
+                if job is None:
+                    return
+                if self._failure is None:
+                    job()
+            except Exception as e:  # noqa: BLE001 -- reported to the loop by its next call
+                self._failure = e
+            finally:
+                self._jobs.task_done()
+
+    def _submit(self, job: Callable[[], object], *, wait: bool = False) -> None:
+        self._raise_failure()
+        self._jobs.put(job)
+        if wait:
+            self._jobs.join()
+            self._raise_failure()
+
+    def _raise_failure(self) -> None:
+        if self._failure is not None:
+            raise RuntimeError(f"--record {self.writer.root}: writing failed: {self._failure}") from self._failure
 
     def begin(self, route: np.ndarray, meta: Mapping | None = None) -> int:
         """Starts an episode along ``route`` (M, 2) world metres; returns its index."""
+        index = []
+        self._submit(lambda: index.append(self._begin(route, meta)), wait=True)
+        return index[0]
+
+    def _begin(self, route: np.ndarray, meta: Mapping | None) -> int:
         if self._stream is not None:
             raise RuntimeError("Recorder.begin: the previous episode was not ended")
         route = geometry.check_polyline(np.asarray(route, np.float64), "route")
@@ -120,8 +163,10 @@ class Recorder:
         """One decision of the episode (a reading without images is not recorded). ``terms``: the
         simulator's reward terms of its transition; else they come from the route. Writes the
         decision before it (whose completion gain needs this one's pose)."""
-        if reading.images is None:
-            return
+        if reading.images is not None:
+            self._submit(functools.partial(self._add, reading, decision, true_pose, terms, contact))
+
+    def _add(self, reading, decision, true_pose, terms, contact) -> None:
         if self._first_capture is None:
             self._first_capture = reading.capture_time
         self._write_pending(self._progress(true_pose if true_pose is not None else reading.gnss_pose), done=False)
@@ -151,7 +196,11 @@ class Recorder:
 
     def end(self, *, terminal: bool, reason: str, meta: Mapping | None = None) -> None:
         """Ends the episode: its last step is ``done`` when ``terminal`` (the episode reached a
-        terminal state), else the episode is ``truncated``; ``reason`` says how it ended."""
+        terminal state), else the episode is ``truncated``; ``reason`` says how it ended. Returns
+        once the episode is committed."""
+        self._submit(functools.partial(self._end, terminal, reason, meta), wait=True)
+
+    def _end(self, terminal: bool, reason: str, meta: Mapping | None) -> None:
         if self._stream is None:
             return
         self._write_pending(None, done=terminal)
@@ -159,7 +208,12 @@ class Recorder:
         self._stream = None
 
     def close(self) -> dict | None:
-        """Rebuilds the dataset's manifest over every committed episode (None when there is none)."""
+        """Waits for the writes, stops the writing thread and rebuilds the dataset's manifest over
+        every committed episode (None when there is none)."""
+        self._jobs.join()
+        self._jobs.put(None)
+        self._worker.join()
+        self._raise_failure()
         if not self.writer.committed_episodes():
             return None
         return self.writer.finalize()

@@ -343,7 +343,7 @@ def drive_sim(args, client: PolicyClient, records: list[dict]) -> None:
         recorder = Recorder(args.record, recording.dataset_info(
             image_shapes=[(camera.height, camera.width)] * len(camera.azimuths), azimuths=camera.azimuths,
             hfov_deg=[camera.hfov_deg] * len(camera.azimuths), period_s=1.0 / config.decision_hz,
-            num_waypoints=num_waypoints))
+            num_waypoints=num_waypoints, image_codec=args.record_codec or "png"))
     try:
         for seed in range(args.seed, args.seed + args.episodes):
             _sim_episode(args, client, SimRobot(config, seed, num_waypoints=num_waypoints), period, route, gnss,
@@ -436,7 +436,7 @@ def _camera_recorder(args, client, cameras, fov, period) -> Recorder | None:
     shape = stack_frames(frames).shape[1:3]
     return Recorder(args.record, recording.dataset_info(
         image_shapes=[shape] * len(cameras), azimuths=metadata["azimuths"][:len(cameras)], hfov_deg=fov,
-        period_s=period, num_waypoints=metadata["num_waypoints"]))
+        period_s=period, num_waypoints=metadata["num_waypoints"], image_codec=args.record_codec or "jpeg"))
 
 
 def _camera_loop(args, client, actuator, cameras, gnss, route, turns, period, clock, recorder, records) -> None:
@@ -550,6 +550,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--max-decisions", type=int, default=0, help="stop after this many decisions (0: none)")
     p.add_argument("--dry-run", action="store_true", help="print the commands, execute none")
     p.add_argument("--record", default="", help="write the drive as a teleop episode dataset here")
+    p.add_argument("--record-codec", default=None, choices=E.IMAGE_CODECS,
+                   help="how --record stores frames (default: png for --robot sim, lossless like collected data; "
+                        "jpeg for cameras: four 1080p frames take 0.45 s as png, 0.03 s as jpeg, "
+                        "bench/record_frames.py)")
     p.add_argument("--json", default="", help="write the per-episode results here")
     p.add_argument("--task", default="pointnav", choices=env_lib.TASKS)
     p.add_argument("--split", default="test", choices=env_lib.SPLITS)
