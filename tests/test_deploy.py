@@ -63,9 +63,9 @@ class _Spy(PolicyClient):
         super().__init__(*args, **kwargs)
         self.sent = []
 
-    def infer(self, observation):
+    def infer(self, observation, deadline=None):
         self.sent.append(observation)
-        return super().infer(observation)
+        return super().infer(observation, deadline)
 
 
 def test_stale_or_missing_sensors_stop_the_robot_before_asking_the_server():
@@ -344,11 +344,12 @@ class _SimRobots:
 
 
 FAULTS = {
-    # fault: (policy fault, delay s, rate Hz, robot faults, the reason of every decision's stop)
+    # fault: (policy fault, delay s, rate Hz, robot faults, what every decision's stop reason says)
     "nan": ("nan", 0.0, 0.05, {}, "trajectory: waypoint 0 is not finite"),
     "shape": ("shape", 0.0, 0.05, {}, "trajectory: expected (8, 3) floats, got (8, 2)"),
-    "timeout": (None, 1.0, 2.0, {}, "server: "),
-    "late": (None, 0.3, 1.0, {"capture_lag_s": 0.9}, "server: reply "),
+    "timeout": (None, 1.0, 2.0, {}, "no reply in time"),
+    # Frames 0.9 s old when the tick reads them leave 0.1 s of the decision: a 0.3 s reply is late.
+    "late": (None, 0.3, 1.0, {"capture_lag_s": 0.9}, "no reply in time within the decision (1.00 s from capture)"),
     "camera": (None, 0.0, 0.05, {"frozen_after_s": -1.0}, "camera front: frame "),
 }
 
@@ -370,14 +371,15 @@ def test_a_fault_stops_the_robot_every_decision_and_the_recording_keeps_each_ste
     # The camera fault: the first decision's frames are 1 s old, the next ones over a decision (20 s).
     first = 1 if name == "camera" else 0
     stops = events[first:-1]
-    assert len(stops) == 4 - first and all(kind == "stop" and why.startswith(reason) for _, kind, why in stops)
+    assert len(stops) == 4 - first and all(kind == "stop" and reason in why for _, kind, why in stops)
     assert events[-1][1:] == ("stop", "exit: max_decisions")
-    assert records[0]["stops"] == 4 - first and records[0]["late_replies"] == (4 if name == "late" else 0)
+    late = name in ("late", "timeout")
+    assert records[0]["stops"] == 4 - first and records[0]["late_replies"] == (4 if late else 0)
     dataset = E.open_dataset(str(tmp_path / "drive"))
     meta = dataset.episodes[0]["meta"]
     assert dataset.episode_length(0) == 4 and meta["truncated"] and meta["end"] == "max_decisions"
-    assert all(s["stop"].startswith(reason) for s in meta["steps"][first:])
-    assert [s["late"] for s in meta["steps"]] == [name == "late"] * 4
+    assert all(reason in s["stop"] for s in meta["steps"][first:])
+    assert [s["late"] for s in meta["steps"]] == [late] * 4
     assert all(not np.any(s.action) for s in list(dataset.iter_episode(0))[first:])
 
 
@@ -407,7 +409,8 @@ def test_a_signal_mid_drive_stops_the_robot_and_commits_the_recording(served, tm
     assert signal.getsignal(signum) is before                # the loop's handlers are gone
 
 
-def test_an_operator_takeover_stops_the_robot_once_and_the_loop_commands_nothing(served, tmp_path, monkeypatch):
+def test_an_operator_takeover_stops_the_robot_at_once_and_the_loop_commands_nothing(served, sft_run, tmp_path,
+                                                                                   monkeypatch, capsys):
     def toggle(t):
         if t in (2, 4):
             os.kill(os.getpid(), signal.SIGUSR2)
@@ -417,9 +420,14 @@ def test_an_operator_takeover_stops_the_robot_once_and_the_loop_commands_nothing
                 "--max-step-m", "1000", "--record", str(tmp_path / "drive")])
     kinds = [(t, kind, why) for t, kind, why in robots.built[0].events]
     assert [k for _, k, _ in kinds] == ["command", "command", "stop", "command", "command", "stop"]
-    assert kinds[2][2] == "operator: took over" and kinds[-1][2] == "exit: max_decisions"
+    # The stop came with the signal, while decision 1 was executing (simulator step 2), not a decision later.
+    assert kinds[2] == (2, "stop", "operator: took over") and kinds[-1][2] == "exit: max_decisions"
     steps = E.open_dataset(str(tmp_path / "drive")).episodes[0]["meta"]["steps"]
     assert [s["takeover"] for s in steps] == [False, False, True, True, False, False]
+    # Replayed, the policy sees only what the server saw (no frames of the takeover): the same commands.
+    capsys.readouterr()
+    summary = replay.main([str(tmp_path / "drive"), "--policy", f"checkpoint:{sft_run[0]}"])
+    assert summary["policy"]["compared_decisions"] == 4 and summary["policy"]["max_waypoint_gap_m"] < 1e-4
 
 
 def _standing_nmea(path, origin, seconds=200):
@@ -533,3 +541,67 @@ def test_the_loop_skips_the_ticks_a_stall_missed():
     # Ticks at 0, 0.5, 1.0; the stall runs to 1.65, so 1.5 is skipped and the loop goes on at 2.0.
     assert driver.decisions == [(0.0, 0), (0.5, 0), (1.0, 0), (2.0, 1), (2.5, 0)]
     assert driver.halted == ["exit: max_decisions"]
+
+
+def test_a_refused_token_exits_with_the_reason_before_driving(sft_run, tmp_path, capsys):
+    thread = server.PolicyServer(policy_checkpoint.load_policy(sft_run[0]), name="checkpoint:tiny", port=0,
+                                 token="right", max_batch=1).start_in_thread()
+    (tmp_path / "token").write_text("wrong\n")
+    try:
+        with pytest.raises(SystemExit, match="the server refused the token"):
+            robot.main([*ANYWHERE, "--server", thread.url, "--token-file", str(tmp_path / "token"), "--robot", "sim",
+                        "--seed", "35", "--max-decisions", "3"])
+    finally:
+        thread.stop()
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == []          # refused before driving
+
+
+def test_a_server_that_comes_back_with_another_model_is_not_driven_on(sft_run):
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+
+    def start(name):
+        return server.PolicyServer(policy_checkpoint.load_policy(sft_run[0]), name=name, port=port,
+                                   max_batch=1).start_in_thread()
+    thread = start("checkpoint:tiny")
+    client = PolicyClient(f"ws://127.0.0.1:{port}", timeout_s=2.0, backoff_s=(0.05, 0.1))
+    actuator = _Recording()
+    driver = robot.Driver(client, actuator, period_s=2.0, limits=UNCHECKED)
+    assert driver.step(_reading(0.0), 0.0).stop is None
+    thread.stop()
+    assert driver.step(_reading(2.0), 2.0).stop.startswith("server:")
+    thread = start("checkpoint:another")
+    time.sleep(0.2)
+    try:
+        decision = driver.step(_reading(4.0), 4.0)
+    finally:
+        thread.stop()
+        client.close()
+    assert decision.stop.startswith("server: serves 'checkpoint:another'") and actuator.events[-1][0] == "stop"
+
+
+def test_sigterm_mid_drive_of_the_camera_robot_stops_its_actuator_and_commits_the_recording(served, tmp_path,
+                                                                                           install_actuator):
+    install_actuator("term_base", "import os, signal, time\nEVENTS = []\n"
+                     "class Base:\n"
+                     "    def command(self, trajectory, valid_for_s):\n"
+                     "        EVENTS.append(('command', time.monotonic()))\n"
+                     "        if len([e for e in EVENTS if e[0] == 'command']) == 2:\n"
+                     "            os.kill(os.getpid(), signal.SIGTERM)\n"
+                     "    def stop(self, reason):\n        EVENTS.append(('stop', time.monotonic(), reason))\n")
+    videos = _videos(tmp_path, (64, 64), frames=60)
+    _gpx(tmp_path / "r.gpx", ORIGIN)
+    _nmea_walk(tmp_path / "walk.nmea", ORIGIN, seconds=8.0)
+    with pytest.raises(SystemExit) as exited:
+        robot.main([*ANYWHERE, "--server", served.url, "--robot", "cameras", "--cameras", ",".join(videos), "--gnss",
+                    str(tmp_path / "walk.nmea"), "--route", str(tmp_path / "r.gpx"), "--actuator", "term_base",
+                    "--record", str(tmp_path / "drive")])
+    import term_base
+    assert exited.value.code == 143
+    signalled = [e for e in term_base.EVENTS if e[0] == "command"][1][1]
+    stops = [e for e in term_base.EVENTS if e[0] == "stop"]
+    assert stops[0][2] == "exit: signal: SIGTERM" and stops[0][1] - signalled < 0.5      # within one decision
+    dataset = E.open_dataset(str(tmp_path / "drive"))
+    meta = dataset.episodes[0]["meta"]
+    assert meta["truncated"] and meta["end"] == "signal: SIGTERM" and dataset.episode_length(0) >= 1

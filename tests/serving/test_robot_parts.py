@@ -173,7 +173,7 @@ def _decision(t, stop=None):
 def test_a_killed_recording_keeps_every_step_written_before_the_kill(tmp_path):
     writer = E.DatasetWriter(str(tmp_path / "drive"), _info())
     routes = {E.route_id(0, "reference"): [[0.0, 0.0], [0.0, 20.0]], E.route_id(0, "nav"): [[0.0, 0.0], [0.0, 20.0]]}
-    stream = writer.stream(0, routes)
+    stream = writer.stream(0, routes, {"seed": 7})
     for t in range(3):
         stream.append(E.StepRecord(images=np.zeros((2, 6, 10, 3), np.uint8), pose=np.array([0.0, t, 0.0]),
                                    reference_route_id=E.route_id(0, "reference"), nav_route_id=E.route_id(0, "nav"),
@@ -184,12 +184,21 @@ def test_a_killed_recording_keeps_every_step_written_before_the_kill(tmp_path):
     assert writer.committed_episodes() == []                # not part of the dataset yet
     with pytest.raises(ValueError, match="already in"):
         writer.stream(0, routes)
+    # The kill also left a step half-written (its temporary file), and a stream of episode 1 that
+    # never wrote its routes, and a folder of an episode committed just before the kill.
+    (tmp_path / "drive" / "shards" / ".partial-episode_000000" / ".tmp-x1y2step_000003.record").write_bytes(b"\0")
+    (tmp_path / "drive" / "shards" / ".partial-episode_000001").mkdir()
     assert E.DatasetWriter(str(tmp_path / "drive"), _info()).recover_partial() == [0]
+    other = E.DatasetWriter(str(tmp_path / "drive"), _info())
+    (tmp_path / "drive" / "shards" / ".partial-episode_000000").mkdir()
+    (tmp_path / "drive" / "shards" / ".partial-episode_000000" / "meta.json").write_text('{"routes": {}, "meta": {}}')
+    assert other.recover_partial() == [] and sorted(p.name for p in (tmp_path / "drive" / "shards").iterdir()) == [
+        "episode_000000.array_record", "episode_000000.json"]
     writer.finalize()
     dataset = E.open_dataset(str(tmp_path / "drive"))
     E.validate(str(tmp_path / "drive"))
     meta = dataset.episodes[0]["meta"]
-    assert dataset.episode_length(0) == 3 and meta["truncated"] and meta["recovered"]
+    assert dataset.episode_length(0) == 3 and meta["truncated"] and meta["recovered"] and meta["seed"] == 7
     assert [s["t"] for s in meta["steps"]] == [0, 1, 2]
     assert [float(s.pose[1]) for s in dataset.iter_episode(0)] == [0.0, 1.0, 2.0]
 
@@ -236,3 +245,47 @@ def test_a_failed_write_is_raised_by_the_recorder_s_next_call(tmp_path, monkeypa
     recorder.add(_step_reading(1, 2.0), _decision(1))          # writes decision 0: fails in the writer
     with pytest.raises(RuntimeError, match="writing failed: .*No space left on device"):
         recorder.end(terminal=False, reason="max_decisions")
+
+
+def test_the_recorder_drops_what_it_cannot_write_in_time_and_skips_unposed_decisions(tmp_path, monkeypatch):
+    slow_append = E.EpisodeStream.append
+
+    def slow(self, step, extras=None):
+        time.sleep(0.2)
+        slow_append(self, step, extras)
+    monkeypatch.setattr(E.EpisodeStream, "append", slow)
+    recorder = Recorder(str(tmp_path / "drive"), _info(), max_queued=1)
+    recorder.begin(np.array([[0.0, 0.0], [0.0, 20.0]]))
+    started = time.perf_counter()
+    for t in range(6):
+        recorder.add(_step_reading(t, 2.0 * t), _decision(t))
+    unposed = _step_reading(6, 12.0)
+    unposed.gnss_pose = np.array([0.0, 12.0, np.nan])               # the heading is unknown
+    recorder.add(unposed, _decision(6))
+    assert time.perf_counter() - started < 0.3                       # the loop never waited for the disk
+    recorder.end(terminal=False, reason="max_decisions")
+    recorder.close()
+    dataset = E.open_dataset(str(tmp_path / "drive"))
+    meta = dataset.episodes[0]["meta"]
+    assert meta["unrecorded_steps"] == 1 and meta["dropped_steps"] >= 1
+    assert dataset.episode_length(0) + meta["dropped_steps"] == 6
+    assert [s["decision"] for s in meta["steps"]] == sorted(s["decision"] for s in meta["steps"])
+
+
+def test_a_failing_stop_does_not_kill_the_watchdog_and_a_dead_one_refuses_commands():
+    class Flaky(_Log):
+        def stop(self, reason):
+            super().stop(reason)
+            if reason.startswith("command expired") and len(self.events) < 3:
+                raise OSError("serial port hiccup")
+
+    inner = Flaky()
+    actuator = actuators.Supervised(inner)
+    for _ in range(2):                                     # two expiries: the first stop raised
+        actuator.command(_straight(), 0.05)
+        time.sleep(0.3)
+    assert actuator.watchdog.expired == 2 and [e[0] for e in inner.events] == ["command", "stop"] * 2
+    actuator.watchdog.close()                              # a watchdog that is gone: no command without it
+    with pytest.raises(RuntimeError, match="watchdog is not running"):
+        actuator.command(_straight(), 0.5)
+    assert inner.events[-1][0] == "stop"

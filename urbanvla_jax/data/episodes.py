@@ -395,10 +395,13 @@ class DatasetWriter:
         routes_json = {str(k): _finite_route(k, v) for k, v in routes.items()}
         for t, step in enumerate(steps):
             self.check_step(t, step, routes_json)
-        self._commit(index, [encode_step(step, episode=index, index=t, codec=self.info.image_codec)
-                             for t, step in enumerate(steps)], routes_json, meta)
+        self.commit_records(index, [encode_step(step, episode=index, index=t, codec=self.info.image_codec)
+                                    for t, step in enumerate(steps)], routes_json, meta)
 
-    def _commit(self, index: int, records: Sequence[bytes], routes_json: dict, meta: Mapping[str, Any] | None):
+    def commit_records(self, index: int, records: Sequence[bytes], routes_json: dict,
+                       meta: Mapping[str, Any] | None) -> None:
+        """Commits episode ``index`` of encoded, checked step ``records`` (``write_episode`` checks
+        and encodes them): the side file, then the shard, each atomically."""
         side = {"index": int(index), "num_steps": len(records), "routes": routes_json, "meta": dict(meta or {})}
         atomic_write_json(self.side_path(index), side)
         atomic_write_records(self.shard_path(index), iter(records))
@@ -407,22 +410,28 @@ class DatasetWriter:
         """The folder an ``EpisodeStream`` keeps episode ``index``'s steps in until it commits."""
         return os.path.join(self.root, SHARDS, PARTIAL_PREFIX + episode_stem(index))
 
-    def stream(self, index: int, routes: Mapping[str, Any]) -> EpisodeStream:
-        """An ``EpisodeStream`` writing episode ``index`` (not yet committed) step by step."""
+    def stream(self, index: int, routes: Mapping[str, Any], meta: Mapping[str, Any] | None = None) -> EpisodeStream:
+        """An ``EpisodeStream`` writing episode ``index`` (not yet committed) step by step;
+        ``meta`` is kept with it from the start (a recovered episode keeps it too)."""
         if self.has_episode(index) or os.path.exists(self.partial_path(index)):
             raise ValueError(f"episode {index}: already in {self.root} (committed or partial)")
-        return EpisodeStream(self, index, routes)
+        return EpisodeStream(self, index, routes, meta)
 
     def recover_partial(self) -> list[int]:
-        """Commits every episode a killed ``EpisodeStream`` left behind, up to its last written
-        step, as a truncated episode (meta ``truncated``, ``recovered``); returns their indices.
-        A folder with no step is removed."""
+        """Commits every episode a killed ``EpisodeStream`` left behind, up to its last whole step,
+        as a truncated episode (its meta, ``truncated``, ``recovered``); returns their indices. A
+        folder of an episode committed already (killed before the folder was removed), or one
+        with no step or no routes, is removed."""
         recovered = []
         for name in sorted(os.listdir(os.path.join(self.root, SHARDS))):
-            if name.startswith(PARTIAL_PREFIX + "episode_"):
-                index = int(name[len(PARTIAL_PREFIX + "episode_"):])
-                if EpisodeStream.reopen(self, index).commit({"truncated": True, "recovered": True}):
-                    recovered.append(index)
+            if not name.startswith(PARTIAL_PREFIX + "episode_"):
+                continue
+            index = int(name[len(PARTIAL_PREFIX + "episode_"):])
+            folder = self.partial_path(index)
+            if self.has_episode(index) or not os.path.exists(os.path.join(folder, EpisodeStream.META)):
+                shutil.rmtree(folder)
+            elif EpisodeStream.reopen(self, index).commit({"truncated": True, "recovered": True}):
+                recovered.append(index)
         return recovered
 
     def committed_episodes(self) -> list[int]:
@@ -485,18 +494,23 @@ class EpisodeStream:
 
     STEP_SUFFIX = ".record"
     EXTRAS = "extras.jsonl"
+    META = "meta.json"                   # routes and meta, written first: a folder without it holds nothing
 
-    def __init__(self, writer: DatasetWriter, index: int, routes: Mapping[str, Any], *, _reopen: bool = False):
+    def __init__(self, writer: DatasetWriter, index: int, routes: Mapping[str, Any],
+                 meta: Mapping[str, Any] | None = None, *, _reopen: bool = False):
         self.writer, self.index = writer, int(index)
         self.folder = writer.partial_path(index)
         if _reopen:
-            self.routes = load_json(os.path.join(self.folder, ROUTES), "partial episode routes")
-            self.num_steps = len([n for n in os.listdir(self.folder) if n.endswith(self.STEP_SUFFIX)])
+            saved = load_json(os.path.join(self.folder, self.META), "partial episode")
+            self.routes, self.meta = saved["routes"], saved["meta"]
+            self.num_steps = 0
+            while os.path.exists(self._step_path(self.num_steps)):      # whole steps, in order
+                self.num_steps += 1
             return
         self.routes = {str(k): _finite_route(k, v) for k, v in routes.items()}
-        self.num_steps = 0
+        self.meta, self.num_steps = dict(meta or {}), 0
         os.makedirs(self.folder)
-        atomic_write_json(os.path.join(self.folder, ROUTES), self.routes)
+        atomic_write_json(os.path.join(self.folder, self.META), {"routes": self.routes, "meta": self.meta})
 
     @classmethod
     def reopen(cls, writer: DatasetWriter, index: int) -> EpisodeStream:
@@ -534,8 +548,9 @@ class EpisodeStream:
         return lines
 
     def commit(self, meta: Mapping[str, Any] | None = None) -> bool:
-        """Commits the written steps as the episode (``meta`` beside the per-step extras) and
-        removes the partial folder; False (and nothing committed) when no step was written."""
+        """Commits the written steps as the episode (its meta, updated by ``meta``, beside the
+        per-step extras) and removes the partial folder; False (and nothing committed) when no
+        step was written."""
         extras = self._extras()
         steps = min(self.num_steps, len(extras))
         records = []
@@ -543,7 +558,8 @@ class EpisodeStream:
             with open(self._step_path(t), "rb") as f:
                 records.append(f.read())
         if records:
-            self.writer._commit(self.index, records, self.routes, {**dict(meta or {}), "steps": extras[:steps]})
+            self.writer.commit_records(self.index, records, self.routes,
+                                       {**self.meta, **dict(meta or {}), "steps": extras[:steps]})
         shutil.rmtree(self.folder)
         return bool(records)
 

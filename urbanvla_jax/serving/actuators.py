@@ -4,8 +4,9 @@ command runs under, the built-in logging actuator and plug-ins found by entry po
 A command carries its expiry: ``command(trajectory, valid_for_s)`` must be executed for at most
 ``valid_for_s`` seconds after it arrives, after which the actuator stands still by itself unless
 a newer command came (a motor controller's own timeout is the best place; ``Watchdog`` gives
-any actuator the same in software, so a stalled loop stops the robot). ``stop(reason)`` stands
-still at once.
+any actuator the same in software, so a stalled loop stops the robot; a ``command`` call that
+hangs holds that stop off too, and a killed process takes it along, which is why the controller's
+own timeout is the one to count on). ``stop(reason)`` stands still at once.
 
 Plug-ins: an installed package declares its actuator in its ``pyproject.toml``::
 
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import importlib.metadata
 import json
+import logging
 import sys
 import threading
 import time
@@ -30,6 +32,7 @@ from typing import Protocol
 import numpy as np
 
 ENTRY_POINT_GROUP = "urbanvla_jax.actuators"
+log = logging.getLogger(__name__)
 
 
 class Actuator(Protocol):
@@ -68,10 +71,21 @@ class Watchdog:
             self._changed.notify()
 
     def close(self) -> None:
+        """Ends the watching thread (nothing expires after)."""
         with self._changed:
             self._closed = True
             self._changed.notify()
         self._thread.join(5.0)
+
+    @property
+    def armed(self) -> bool:
+        """A command is running and has not expired."""
+        with self._changed:
+            return self._deadline is not None
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
 
     def _watch(self) -> None:
         while True:
@@ -83,7 +97,10 @@ class Watchdog:
                 self._deadline = None
                 self.expired += 1
                 reason = f"command expired: no new command within {self._valid_for_s:.2f} s"
-            self._stop(reason)              # outside the lock: a command may arrive meanwhile (it is stopped: safe)
+            try:                            # outside the lock, so that a command may come meanwhile
+                self._stop(reason)
+            except Exception:               # the watchdog outlives a failing stop: it must fire next time too
+                log.exception("actuator watchdog: stop(%r) failed", reason)
 
 
 class Supervised:
@@ -97,12 +114,18 @@ class Supervised:
 
     def _expire(self, reason: str) -> None:
         with self._lock:
-            self.actuator.stop(reason)
+            if not self.watchdog.armed:     # no command came since the expiry: stop (else the new one runs)
+                self.actuator.stop(reason)
 
     def command(self, trajectory: np.ndarray, valid_for_s: float) -> None:
+        """Executes the command under the watchdog; a dead watchdog (it cannot expire commands)
+        stops the robot and raises instead."""
         with self._lock:
-            self.actuator.command(trajectory, valid_for_s)
+            if not self.watchdog.alive:
+                self.actuator.stop("actuator watchdog is not running")
+                raise RuntimeError("actuator watchdog is not running: refusing to command without an expiry")
             self.watchdog.arm(valid_for_s)
+            self.actuator.command(trajectory, valid_for_s)
 
     def stop(self, reason: str) -> None:
         with self._lock:

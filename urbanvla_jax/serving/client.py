@@ -25,7 +25,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
-from websockets.exceptions import WebSocketException
+from websockets.exceptions import InvalidStatus, WebSocketException
 from websockets.sync.client import ClientConnection, connect
 
 from urbanvla_jax.keys import OBSERVATION_KEYS, OBSERVATION_NDIM, OPTIONAL_OBSERVATION_KEYS
@@ -43,8 +43,16 @@ class ServerError(RuntimeError):
         self.field = field
 
 
-class ProtocolError(ConnectionError):
+class RefusedError(ConnectionError):
+    """The server will not serve this client as it is: trying again cannot help."""
+
+
+class ProtocolError(RefusedError):
     """The server speaks another protocol version than this client (``wire.PROTOCOL``)."""
+
+
+class UnauthorizedError(RefusedError):
+    """The server refused the token (HTTP 401 / 403 on connecting)."""
 
 
 def read_token(token_file: str | None) -> str | None:
@@ -117,11 +125,13 @@ class PolicyClient:
 
     # ------------------------------------------------------------------ connection
 
-    def connect(self) -> dict:
+    def connect(self, deadline: float | None = None) -> dict:
         """The server's metadata (its ``"type": "metadata"`` message: protocol, policy, model,
-        input_spec, cameras, image size, ...), connecting first when not connected, within
-        ``timeout_s``. Raises ``ConnectionError`` (``ProtocolError`` for another protocol version)."""
-        self._connect(time.monotonic() + self.timeout_s)
+        input_spec, cameras, image size, ...), connecting first when not connected, by
+        ``deadline`` (``time.monotonic()`` seconds; default ``timeout_s`` from now). Raises
+        ``ConnectionError``: ``ProtocolError`` for another protocol version, ``UnauthorizedError``
+        for a refused token."""
+        self._connect(time.monotonic() + self.timeout_s if deadline is None else deadline)
         return self.metadata
 
     def _connect(self, deadline: float) -> ClientConnection:
@@ -141,6 +151,12 @@ class PolicyClient:
             if remaining <= 0:
                 raise TimeoutError(f"no metadata within {self.timeout_s} s")
             metadata = wire.unpack(connection.recv(timeout=remaining))
+        except InvalidStatus as e:
+            self._failed()
+            if e.response.status_code in (401, 403):
+                raise UnauthorizedError(f"{self.url}: the server refused the token (HTTP {e.response.status_code}); "
+                                   f"check --token-file or ${TOKEN_ENV}") from None
+            raise ConnectionError(f"{self.url}: cannot connect ({type(e).__name__}: {e})") from None
         except (OSError, TimeoutError, WebSocketException, wire.WireError) as e:
             self._failed()
             raise ConnectionError(f"{self.url}: cannot connect ({type(e).__name__}: {e})") from None
@@ -172,16 +188,17 @@ class PolicyClient:
 
     # ------------------------------------------------------------------ calls
 
-    def _call(self, message: dict) -> dict:
-        """The reply to ``message`` (an envelope without id and protocol), all of it within
-        ``timeout_s``; an infer request carries what is left of that as its ``timeout_ms``."""
-        deadline = time.monotonic() + self.timeout_s
+    def _call(self, message: dict, deadline: float | None = None) -> dict:
+        """The reply to ``message`` (an envelope without id and protocol), all of it by
+        ``deadline`` (default ``timeout_s`` from now); an infer request carries what is left of
+        that as its ``timeout_ms``."""
+        deadline = time.monotonic() + self.timeout_s if deadline is None else deadline
         connection = self._connect(deadline)
         request_id = next(self._ids)
         request = {**message, "id": request_id, "protocol": PROTOCOL}
         left = deadline - time.monotonic()
         if left <= 0:
-            raise TimeoutError(f"{self.url}: connecting took the whole {self.timeout_s} s")
+            raise TimeoutError(f"{self.url}: connecting took all the time there was")
         if message["type"] == "infer":
             request["timeout_ms"] = 1e3 * left
         try:
@@ -189,12 +206,12 @@ class PolicyClient:
             while True:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
-                    raise TimeoutError(f"{self.url}: no reply within {self.timeout_s} s")
+                    raise TimeoutError(f"{self.url}: no reply in time")
                 reply = wire.unpack(connection.recv(timeout=remaining))
                 if isinstance(reply, dict) and reply.get("id") == request_id:
                     break                          # an older id: a late reply to a timed-out call
         except TimeoutError:
-            raise
+            raise TimeoutError(f"{self.url}: no reply in time") from None
         except (OSError, WebSocketException, wire.WireError) as e:
             self._failed()
             raise ConnectionError(f"{self.url}: connection lost ({type(e).__name__}: {e})") from None
@@ -202,13 +219,20 @@ class PolicyClient:
             raise ServerError(reply.get("message", "error"), reply.get("field", ""))
         return reply
 
-    def infer(self, observation) -> np.ndarray:
+    def infer(self, observation, deadline: float | None = None) -> np.ndarray:
         """(N, 3) float32 trajectory for one robot's observation (``observation_fields``: those of
-        ``OBSERVATION_KEYS`` and the ``OPTIONAL_OBSERVATION_KEYS`` present)."""
+        ``OBSERVATION_KEYS`` and the ``OPTIONAL_OBSERVATION_KEYS`` present), by ``deadline``
+        (``time.monotonic()`` seconds; default ``timeout_s`` from now). A reply whose trajectory
+        is not an array of numbers is a ``ServerError``; its shape and values are the caller's
+        to check."""
         batched = with_batch_axis(observation_fields(observation))
-        reply = self._call({"type": "infer", "observation": batched})
+        reply = self._call({"type": "infer", "observation": batched}, deadline)
         self.last_timings, self.last_batch = reply.get("timings_ms"), reply.get("batch")
-        return np.asarray(reply["trajectory"], np.float32)
+        trajectory = reply.get("trajectory")
+        if not isinstance(trajectory, np.ndarray) or trajectory.dtype.kind not in "iuf":
+            raise ServerError(f"trajectory: expected an array of numbers in the reply, got "
+                              f"{type(trajectory).__name__} {getattr(trajectory, 'dtype', '')}", "trajectory")
+        return trajectory.astype(np.float32)
 
     def reset(self) -> None:
         """A new episode: the server forgets this robot's camera history."""

@@ -9,9 +9,12 @@ operator's contact marks. Per step the side file's meta keeps the decision's sto
 trip, lateness, missed ticks and operator takeover (``steps``); per episode how it ended
 (``end``), ``truncated`` (cut short: no terminal state) and the model the server named.
 
-Each step is on disk once the next decision is made (``data.episodes.EpisodeStream``), and the
-episode is committed when it ends, when the loop is interrupted, or, for a process that was
-killed, at the next recording into the same folder.
+Each step is written to disk (``data.episodes.EpisodeStream``) by the recorder's thread once
+the next decision is made, and the episode is committed when it ends, when the loop is
+interrupted, or, for a process that was killed, at the next recording into the same folder
+(what was still queued in memory is lost with the process). Takeover and stop steps hold zeros
+as their action and target: what the operator drove is not known to the loop; filter them by
+the per-step ``takeover`` and ``stop`` fields to train on the policy's commands only.
 """
 from __future__ import annotations
 
@@ -20,7 +23,7 @@ import functools
 import os
 import queue
 import threading
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -32,6 +35,7 @@ CAMERA_NAMES = ("front", "left", "right", "rear")
 
 
 def camera_name(i: int) -> str:
+    """The name of camera ``i`` of a rig (front, left, right, rear, then camera4, ...)."""
     return CAMERA_NAMES[i] if i < len(CAMERA_NAMES) else f"camera{i}"
 
 
@@ -39,7 +43,7 @@ def camera_name(i: int) -> str:
 class Decision:
     """One tick of the loop.
 
-    index: decisions before it; time_s: the tick (loop clock, seconds); trajectory: the (N, 3)
+    index: decisions before it; time_s: when it was made (loop clock, seconds); trajectory: the (N, 3)
     command executed, or None; stop: why the robot was stopped instead, or None;
     round_trip_ms: the server's reply time, when asked;
     server_timings_ms: its stages; late: a reply discarded for coming after one decision from
@@ -57,9 +61,9 @@ class Decision:
 
     def extras(self) -> dict:
         """The JSON the recording keeps of it beside the step."""
-        return {"stop": self.stop, "round_trip_ms": self.round_trip_ms, "server_timings_ms": self.server_timings_ms,
-                "late": self.late, "takeover": self.takeover, "missed_ticks": self.missed_ticks,
-                "tick_s": self.time_s}
+        return {"decision": self.index, "decided_s": self.time_s, "stop": self.stop,
+                "round_trip_ms": self.round_trip_ms, "server_timings_ms": self.server_timings_ms, "late": self.late,
+                "takeover": self.takeover, "missed_ticks": self.missed_ticks}
 
 
 def dataset_info(*, image_shapes: Sequence[tuple[int, int]], azimuths: Sequence[float], hfov_deg: Sequence[float],
@@ -75,29 +79,43 @@ def dataset_info(*, image_shapes: Sequence[tuple[int, int]], azimuths: Sequence[
                          num_waypoints=num_waypoints, image_codec=image_codec)
 
 
-def _check_existing(root: str, info: E.DatasetInfo) -> None:
-    """A folder that already holds a recording must hold one of the same cameras and rate."""
-    path = os.path.join(root, E.MANIFEST)
+RIG = "recording.json"            # the dataset info of the first drive into a folder, kept from its start
+RIG_FIELDS = ("source", "cameras", "decision_dt_s", "num_waypoints", "image_codec")
+
+
+def _check_rig(root: str, info: E.DatasetInfo) -> None:
+    """A folder that already holds a recording must hold one of the same cameras, rate and codec
+    (``RIG``, written when the first drive into it starts, so a killed one counts too)."""
+    path = os.path.join(root, RIG)
     if not os.path.exists(path):
+        os.makedirs(root, exist_ok=True)
+        E.atomic_write_json(path, info.to_json())
         return
-    earlier = E.DatasetInfo.from_json(E.load_json(path, "manifest"))
-    for field in ("cameras", "decision_dt_s", "num_waypoints", "source"):
+    earlier = E.DatasetInfo.from_json(E.load_json(path, "recording info"))
+    for field in RIG_FIELDS:
         if getattr(earlier, field) != getattr(info, field):
             raise ValueError(f"--record {root}: holds a recording whose {field} is {getattr(earlier, field)}, "
                              f"this drive's is {getattr(info, field)}; record into another folder")
+
+
+def _usable(pose: np.ndarray | None) -> bool:
+    return pose is not None and bool(np.all(np.isfinite(pose)))
 
 
 class Recorder:
     """Writes drives into ``root`` as episodes (numbered after those already there).
 
     The writing (image encoding, syncing to disk) runs in a thread of its own, so the loop never
-    waits for it: PNG-encoding four 1080p frames takes about 0.3 s of a 2-core CPU, most of a
-    decision. At most ``max_queued`` decisions wait to be written (then ``add`` waits); ``end``
-    and ``close`` return once everything before them is on disk. A write that fails is raised
-    by the next call."""
+    waits for it: PNG-encoding four 1080p frames takes about 0.45 s of a 2-core CPU, most of a
+    decision (``bench/record_frames.py``). Up to ``max_queued`` decisions wait in memory to be
+    written; a decision that finds the queue full is dropped (counted: ``dropped_steps``) rather
+    than stall the loop. ``end`` and ``close`` return once everything before them is on disk; a
+    write that fails is raised by the next call, and ``close`` rebuilds the manifest of what was
+    committed first. A decision without frames, or without a usable pose (no fix, an unknown
+    heading, and no true pose), is not recorded (``unrecorded_steps``)."""
 
     def __init__(self, root: str, info: E.DatasetInfo, *, corridor_m: float = 5.0, max_queued: int = 16):
-        _check_existing(root, info)
+        _check_rig(root, info)
         self.info, self.corridor_m = info, corridor_m
         self.writer = E.DatasetWriter(root, info)
         self.recovered = self.writer.recover_partial()
@@ -105,6 +123,7 @@ class Recorder:
             self.writer.invalidate()
         self._stream: E.EpisodeStream | None = None
         self._pending: tuple | None = None
+        self._counts = {"dropped_steps": 0, "unrecorded_steps": 0}
         self._jobs: queue.Queue = queue.Queue(max_queued)
         self._failure: BaseException | None = None
         self._worker = threading.Thread(target=self._work, daemon=True, name="recorder")
@@ -123,34 +142,29 @@ class Recorder:
             finally:
                 self._jobs.task_done()
 
-    def _submit(self, job: Callable[[], object], *, wait: bool = False) -> None:
+    def _wait(self) -> None:
+        self._jobs.join()
         self._raise_failure()
-        self._jobs.put(job)
-        if wait:
-            self._jobs.join()
-            self._raise_failure()
 
     def _raise_failure(self) -> None:
         if self._failure is not None:
             raise RuntimeError(f"--record {self.writer.root}: writing failed: {self._failure}") from self._failure
 
     def begin(self, route: np.ndarray, meta: Mapping | None = None) -> int:
-        """Starts an episode along ``route`` (M, 2) world metres; returns its index."""
-        index = []
-        self._submit(lambda: index.append(self._begin(route, meta)), wait=True)
-        return index[0]
-
-    def _begin(self, route: np.ndarray, meta: Mapping | None) -> int:
+        """Starts an episode along ``route`` (M, 2) world metres (``meta`` kept with it from now
+        on); returns its index."""
+        self._wait()
         if self._stream is not None:
             raise RuntimeError("Recorder.begin: the previous episode was not ended")
         route = geometry.check_polyline(np.asarray(route, np.float64), "route")
         used = self.writer.committed_episodes()
         index = (max(used) + 1) if used else 0
         ids = E.route_id(index, "reference"), E.route_id(index, "nav")
-        self._stream = self.writer.stream(index, {ids[0]: route, ids[1]: route})
-        self._route, self._arc, self._ids = route, geometry.arc_length(route), ids
-        self._meta, self._first_capture, self._best = dict(meta or {}), None, 0.0
         self.writer.invalidate()
+        self._stream = self.writer.stream(index, {ids[0]: route, ids[1]: route}, meta)
+        self._route, self._arc, self._ids = route, geometry.arc_length(route), ids
+        self._first_capture, self._best = None, 0.0
+        self._counts = dict.fromkeys(self._counts, 0)
         return index
 
     def _progress(self, pose: np.ndarray | None):
@@ -160,11 +174,17 @@ class Recorder:
 
     def add(self, reading: Reading, decision: Decision, *, true_pose: np.ndarray | None = None,
             terms: E.RewardTerms | None = None, contact: bool = False) -> None:
-        """One decision of the episode (a reading without images is not recorded). ``terms``: the
-        simulator's reward terms of its transition; else they come from the route. Writes the
-        decision before it (whose completion gain needs this one's pose)."""
-        if reading.images is not None:
-            self._submit(functools.partial(self._add, reading, decision, true_pose, terms, contact))
+        """One decision of the episode. ``terms``: the simulator's reward terms of its
+        transition; else they come from the route. Writes the decision before it (whose
+        completion gain needs this one's pose)."""
+        self._raise_failure()
+        if reading.images is None or not (_usable(true_pose) or _usable(reading.gnss_pose)):
+            self._counts["unrecorded_steps"] += 1
+            return
+        try:
+            self._jobs.put_nowait(functools.partial(self._add, reading, decision, true_pose, terms, contact))
+        except queue.Full:
+            self._counts["dropped_steps"] += 1
 
     def _add(self, reading, decision, true_pose, terms, contact) -> None:
         if self._first_capture is None:
@@ -176,7 +196,9 @@ class Recorder:
         if self._pending is None:
             return
         reading, decision, true_pose, terms, contact = self._pending
-        here = self._progress(true_pose if true_pose is not None else reading.gnss_pose)
+        gnss = reading.gnss_pose if _usable(reading.gnss_pose) else None
+        pose = true_pose if true_pose is not None else gnss
+        here = self._progress(pose)
         if terms is None:
             after = after if after is not None else here
             gain = 0.0 if after is None else max(float(after.arc_m) - self._best, 0.0)
@@ -185,12 +207,10 @@ class Recorder:
                                   bool(here is not None and abs(float(here.lateral_m)) > self.corridor_m))
         n = self.info.num_waypoints
         executed = decision.trajectory if decision.trajectory is not None else np.zeros((n, 3), np.float32)
-        gnss = np.nan_to_num(reading.gnss_pose if reading.gnss_pose is not None else np.zeros(3))
-        pose = true_pose if true_pose is not None else gnss
         self._stream.append(E.StepRecord(
-            images=reading.images, pose=np.asarray(pose, np.float32), gnss_pose=np.asarray(gnss, np.float32),
-            reference_route_id=self._ids[0], nav_route_id=self._ids[1], action=executed,
-            expert_trajectory=executed, reward_terms=terms, done=done,
+            images=reading.images, pose=np.asarray(pose, np.float32),
+            gnss_pose=None if gnss is None else np.asarray(gnss, np.float32), reference_route_id=self._ids[0],
+            nav_route_id=self._ids[1], action=executed, expert_trajectory=executed, reward_terms=terms, done=done,
             time_s=reading.capture_time - self._first_capture), decision.extras())
         self._pending = None
 
@@ -198,22 +218,23 @@ class Recorder:
         """Ends the episode: its last step is ``done`` when ``terminal`` (the episode reached a
         terminal state), else the episode is ``truncated``; ``reason`` says how it ended. Returns
         once the episode is committed."""
-        self._submit(functools.partial(self._end, terminal, reason, meta), wait=True)
+        counts = dict(self._counts)
+        self._jobs.put(functools.partial(self._end, terminal, reason, {**dict(meta or {}), **counts}))
+        self._wait()
 
-    def _end(self, terminal: bool, reason: str, meta: Mapping | None) -> None:
+    def _end(self, terminal: bool, reason: str, meta: Mapping) -> None:
         if self._stream is None:
             return
         self._write_pending(None, done=terminal)
-        self._stream.commit({**self._meta, **dict(meta or {}), "end": reason, "truncated": not terminal})
+        self._stream.commit({**meta, "end": reason, "truncated": not terminal})
         self._stream = None
 
     def close(self) -> dict | None:
         """Waits for the writes, stops the writing thread and rebuilds the dataset's manifest over
-        every committed episode (None when there is none)."""
+        every committed episode (None when there is none); then raises a write that failed."""
         self._jobs.join()
         self._jobs.put(None)
         self._worker.join()
+        manifest = self.writer.finalize() if self.writer.committed_episodes() else None
         self._raise_failure()
-        if not self.writer.committed_episodes():
-            return None
-        return self.writer.finalize()
+        return manifest

@@ -10,7 +10,9 @@ trajectory (blue) and the policy's (magenta), captioned with the decision's stop
 round trip. ``--policy`` plays the episode's observations (frames at their capture times, GNSS
 poses, the route and the app's turns) through the policy with a fresh camera history and
 reports, per decision the robot executed, how far the policy's waypoints lie from the executed
-ones (metres). The summary goes to stdout as JSON.
+ones (metres); the policy is given only the decisions the server answered, as its camera
+history held only those. Frames recorded as JPEG (the default for real cameras) differ from
+what was served by the codec's loss. The summary goes to stdout as JSON.
 """
 from __future__ import annotations
 
@@ -54,12 +56,25 @@ def observations(steps: Sequence[E.StepRecord], route: np.ndarray, turns: list |
     return out
 
 
-def replay_policy(policy, steps, route, turns, max_step_m: float | None = None) -> list[np.ndarray]:
-    """The policy's (N, 3) trajectory at every step, from a fresh camera history, cut at
-    ``max_step_m`` as the robot cut what it executed (``safety.clip_trajectory``)."""
+def served(extras: Sequence[dict], num_steps: int) -> list[bool]:
+    """Which steps the server answered with a trajectory (``round_trip_ms`` recorded): only their
+    frames are in the server's camera history, so only they are played back."""
+    return [t < len(extras) and extras[t].get("round_trip_ms") is not None for t in range(num_steps)]
+
+
+def replay_policy(policy, steps, route, turns, sent: Sequence[bool], max_step_m: float | None = None
+                  ) -> list[np.ndarray | None]:
+    """The policy's (N, 3) trajectory at every ``sent`` step (None at the others), from a fresh
+    camera history holding what the server's held, cut at ``max_step_m`` as the robot cut what it
+    executed (``safety.clip_trajectory``)."""
     policy.reset(1)
-    out = [np.asarray(policy(o))[0] for o in observations(steps, route, turns)]
-    return out if max_step_m is None else [safety.clip_trajectory(t, max_step_m) for t in out]
+    out: list[np.ndarray | None] = []
+    for observation, was_sent in zip(observations(steps, route, turns), sent):
+        trajectory = np.asarray(policy(observation))[0] if was_sent else None
+        if trajectory is not None and max_step_m is not None:
+            trajectory = safety.clip_trajectory(trajectory, max_step_m)
+        out.append(trajectory)
+    return out
 
 
 def waypoint_gaps(executed: np.ndarray, replayed: np.ndarray) -> float:
@@ -151,9 +166,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
     replayed = None
     if args.policy:
         policy = registry.make_policy(args.policy, num_waypoints=dataset.info.num_waypoints)
-        replayed = replay_policy(policy, steps, route, meta.get("turns"), meta.get("max_step_m"))
-        executed = [t for t, s in enumerate(steps)
-                    if not (t < len(extras) and extras[t].get("stop")) and np.any(s.action)]
+        sent = served(extras, len(steps))
+        replayed = replay_policy(policy, steps, route, meta.get("turns"), sent, meta.get("max_step_m"))
+        executed = [t for t, s in enumerate(steps) if sent[t] and not extras[t].get("stop") and np.any(s.action)]
         gaps = [waypoint_gaps(steps[t].action, replayed[t]) for t in executed]
         summary["policy"] = {"name": args.policy, "compared_decisions": len(gaps),
                              "max_waypoint_gap_m": max(gaps) if gaps else None,

@@ -37,6 +37,7 @@ import dataclasses
 import json
 import math
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -51,14 +52,14 @@ from urbanvla_jax.policy.transforms import resize_images
 from urbanvla_jax.route import geo
 from urbanvla_jax.serving import actuators as actuators_lib
 from urbanvla_jax.serving import recording, safety
-from urbanvla_jax.serving.client import PolicyClient, ServerError, read_token
+from urbanvla_jax.serving.client import PolicyClient, RefusedError, ServerError, read_token
 from urbanvla_jax.serving.recording import Decision, Recorder
 from urbanvla_jax.serving.sensors import NmeaGnss, OpenCVCamera, Reading, stack_frames
 from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import render as render_lib
 from urbanvla_jax.sim import rollout as rollout_lib
 
-SIGNAL_EXIT = {signal.SIGINT: 130, signal.SIGTERM: 143}
+SIGNAL_EXIT = {signal.SIGINT: 130, signal.SIGTERM: 143, signal.SIGHUP: 129}
 
 
 class Interrupted(BaseException):
@@ -94,6 +95,8 @@ class SimRobot:
         return np.asarray(self.rollout.obs.pose[0], np.float64)
 
     def read(self, now: float) -> Reading:
+        """The sensors at loop time ``now``: the renders (stamped ``now``), the GNSS pose, the
+        nav-app route, and the simulated time as the frames' capture time."""
         o = jax.tree.map(lambda x: np.asarray(x[0]), self.rollout.obs)
         n = int(o.nav_route_len)
         return Reading(images=o.images, image_stamps=np.full(len(o.images), now),
@@ -101,11 +104,13 @@ class SimRobot:
                        route=o.nav_route[:n].astype(np.float64), image_time=self.rollout.t / self.config.decision_hz)
 
     def command(self, trajectory: np.ndarray, valid_for_s: float) -> None:
+        """Holds (N, 3) egocentric waypoints for the next ``advance``."""
         del valid_for_s                       # the simulator advances one decision per command
         self.held = np.asarray(trajectory, np.float32)
         self.events.append((self.rollout.t, "command", ""))
 
     def stop(self, reason: str) -> None:
+        """Holds standing still."""
         self.held = np.zeros((self.num_waypoints, 3), np.float32)     # a path under 5 cm: stand still
         self.events.append((self.rollout.t, "stop", reason))
 
@@ -146,14 +151,18 @@ class Driver:
         self.decisions: list[Decision] = []
         self.contact_marks: set[int] = set()
         self.takeover = False
+        self.model: dict | None = None           # what the server said it serves, at the first connection
 
     def mark_contact(self) -> None:
         """The operator's flag: a contact at the current decision (recorded as a collision)."""
         self.contact_marks.add(len(self.decisions))
 
     def toggle_takeover(self) -> None:
-        """The operator takes over (the robot is stopped and the loop commands nothing) or hands back."""
+        """The operator takes over (the robot is stopped at once and the loop commands nothing
+        until handed back) or hands back."""
         self.takeover = not self.takeover
+        if self.takeover:
+            self.halt("operator: took over")
 
     def halt(self, reason: str) -> None:
         """Stops the robot (only logs it on a dry run)."""
@@ -169,16 +178,20 @@ class Driver:
                 "missed_ticks": sum(d.missed_ticks for d in self.decisions)}
 
     def step(self, reading: Reading, now: float, *, missed_ticks: int = 0) -> Decision:
+        """One decision on ``reading`` at ``now`` (loop clock, seconds), ``missed_ticks`` skipped
+        before it: the robot commanded or stopped, and the decision kept in ``decisions``."""
         decision = self._decide(len(self.decisions), reading, now, time.perf_counter())
         decision.missed_ticks = missed_ticks
         self.decisions.append(decision)
         return decision
 
-    def _stopped(self, index, now, reading, reason, **fields) -> Decision:
+    def _stopped(self, index: int, now: float, reason: str, **fields) -> Decision:
         self.halt(reason)
         return Decision(index, now, None, reason, **fields)
 
     def _sensor_problem(self, reading: Reading, now: float) -> str | None:
+        """Why the sensors do not allow a decision at ``now`` (a missing or stale frame or fix,
+        an unknown heading), or None."""
         if reading.images is None:
             return "camera: no frame"
         ages = now - np.asarray(reading.image_stamps, np.float64)
@@ -193,37 +206,62 @@ class Driver:
             return "gnss: heading unknown (no motion, no HDT sentence, no --heading yet)"
         return None
 
+    def _model_problem(self, metadata: dict) -> str | None:
+        """Why the server's metadata may not be driven on: another model than at the start."""
+        model = {k: metadata.get(k) for k in ("policy", "model", "input_spec")}
+        if self.model is None:
+            self.model = model
+        if model != self.model:
+            return (f"server: serves {model['policy']!r} ({model['model']}), not the model of the drive's start "
+                    f"({self.model['policy']!r}, {self.model['model']})")
+        return None
+
+    def _observation(self, reading: Reading, metadata: dict) -> dict:
+        """What the server is sent: the frames at the metadata's image size, with their capture time."""
+        observation = {"images": resize_images(reading.images[None], tuple(metadata["image_size"]))[0],
+                       "gnss_pose": reading.gnss_pose, "nav_route": reading.route,
+                       "nav_route_len": np.int32(len(reading.route)), IMAGE_TIME_KEY: np.float64(reading.capture_time)}
+        if reading.turns:
+            observation[TURNS_KEY] = np.array(_turn_rows(reading.turns), np.float64)
+        return observation
+
     def _decide(self, index: int, reading: Reading, now: float, started: float) -> Decision:
         if self.takeover:
-            if not (self.decisions and self.decisions[-1].takeover):
-                self.halt("operator: took over")
             return Decision(index, now, None, None, takeover=True)
         problem = self._sensor_problem(reading, now)
         if problem is not None:
-            return self._stopped(index, now, reading, problem)
+            return self._stopped(index, now, problem)
+        # One budget for the whole exchange: what is left of the decision since the frames' capture.
+        deadline = time.monotonic() + self.period_s - (now - reading.capture_s)
         try:
-            metadata = self.client.connect()
-            size = tuple(metadata["image_size"])
-            observation = {"images": resize_images(reading.images[None], size)[0], "gnss_pose": reading.gnss_pose,
-                           "nav_route": reading.route, "nav_route_len": np.int32(len(reading.route)),
-                           IMAGE_TIME_KEY: np.float64(reading.capture_time)}
-            if reading.turns:
-                observation[TURNS_KEY] = np.array(_turn_rows(reading.turns), np.float64)
+            metadata = self.client.connect(deadline)
+            problem = self._model_problem(metadata)
+            if problem is not None:
+                return self._stopped(index, now, problem)
+            observation = self._observation(reading, metadata)
             asked = time.perf_counter()
-            trajectory = self.client.infer(observation)
-        except (ConnectionError, TimeoutError, ServerError) as e:
-            return self._stopped(index, now, reading, f"server: {e}")
+            trajectory = self.client.infer(observation, deadline)
+        except RefusedError as e:
+            self.halt(f"server: {e}")
+            raise
+        except TimeoutError as e:                 # the decision's time ran out: as late as a late reply
+            return self._stopped(index, now, f"server: {e} within the decision ({self.period_s:.2f} s from "
+                                 f"capture)", late=True)
+        except (ConnectionError, ServerError) as e:
+            return self._stopped(index, now, f"server: {e}")
         answered = time.perf_counter()
         round_trip = round(1e3 * (answered - asked), 3)
         timings = self.client.last_timings
         age = (now - reading.capture_s) + (answered - started)
         if age > self.period_s:
-            return self._stopped(index, now, reading, f"server: reply {age:.2f} s after capture, over one decision "
+            return self._stopped(index, now, f"server: reply {age:.2f} s after capture, over one decision "
                                  f"({self.period_s:.2f} s): discarded", round_trip_ms=round_trip,
                                  server_timings_ms=timings, late=True)
         problem = safety.trajectory_problem(trajectory, int(metadata["num_waypoints"]), self.limits)
         if problem is not None:
-            return self._stopped(index, now, reading, problem, round_trip_ms=round_trip, server_timings_ms=timings)
+            return self._stopped(index, now, problem, round_trip_ms=round_trip, server_timings_ms=timings)
+        if self.takeover:                        # the operator took over while the server was asked
+            return Decision(index, now, None, None, round_trip, timings, takeover=True)
         trajectory = safety.clip_trajectory(trajectory, self.max_step_m)
         valid_for = self.period_s + self.command_margin_s
         if self.log is not None:
@@ -250,9 +288,9 @@ def _handled(handlers: dict):
 
 
 def interruptible():
-    """While deploying: the first SIGINT or SIGTERM raises ``Interrupted`` wherever the program is
-    (between episodes too), later ones are ignored so that the cleanup (stopping the robot,
-    committing the recording) runs to its end."""
+    """While deploying: the first SIGINT, SIGTERM or SIGHUP (the terminal went away) raises
+    ``Interrupted`` wherever the program is (between episodes too); later ones are ignored, so
+    that the cleanup (stopping the robot, committing the recording) runs to its end."""
     raised = []
 
     def interrupt(signum, frame):
@@ -260,7 +298,7 @@ def interruptible():
             raised.append(signum)
             raise Interrupted(signum)
 
-    return _handled({signal.SIGINT: interrupt, signal.SIGTERM: interrupt})
+    return _handled({signal.SIGINT: interrupt, signal.SIGTERM: interrupt, signal.SIGHUP: interrupt})
 
 
 def operator_signals(driver: Driver):
@@ -310,15 +348,49 @@ def drive(driver: Driver, read: Callable[[float], Reading], clock, *, max_decisi
                 clock.wait_until(tick)
             else:
                 reason = "finished"
-    except Interrupted as e:
-        reason = f"signal: {e}"
-        raise
-    except Exception as e:
-        reason = f"error: {type(e).__name__}: {e}"
+    except BaseException as e:
+        reason = end_reason(e)
         raise
     finally:
         driver.halt(f"exit: {reason}")
     return reason
+
+
+def end_reason(error: BaseException) -> str:
+    """How a drive that raised ``error`` ended: ``signal: SIGTERM``, ``error: Type: message``."""
+    return f"signal: {error}" if isinstance(error, Interrupted) else f"error: {type(error).__name__}: {error}"
+
+
+@contextlib.contextmanager
+def recorded_episode(recorder: Recorder | None, driver: Driver, route: np.ndarray, meta: dict, records: list[dict],
+                     outcome: Callable[[], dict], terminal: Callable[[], bool]):
+    """One episode's bookkeeping around its drive: the recording begun, and however the drive
+    ends (``yield`` gives a list to put its end reason in), its ``outcome()`` with the driver's
+    counts appended to ``records`` and the recording ended. A recording that fails to end is
+    raised, unless the drive itself raised (then it is logged and the drive's error goes on)."""
+    end = ["interrupted"]
+    try:
+        if recorder is not None:
+            recorder.begin(route, meta)
+        yield end
+    except BaseException as e:
+        end[0] = end_reason(e)
+        raise
+    finally:
+        records.append({**outcome(), **driver.counts, "end": end[0]})
+        if recorder is not None:
+            _end_recording(recorder, terminal=terminal(), reason=end[0],
+                           meta={**driver.counts, "model": driver.model})
+
+
+def _end_recording(recorder: Recorder, **end) -> None:
+    propagating = sys.exc_info()[1] is not None
+    try:
+        recorder.end(**end)
+    except RuntimeError as e:
+        if not propagating:
+            raise
+        print(f"deploy: {e}", file=sys.stderr)
 
 
 # ----------------------------------------------------------------------------- command line
@@ -339,6 +411,8 @@ def drive_sim(args, client: PolicyClient, records: list[dict]) -> None:
     metadata = _metadata(client)
     num_waypoints = metadata["num_waypoints"] if metadata else 8
     recorder = None
+    if args.record and metadata is None:
+        raise SystemExit(f"--record: the server at {args.server} is not reachable to read the policy's waypoints")
     if args.record:
         recorder = Recorder(args.record, recording.dataset_info(
             image_shapes=[(camera.height, camera.width)] * len(camera.azimuths), azimuths=camera.azimuths,
@@ -374,50 +448,44 @@ def _sim_episode(args, client, robot: SimRobot, period, route, gnss, recorder, r
             recorder.add(reading, decision, true_pose=pose,
                          terms=robot.reward_terms() if robot.last is not None and not driver.dry_run else None)
 
-    reason = "interrupted"
-    try:
-        _reset(client)
-        if recorder is not None:
-            recorder.begin(route[0] if route is not None else robot.read(0.0).route,
-                           {"seed": robot.seed, "model": _model(client), "max_step_m": args.max_step_m,
-                            "turns": _turn_rows(route[1] if route is not None else None)})
-        reason = drive(driver, read, SimClock(), max_decisions=args.max_decisions, finished=lambda: robot.done,
+    _reset(client)
+    meta = {"seed": robot.seed, "max_step_m": args.max_step_m,
+            "turns": _turn_rows(route[1] if route is not None else None)}
+    with recorded_episode(recorder, driver, route[0] if route is not None else robot.read(0.0).route, meta,
+                          records, robot.record, lambda: robot.done) as end:
+        end[0] = drive(driver, read, SimClock(), max_decisions=args.max_decisions, finished=lambda: robot.done,
                        after=after)
-    except BaseException as e:
-        reason = f"signal: {e}" if isinstance(e, Interrupted) else f"error: {type(e).__name__}: {e}"
-        raise
-    finally:
-        records.append({**robot.record(), **driver.counts, "end": reason})
-        if recorder is not None:
-            recorder.end(terminal=robot.done, reason=reason, meta={"stops": driver.counts["stops"]})
 
 
 def drive_cameras(args, client: PolicyClient, records: list[dict]) -> None:
     """``--robot cameras``: real sensors at ``--rate-hz`` on the wall clock, ``--actuator`` executing;
-    appends the drive's counts to ``records`` however it ends."""
+    appends the drive's counts to ``records`` however it ends. Whatever was opened is closed and
+    the actuator stopped on every path, a failure before the loop's start included."""
     if not (args.cameras and args.gnss and args.route):
         raise SystemExit("--robot cameras needs --cameras, --gnss and --route")
-    actuator = None if args.dry_run else actuators_lib.Supervised(actuators_lib.load(
-        args.actuator, actuators_lib.parse_options(args.actuator_option)))
     period, clock = 1.0 / args.rate_hz, Clock()
     geo_route = geo.load_route(args.route)
     origin = _origin(args, geo_route)
     route, turns = geo_route.enu(origin)
     sources = args.cameras.split(",")
     fov = _camera_fov(args.camera_fov, len(sources))
-    cameras = []
-    try:
-        cameras = [OpenCVCamera(s, clock.now) for s in sources]
+    with contextlib.ExitStack() as opened:
+        actuator = None
+        if not args.dry_run:
+            actuator = actuators_lib.Supervised(actuators_lib.load(args.actuator,
+                                                                   actuators_lib.parse_options(args.actuator_option)))
+            opened.callback(actuator.close)
+            opened.callback(actuator.stop, "exit")
+        cameras = []
+        for source in sources:
+            cameras.append(OpenCVCamera(source, clock.now))
+            opened.callback(cameras[-1].close)
         gnss = NmeaGnss(args.gnss, origin, clock.now, replay=Path(args.gnss).is_file() and
                         not args.gnss.startswith("/dev/"), initial_heading_deg=args.heading)
         recorder = _camera_recorder(args, client, cameras, fov, period)
-        _camera_loop(args, client, actuator, cameras, gnss, route, turns, period, clock, recorder, records)
-    finally:
-        if actuator is not None:                  # stopped on every path, before the loop ran too
-            actuator.stop("exit")
-            actuator.close()
-        for camera in cameras:
-            camera.close()
+        if recorder is not None:
+            opened.callback(recorder.close)
+        _camera_loop(args, client, actuator, cameras, gnss, (route, turns), clock, recorder, records)
 
 
 def _camera_recorder(args, client, cameras, fov, period) -> Recorder | None:
@@ -439,12 +507,9 @@ def _camera_recorder(args, client, cameras, fov, period) -> Recorder | None:
         period_s=period, num_waypoints=metadata["num_waypoints"], image_codec=args.record_codec or "jpeg"))
 
 
-def _camera_loop(args, client, actuator, cameras, gnss, route, turns, period, clock, recorder, records) -> None:
-    driver = _driver(args, client, actuator, period)
-    _reset(client)
-    if recorder is not None:
-        recorder.begin(route, {"route": str(args.route), "model": _model(client), "max_step_m": args.max_step_m,
-                               "turns": _turn_rows(turns)})
+def _camera_loop(args, client, actuator, cameras, gnss, route_turns, clock, recorder, records) -> None:
+    route, turns = route_turns
+    driver = _driver(args, client, actuator, 1.0 / args.rate_hz)
 
     def read(now: float) -> Reading:
         frames = [c.latest() for c in cameras]
@@ -456,17 +521,10 @@ def _camera_loop(args, client, actuator, cameras, gnss, route, turns, period, cl
         if recorder is not None:
             recorder.add(reading, decision, contact=decision.index in driver.contact_marks)
 
-    reason = "interrupted"
-    try:
-        reason = drive(driver, read, clock, max_decisions=args.max_decisions, after=after)
-    except BaseException as e:
-        reason = f"signal: {e}" if isinstance(e, Interrupted) else f"error: {type(e).__name__}: {e}"
-        raise
-    finally:
-        records.append({**driver.counts, "end": reason})
-        if recorder is not None:
-            recorder.end(terminal=False, reason=reason, meta=driver.counts)
-            recorder.close()
+    _reset(client)
+    meta = {"route": str(args.route), "max_step_m": args.max_step_m, "turns": _turn_rows(turns)}
+    with recorded_episode(recorder, driver, route, meta, records, dict, lambda: False) as end:
+        end[0] = drive(driver, read, clock, max_decisions=args.max_decisions, after=after)
 
 
 def _driver(args, client, actuator, period) -> Driver:
@@ -500,23 +558,24 @@ def _turn_rows(turns) -> list | None:
 
 
 def _metadata(client: PolicyClient) -> dict | None:
+    """The server's metadata, or None while it cannot be reached (a refusal is raised)."""
     try:
         return client.connect()
+    except RefusedError:
+        raise
     except (ConnectionError, TimeoutError):
         return None
 
 
-def _model(client: PolicyClient) -> dict:
-    """What the server said it serves (policy, model, protocol), for the recording's meta."""
-    metadata = client.metadata or {}
-    return {k: metadata.get(k) for k in ("policy", "model", "protocol")}
-
-
 def _reset(client: PolicyClient) -> None:
+    """A new episode on the server. If that fails, the connection is dropped, so that the next
+    one starts with an empty camera history (and the first decision reports the failure)."""
     try:
         client.reset()
+    except RefusedError:
+        raise
     except (ConnectionError, TimeoutError, ServerError):
-        pass                                 # the first decision reports it and stops the robot
+        client.close()
 
 
 def parser() -> argparse.ArgumentParser:
@@ -595,11 +654,12 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         with interruptible():
             (drive_sim if args.robot == "sim" else drive_cameras)(args, client, records)
     except Interrupted as e:
-        _summarise(args, records)
         raise SystemExit(SIGNAL_EXIT[e.signum]) from None
+    except RefusedError as e:
+        raise SystemExit(f"deploy: {e}") from None
     finally:
         client.close()
-    _summarise(args, records)
+        _summarise(args, records)
     return records
 
 

@@ -6,6 +6,7 @@ y north, metres), yaw radians counter-clockwise from east.
 """
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import math
 import threading
@@ -81,6 +82,7 @@ class OpenCVCamera:
         self._thread.join(5.0)
 
     def latest(self) -> tuple[np.ndarray | None, float]:
+        """(the newest frame (H, W, 3) uint8 RGB or None, the loop-clock time it arrived)."""
         with self._lock:
             return self.frame, self.stamp
 
@@ -142,22 +144,26 @@ class NmeaGnss:
                     elif heading is not None:
                         self.headings.append((self.clock(), heading))
 
-    def _heading_deg(self, now: float, fixes: list[tuple[float, geo.Fix]]) -> float | None:
-        compass = [(t, h) for t, h in self.headings if t <= now + 1e-9]
-        moving = [(t, f.course_deg) for t, f in fixes
-                  if f.course_deg is not None and (f.speed_mps or 0.0) >= self.min_speed_mps]
-        known = sorted(compass[-1:] + moving[-1:], key=lambda th: th[0])
-        return known[-1][1] if known else self.initial_heading_deg
+    def _heading_deg(self, now: float, fixes: int) -> float | None:
+        """The newest heading at ``now`` among the first ``fixes`` fixes and the compass's."""
+        compass = bisect.bisect_right(self.headings, now + 1e-9, key=lambda th: th[0])
+        newest = [self.headings[compass - 1]] if compass else []
+        for i in range(fixes - 1, -1, -1):
+            t, f = self.fixes[i]
+            if f.course_deg is not None and (f.speed_mps or 0.0) >= self.min_speed_mps:
+                newest.append((t, f.course_deg))
+                break
+        return max(newest, key=lambda th: th[0])[1] if newest else self.initial_heading_deg
 
     def latest(self, now: float) -> tuple[np.ndarray | None, float]:
         """(pose (3,) ENU, yaw NaN while the heading is unknown; its stamp) of the newest fix at
         ``now``; (None, -inf) before any."""
         with self._lock:
-            seen = [(t, f) for t, f in self.fixes if t <= now + 1e-9]
+            seen = bisect.bisect_right(self.fixes, now + 1e-9, key=lambda tf: tf[0])
             if not seen:
                 return None, -math.inf
             heading = self._heading_deg(now, seen)
-        stamp, fix = seen[-1]
+            stamp, fix = self.fixes[seen - 1]
         yaw = math.nan if heading is None else geo.course_to_yaw(heading)
         xy = geo.to_enu(fix.lat_deg, fix.lon_deg, fix.alt_m, self.origin)
         return np.array([xy[0], xy[1], yaw]), stamp
