@@ -78,7 +78,7 @@ def probe(out_path: str, episodes: int) -> None:
                 break
             if decision % 7 == 3:
                 robot.stop("probe")
-            elif hasattr(robot, "advance"):  # an actuator holding commands with their expiry (issue 26)
+            elif hasattr(robot, "advance"):  # a SimRobot that holds commands until advanced
                 robot.command(np.asarray(follower(robot.obs))[0], 0.75)
             else:
                 robot.command(np.asarray(follower(robot.obs))[0])

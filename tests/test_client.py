@@ -15,12 +15,15 @@ from urbanvla_jax.serving import server as server_lib
 from urbanvla_jax.serving import wire
 
 SLACK_S = 0.25           # scheduling on a loaded 2-core machine
+RAMP = np.arange(24, dtype=np.float32).reshape(8, 3)
 
 
 @contextlib.contextmanager
-def fake_server(metadata_delay_s: float = 0.0, reply_delay_s: float = 0.0, protocol: int = wire.PROTOCOL):
+def fake_server(metadata_delay_s: float = 0.0, reply_delay_s: float = 0.0, protocol: int = wire.PROTOCOL,
+                trajectory=RAMP):
     """(url, the requests it received): a server that waits ``metadata_delay_s`` before its metadata
-    and ``reply_delay_s`` before each reply, answering every infer with an (8, 3) ramp."""
+    and ``reply_delay_s`` before each reply, answering every infer with ``trajectory`` (an (8, 3)
+    ramp)."""
     requests = []
 
     def handler(connection):
@@ -33,7 +36,7 @@ def fake_server(metadata_delay_s: float = 0.0, reply_delay_s: float = 0.0, proto
                 time.sleep(reply_delay_s)
                 reply = ({"type": "reset", "id": request["id"]} if request["type"] == "reset" else
                          {"type": "trajectory", "id": request["id"], "batch": 1,
-                          "trajectory": np.arange(24, dtype=np.float32).reshape(8, 3)})
+                          "trajectory": trajectory})
                 connection.send(wire.pack(reply))
         except ConnectionClosed:
             pass
@@ -164,3 +167,23 @@ def test_authorization_takes_bearer_and_openpis_api_key():
     assert server_lib.authorized("bearer s3cret", "s3cret")
     for header in ("", "s3cret", "Basic s3cret", "Bearer s3cre", "Bearer s3cret ", "Bearer  s3cret", "Api-Key \udcff"):
         assert not server_lib.authorized(header, "s3cret"), header
+
+
+@pytest.mark.parametrize("trajectory", ["forward", [[1.0, 0.0], [2.0]], None, np.array([True, False])])
+def test_a_reply_whose_trajectory_is_not_numbers_is_a_server_error(trajectory):
+    with fake_server(trajectory=trajectory) as (url, _):
+        robot = client_lib.PolicyClient(url, timeout_s=2.0)
+        with pytest.raises(client_lib.ServerError, match="trajectory: expected an array of numbers"):
+            robot.infer(_observation())
+        robot.close()
+
+
+def test_a_deadline_given_to_a_call_bounds_it_below_the_timeout():
+    with fake_server(reply_delay_s=0.6) as (url, _):
+        robot = client_lib.PolicyClient(url, timeout_s=5.0)
+        robot.connect()
+        start = time.monotonic()
+        with pytest.raises(TimeoutError, match="no reply in time"):
+            robot.infer(_observation(), time.monotonic() + 0.2)
+        assert time.monotonic() - start < 0.2 + SLACK_S
+        robot.close()
