@@ -441,18 +441,21 @@ def _standing_nmea(path, origin, seconds=200):
     path.write_text("\n".join(lines) + "\n")
 
 
-def test_an_unknown_heading_does_not_drive_until_the_user_gives_one(served, tmp_path, capsys):
+def test_an_unknown_heading_does_not_drive_until_the_user_gives_one(served, tmp_path, monkeypatch):
     _gpx(tmp_path / "r.gpx", ORIGIN)
     _standing_nmea(tmp_path / "standing.nmea", ORIGIN)
     common = [*ANYWHERE, "--server", served.url, "--robot", "sim", "--route", str(tmp_path / "r.gpx"), "--gnss",
-              str(tmp_path / "standing.nmea"), "--dry-run", "--max-decisions", "3", "--rate-hz", "0.1"]
-    robot.main(common)
-    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
-    assert [line.get("stop", "").split(" (")[0] for line in lines] == ["gnss: heading unknown"] * 3 + [
-        "exit: max_decisions"]
+              str(tmp_path / "standing.nmea"), "--max-decisions", "3", "--rate-hz", "0.1"]
+    robots = _SimRobots(monkeypatch)
+    robot.main(common + ["--record", str(tmp_path / "drive")])
+    events = robots.built[0].events
+    assert [(kind, why.split(" (")[0]) for _, kind, why in events] == [("stop", "gnss: heading unknown")] * 3 + [
+        ("stop", "exit: max_decisions")]
+    dataset = E.open_dataset(str(tmp_path / "drive"))              # recorded, without the GNSS poses it had not
+    steps = list(dataset.iter_episode(0))
+    assert len(steps) == 3 and all(s.gnss_pose is None for s in steps)
     robot.main(common + ["--heading", "0"])                    # facing north, as the route starts
-    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
-    assert sum("command" in line for line in lines) == 3
+    assert [kind for _, kind, _ in robots.built[1].events] == ["command"] * 3 + ["stop"]
 
 
 def test_a_plugged_in_actuator_drives_the_camera_robot_and_is_stopped_at_the_end(served, tmp_path,
