@@ -77,9 +77,9 @@ def test_concurrent_robots_are_batched_into_one_call(server, observation):
 
 def test_a_token_is_required_when_set(server, observation):
     thread = server(token="s3cret")
-    with pytest.raises(ConnectionError, match="cannot connect"):
+    with pytest.raises(client_lib.UnauthorizedError, match=r"refused the token \(HTTP 401\)"):
         client_lib.PolicyClient(thread.url, timeout_s=5.0).reset()
-    with pytest.raises(ConnectionError, match="cannot connect"):
+    with pytest.raises(client_lib.UnauthorizedError, match=r"refused the token \(HTTP 401\)"):
         client_lib.PolicyClient(thread.url, token="wrong", timeout_s=5.0).reset()
     good = client_lib.PolicyClient(thread.url, token="s3cret", timeout_s=30.0)
     assert good.infer(_one(observation(1), 0)).shape == (8, 3)
@@ -201,7 +201,7 @@ def test_healthz_answers_without_a_token_and_nothing_else_does(server):
     with pytest.raises(urllib.error.HTTPError) as refused:
         urllib.request.urlopen(f"{base}/", timeout=5)
     assert refused.value.code == 401
-    with pytest.raises(ConnectionError, match="cannot connect"):
+    with pytest.raises(client_lib.UnauthorizedError, match="refused the token"):
         client_lib.PolicyClient(thread.url, timeout_s=5.0).connect()
 
 
