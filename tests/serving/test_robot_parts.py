@@ -11,10 +11,12 @@ import pynmea2
 import pytest
 
 from urbanvla_jax.data import episodes as E
+from urbanvla_jax.data import pipeline
 from urbanvla_jax.route import geo
 from urbanvla_jax.serving import actuators, recording, safety
 from urbanvla_jax.serving.recording import Decision, Recorder
 from urbanvla_jax.serving.sensors import NmeaGnss, Reading
+from urbanvla_jax.text.tokenizer import Tokenizer
 
 ORIGIN = (48.1372, 11.5756, 520.0)
 
@@ -289,3 +291,24 @@ def test_a_failing_stop_does_not_kill_the_watchdog_and_a_dead_one_refuses_comman
     with pytest.raises(RuntimeError, match="watchdog is not running"):
         actuator.command(_straight(), 0.5)
     assert inner.events[-1][0] == "stop"
+
+
+@pytest.mark.parametrize("mode", ["sft", "iql"])
+def test_training_skips_the_steps_of_a_drive_that_have_no_label(tmp_path, mode, input_spec):
+    root = str(tmp_path / "drive")
+    recorder = Recorder(root, _info())
+    recorder.begin(np.array([[0.0, 0.0], [0.0, 20.0]]))
+    kinds = ["drive", "stop", "takeover", "drive", "drive"]
+    for t, kind in enumerate(kinds):
+        decision = _decision(t, stop="gnss: no fix" if kind == "stop" else None)
+        if kind == "takeover":
+            decision = Decision(t, 100.0 + 0.5 * t, None, None, takeover=True)
+        recorder.add(_step_reading(t, 2.0 * t), decision)
+    recorder.end(terminal=True, reason="finished")
+    recorder.close()
+    config = pipeline.PipelineConfig(inputs=input_spec(num_frames=2, azimuths=(0.0, math.pi), num_cameras=2),
+                                     datasets=((root, 1.0),), mode=mode, batch_size=1, htl_probability=0.0)
+    sampler = pipeline.NavigationSampler(E.open_dataset(root), config, Tokenizer.default())
+    kept = [t for t in range(len(kinds)) if sampler.sample(t, np.random.default_rng(0)) is not None]
+    # SFT imitates only what the policy drove; IQL keeps the stop (a real transition: standing still).
+    assert kept == ([0, 3, 4] if mode == "sft" else [0, 1, 3, 4])

@@ -29,6 +29,8 @@ IQL samples add `action` (N, 3) normalised, `reward` () float32 =
 λc·Δcompletion − λcol·collision − λdev·deviation (λ from the manifest unless configured),
 `done` () bool, and `next_<key>` for each model input at step t + 1 with the same route (at a
 terminal step, s' repeats s and done masks it; the last step of a truncated episode is dropped).
+A recorded drive's steps taken over by the operator are dropped, and in SFT its safety stops too
+(``NavigationSampler.unlabelled``).
 """
 from __future__ import annotations
 
@@ -234,6 +236,16 @@ class NavigationSampler:
                              azimuths=self.azimuths, pose=pose, route_xy=route_xy, turns=turns)
         return state, current
 
+    def unlabelled(self, episode: int, step: int) -> bool:
+        """A recorded drive's step (``serving.recording``: per-step ``steps`` in the episode's
+        meta) without a label to learn from: the operator had taken over (what was driven is not
+        known), or, for SFT, the robot stood for a safety stop (not a trajectory to imitate)."""
+        extras = self.ds.episodes[episode]["meta"].get("steps")
+        if not extras or step >= len(extras):
+            return False
+        taken_over, stopped = bool(extras[step].get("takeover")), extras[step].get("stop") is not None
+        return taken_over or (stopped and self.config.mode != "iql")
+
     def sample(self, index: int, rng: np.random.Generator) -> dict | None:
         """The sample at flat index `index`; None for a bad record when skip_bad is set."""
         episode, step = self.locate(int(index))
@@ -241,6 +253,8 @@ class NavigationSampler:
         try:
             if self.config.mode == "iql" and step == last and self.ds.episodes[episode]["meta"].get("truncated"):
                 return None              # a truncated episode's last step has no next state
+            if self.unlabelled(episode, step):
+                return None
             route_xy, key = self.choose_route(episode, rng)
             turns = self._turns(key, route_xy)               # corners do not move with a shift
             route_xy = self.shift_route(route_xy, rng)
