@@ -13,8 +13,8 @@ Each step is written to disk (``data.episodes.EpisodeStream``) by the recorder's
 the next decision is made, and the episode is committed when it ends, when the loop is
 interrupted, or, for a process that was killed, at the next recording into the same folder
 (what was still queued in memory is lost with the process). Takeover and stop steps hold zeros
-as their action and target: what the operator drove is not known to the loop; filter them by
-the per-step ``takeover`` and ``stop`` fields to train on the policy's commands only.
+as their action and target (what the operator drove is not known to the loop); the training
+pipeline skips the takeovers, and in SFT the stops (``data.pipeline.NavigationSampler.unlabelled``).
 """
 from __future__ import annotations
 
