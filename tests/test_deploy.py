@@ -378,8 +378,8 @@ def test_a_fault_stops_the_robot_every_decision_and_the_recording_keeps_each_ste
     dataset = E.open_dataset(str(tmp_path / "drive"))
     meta = dataset.episodes[0]["meta"]
     assert dataset.episode_length(0) == 4 and meta["truncated"] and meta["end"] == "max_decisions"
-    assert all(reason in s["stop"] for s in meta["steps"][first:])
-    assert [s["late"] for s in meta["steps"]] == [late] * 4
+    assert all(reason in s["stop"] for s in meta[E.STEP_EXTRAS][first:])
+    assert [s["late"] for s in meta[E.STEP_EXTRAS]] == [late] * 4
     assert all(not np.any(s.action) for s in list(dataset.iter_episode(0))[first:])
 
 
@@ -422,7 +422,7 @@ def test_an_operator_takeover_stops_the_robot_at_once_and_the_loop_commands_noth
     assert [k for _, k, _ in kinds] == ["command", "command", "stop", "command", "command", "stop"]
     # The stop came with the signal, while decision 1 was executing (simulator step 2), not a decision later.
     assert kinds[2] == (2, "stop", "operator: took over") and kinds[-1][2] == "exit: max_decisions"
-    steps = E.open_dataset(str(tmp_path / "drive")).episodes[0]["meta"]["steps"]
+    steps = E.open_dataset(str(tmp_path / "drive")).episodes[0]["meta"][E.STEP_EXTRAS]
     assert [s["takeover"] for s in steps] == [False, False, True, True, False, False]
     # Replayed, the policy sees only what the server saw (no frames of the takeover): the same commands.
     capsys.readouterr()
@@ -521,7 +521,7 @@ def test_a_server_killed_mid_drive_of_the_sim_robot_stops_it_until_the_end(sft_r
     assert all(why.startswith("server: ") for _, _, why in events[2:5]) and events[-1][2] == "exit: max_decisions"
     assert records[0]["stops"] == 3
     meta = E.open_dataset(str(tmp_path / "drive")).episodes[0]["meta"]
-    assert [s["stop"] is None for s in meta["steps"]] == [True, True, False, False, False]
+    assert [s["stop"] is None for s in meta[E.STEP_EXTRAS]] == [True, True, False, False, False]
     assert meta["model"]["policy"] == "checkpoint:tiny" and meta["model"]["model"]["kind"] == "checkpoint"
 
 

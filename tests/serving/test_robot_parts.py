@@ -201,7 +201,7 @@ def test_a_killed_recording_keeps_every_step_written_before_the_kill(tmp_path):
     E.validate(str(tmp_path / "drive"))
     meta = dataset.episodes[0]["meta"]
     assert dataset.episode_length(0) == 3 and meta["truncated"] and meta["recovered"] and meta["seed"] == 7
-    assert [s["t"] for s in meta["steps"]] == [0, 1, 2]
+    assert [s["t"] for s in meta[E.STEP_EXTRAS]] == [0, 1, 2]
     assert [float(s.pose[1]) for s in dataset.iter_episode(0)] == [0.0, 1.0, 2.0]
 
 
@@ -223,8 +223,8 @@ def test_a_recorded_drive_labels_its_end_its_stops_and_native_cameras(tmp_path):
     steps = list(dataset.iter_episode(0))
     assert cut["truncated"] and cut["end"] == "max_decisions" and not any(s.done for s in steps)
     assert ended["truncated"] is False and [s.done for s in dataset.iter_episode(1)] == [False, True]
-    assert [s["stop"] for s in cut["steps"]] == [None, None, "gnss: no fix", None]
-    assert [s["round_trip_ms"] for s in cut["steps"]] == [40.0, 41.0, None, 43.0]
+    assert [s["stop"] for s in cut[E.STEP_EXTRAS]] == [None, None, "gnss: no fix", None]
+    assert [s["round_trip_ms"] for s in cut[E.STEP_EXTRAS]] == [40.0, 41.0, None, 43.0]
     # Frames at their capture times (0.01 s late on odd decisions), relative to the first.
     assert [s.time_s for s in steps] == pytest.approx([0.0, 0.51, 1.0, 1.51])
     np.testing.assert_array_equal(steps[2].action, np.zeros((8, 3)))       # a stop executes nothing
@@ -271,7 +271,7 @@ def test_the_recorder_drops_what_it_cannot_write_in_time_and_skips_unposed_decis
     meta = dataset.episodes[0]["meta"]
     assert meta["unrecorded_steps"] == 1 and meta["dropped_steps"] >= 1
     assert dataset.episode_length(0) + meta["dropped_steps"] == 6
-    assert [s["decision"] for s in meta["steps"]] == sorted(s["decision"] for s in meta["steps"])
+    assert [s["decision"] for s in meta[E.STEP_EXTRAS]] == sorted(s["decision"] for s in meta[E.STEP_EXTRAS])
 
 
 def test_a_failing_stop_does_not_kill_the_watchdog_and_a_dead_one_refuses_commands():

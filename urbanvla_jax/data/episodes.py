@@ -48,6 +48,7 @@ ROUTES = "routes.json"
 SHARDS = "shards"
 IMAGE_CODECS = ("png", "jpeg", "raw")
 SOURCES = ("sim", "web", "teleop")
+STEP_EXTRAS = "step_extras"  # an EpisodeStream episode's per-step JSON, in its side file's meta
 PARTIAL_PREFIX = ".partial-"  # an EpisodeStream's folder of written, not yet committed steps
 DRIVEN = "driven"  # route kind of an episode's driven path, added by DatasetWriter.finalize
 DEFAULT_REWARD_WEIGHTS = {"completion": 0.5, "collision": 1.0, "deviation": 1.0}
@@ -522,7 +523,7 @@ class EpisodeStream:
 
     def append(self, step: StepRecord, extras: Mapping[str, Any] | None = None) -> None:
         """Writes the next step (checked as ``write_episode`` checks them) and its JSON ``extras``
-        (kept per step in the side file's meta, under ``steps``)."""
+        (kept per step in the side file's meta, under ``STEP_EXTRAS``)."""
         t = self.num_steps
         self.writer.check_step(t, step, self.routes)
         record = encode_step(step, episode=self.index, index=t, codec=self.writer.info.image_codec)
@@ -559,7 +560,7 @@ class EpisodeStream:
                 records.append(f.read())
         if records:
             self.writer.commit_records(self.index, records, self.routes,
-                                       {**self.meta, **dict(meta or {}), "steps": extras[:steps]})
+                                       {**self.meta, **dict(meta or {}), STEP_EXTRAS: extras[:steps]})
         shutil.rmtree(self.folder)
         return bool(records)
 

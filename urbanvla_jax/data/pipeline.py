@@ -237,11 +237,11 @@ class NavigationSampler:
         return state, current
 
     def unlabelled(self, episode: int, step: int) -> bool:
-        """A recorded drive's step (``serving.recording``: per-step ``steps`` in the episode's
+        """A recorded drive's step (``serving.recording``: per-step ``step_extras`` in the episode's
         meta) without a label to learn from: the operator had taken over (what was driven is not
         known), or, for SFT, the robot stood for a safety stop (not a trajectory to imitate)."""
-        extras = self.ds.episodes[episode]["meta"].get("steps")
-        if not extras or step >= len(extras):
+        extras = self.ds.episodes[episode]["meta"].get(E.STEP_EXTRAS)
+        if not isinstance(extras, list) or step >= len(extras):
             return False
         taken_over, stopped = bool(extras[step].get("takeover")), extras[step].get("stop") is not None
         return taken_over or (stopped and self.config.mode != "iql")

@@ -6,7 +6,7 @@ where a simulator knows it), the route, and the executed trajectory (zeros on a 
 and target. Its reward terms are the simulator's where there is one; otherwise completion =
 progress along the route / its length, deviation = beyond ``corridor_m`` of it, collision = the
 operator's contact marks. Per step the side file's meta keeps the decision's stop reason, round
-trip, lateness, missed ticks and operator takeover (``steps``); per episode how it ended
+trip, lateness, missed ticks and operator takeover (``step_extras``); per episode how it ended
 (``end``), ``truncated`` (cut short: no terminal state) and the model the server named.
 
 Each step is written to disk (``data.episodes.EpisodeStream``) by the recorder's thread once

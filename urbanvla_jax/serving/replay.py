@@ -157,7 +157,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         steps, route, meta = episode_of(dataset, args.episode)
     except (E.DatasetError, ValueError) as e:
         parser.error(str(e))
-    extras = meta.get("steps", [])
+    extras = meta.get(E.STEP_EXTRAS, [])
     summary = {"drive": os.path.abspath(args.drive), "episode": args.episode, "decisions": len(steps),
                "end": meta.get("end"), "truncated": meta.get("truncated"),
                "stops": sum(1 for e in extras if e.get("stop")),
