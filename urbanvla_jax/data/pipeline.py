@@ -45,7 +45,7 @@ import numpy as np
 from urbanvla_jax import geometry
 from urbanvla_jax.data import episodes as E
 from urbanvla_jax.data import videoqa as vqa
-from urbanvla_jax.policy.transforms import InputSpec, model_inputs, nominal_frame_times, window_steps
+from urbanvla_jax.policy.transforms import InputSpec, frame_times, model_inputs, nominal_frame_times, window_steps
 from urbanvla_jax.route import htl
 from urbanvla_jax.route.roadbook import turns_from_corners
 from urbanvla_jax.text.tokenizer import Tokenizer
@@ -225,15 +225,15 @@ class NavigationSampler:
         records = dict(zip(wanted, self.ds.read_steps(episode, wanted)))
         current = records[step]
         images = np.zeros((spec.num_frames, *current.images.shape), np.uint8)
-        frame_time = nominal_frame_times(spec.num_frames, spec.frame_stride, self.ds.info.decision_dt_s)
+        recorded = np.full(spec.num_frames, np.nan)
         for j, (s, ok) in enumerate(zip(steps, valid)):
             if ok:
-                rec = records[int(s)]
-                images[j] = rec.images
-                frame_time[j] = rec.time_s - current.time_s
+                images[j], recorded[j] = records[int(s)].images, records[int(s)].time_s
+        nominal = nominal_frame_times(spec.num_frames, spec.frame_stride, self.ds.info.decision_dt_s)
         pose = current.gnss_pose if current.gnss_pose is not None else current.pose
-        state = model_inputs(spec, self.tokenizer, images=images, frame_mask=valid, frame_time=frame_time,
-                             azimuths=self.azimuths, pose=pose, route_xy=route_xy, turns=turns)
+        state = model_inputs(spec, self.tokenizer, images=images, frame_mask=valid,
+                             frame_time=frame_times(nominal, recorded, valid), azimuths=self.azimuths, pose=pose,
+                             route_xy=route_xy, turns=turns)
         return state, current
 
     def unlabelled(self, episode: int, step: int) -> bool:

@@ -139,10 +139,10 @@ def nominal_frame_times(num_frames: int, stride: int, decision_dt_s: float) -> n
 
 
 def frame_times(nominal: np.ndarray, capture_times: np.ndarray, frame_mask: np.ndarray) -> np.ndarray:
-    """(T,) float32 seconds of the window's frames relative to the newest, the training pipeline's
-    rule: a frame that exists and whose capture time and the newest frame's are both known is at
-    ``float32(time - newest_time)`` (a float64 difference, as ``data.pipeline`` takes
-    ``rec.time_s - current.time_s``), any other at its nominal time. Capture times on the robot's
+    """(T,) float32 seconds of the window's frames relative to the newest, for training samples
+    (``data.pipeline``: recorded ``time_s``) and deployed policies alike: a frame that exists and
+    whose capture time and the newest frame's are both known is at ``float32(time - newest_time)``
+    (a float64 difference), any other at its nominal time. Capture times on the robot's
     clock give a recorded drive's numbers bit for bit when its ``time_s`` are those readings less
     the first and the readings lie within a factor 2 of each other (an epoch or uptime clock): the
     subtractions are then exact (Sterbenz).
