@@ -267,6 +267,12 @@ def _checked_image_time(value, batch: int) -> np.ndarray:
     return times.astype(np.float64)
 
 
+def turn_rows(turns: Sequence[Turn] | None) -> list[list[float]] | None:
+    """The ``keys.TURNS_KEY`` rows (K, 3) of the navigation app's turns: x, y metres, +1 left /
+    -1 right (``app_turns`` reads them back); None when there are none."""
+    return [[*map(float, t.position_xy), 1.0 if t.direction == "left" else -1.0] for t in turns] if turns else None
+
+
 def app_turns(rows: np.ndarray) -> list[Turn] | None:
     """The ``Turn`` list of one episode's ``turns`` rows (K, 3) (NaN rows skipped); None if empty."""
     turns = [Turn("left" if d > 0 else "right", position_xy=(float(x), float(y)))

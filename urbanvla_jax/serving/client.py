@@ -28,7 +28,7 @@ import numpy as np
 from websockets.exceptions import InvalidStatus, WebSocketException
 from websockets.sync.client import ClientConnection, connect
 
-from urbanvla_jax.keys import OBSERVATION_KEYS, OBSERVATION_NDIM, OPTIONAL_OBSERVATION_KEYS
+from urbanvla_jax.keys import IMAGE_TIME_KEY, OBSERVATION_KEYS, OBSERVATION_NDIM, OPTIONAL_OBSERVATION_KEYS, TURNS_KEY
 from urbanvla_jax.serving import wire
 from urbanvla_jax.serving.wire import PROTOCOL
 
@@ -82,6 +82,20 @@ def observation_fields(observation) -> dict[str, np.ndarray]:
     if missing:
         raise ValueError(f"observation: missing fields {missing} (expected {OBSERVATION_KEYS})")
     return {k: np.asarray(v) for k, v in values.items() if v is not None}
+
+
+def robot_observation(*, images: np.ndarray, gnss_pose: np.ndarray, nav_route: np.ndarray, image_time: float,
+                      turns=None) -> dict:
+    """One robot's observation as the robot loop sends it, without the batch axis: images
+    (C, H, W, 3) uint8, gnss_pose (3,) world metres / radians, nav_route (M, 2) world metres and
+    its length, image_time (float64 seconds at which the images were captured) and, when given,
+    the app's turns as (K, 3) rows (``keys.TURNS_KEY``)."""
+    observation = {"images": images, "gnss_pose": np.asarray(gnss_pose, np.float64),
+                   "nav_route": np.asarray(nav_route, np.float64), "nav_route_len": np.int32(len(nav_route)),
+                   IMAGE_TIME_KEY: np.float64(image_time)}
+    if turns is not None:
+        observation[TURNS_KEY] = np.asarray(turns, np.float64)
+    return observation
 
 
 def with_batch_axis(observation: Mapping) -> dict:

@@ -27,9 +27,9 @@ import numpy as np
 
 from urbanvla_jax import geometry, viz
 from urbanvla_jax.data import episodes as E
-from urbanvla_jax.keys import IMAGE_TIME_KEY, TURNS_KEY
 from urbanvla_jax.policy import registry
 from urbanvla_jax.serving import safety
+from urbanvla_jax.serving.client import robot_observation, with_batch_axis
 
 MAP_PX = 384
 ROUTE_RGB, PATH_RGB, EXECUTED_RGB, POLICY_RGB = (255, 150, 0), (230, 30, 30), (30, 90, 230), (210, 40, 200)
@@ -43,17 +43,11 @@ def episode_of(dataset: E.Dataset, episode: int) -> tuple[list[E.StepRecord], np
     return steps, dataset.route(steps[0].nav_route_id), dataset.episodes[episode]["meta"]
 
 
-def observations(steps: Sequence[E.StepRecord], route: np.ndarray, turns: list | None) -> list[dict]:
-    """One robot's observation per step, as ``deploy`` sent it (batch of 1)."""
-    out = []
-    for step in steps:
-        observation = {"images": step.images[None], "gnss_pose": np.asarray(step.gnss_pose, np.float64)[None],
-                       "nav_route": route[None], "nav_route_len": np.array([len(route)], np.int32),
-                       IMAGE_TIME_KEY: np.array([step.time_s], np.float64)}
-        if turns:
-            observation[TURNS_KEY] = np.asarray(turns, np.float64)[None]
-        out.append(observation)
-    return out
+def observation(step: E.StepRecord, route: np.ndarray, turns: list | None) -> dict:
+    """The observation ``deploy`` sent at a recorded step (``client.robot_observation``), with the
+    batch axis of 1."""
+    return with_batch_axis(robot_observation(images=step.images, gnss_pose=step.gnss_pose, nav_route=route,
+                                             image_time=step.time_s, turns=turns))
 
 
 def served(extras: Sequence[dict], num_steps: int) -> list[bool]:
@@ -69,8 +63,8 @@ def replay_policy(policy, steps, route, turns, sent: Sequence[bool], max_step_m:
     executed (``safety.clip_trajectory``)."""
     policy.reset(1)
     out: list[np.ndarray | None] = []
-    for observation, was_sent in zip(observations(steps, route, turns), sent):
-        trajectory = np.asarray(policy(observation))[0] if was_sent else None
+    for step, was_sent in zip(steps, sent):
+        trajectory = np.asarray(policy(observation(step, route, turns)))[0] if was_sent else None
         if trajectory is not None and max_step_m is not None:
             trajectory = safety.clip_trajectory(trajectory, max_step_m)
         out.append(trajectory)

@@ -47,12 +47,11 @@ import jax
 import numpy as np
 
 from urbanvla_jax.data import episodes as E
-from urbanvla_jax.keys import IMAGE_TIME_KEY, TURNS_KEY
-from urbanvla_jax.policy.transforms import resize_images
+from urbanvla_jax.policy.transforms import resize_images, turn_rows
 from urbanvla_jax.route import geo
 from urbanvla_jax.serving import actuators as actuators_lib
 from urbanvla_jax.serving import recording, safety
-from urbanvla_jax.serving.client import PolicyClient, RefusedError, ServerError, read_token
+from urbanvla_jax.serving.client import PolicyClient, RefusedError, ServerError, read_token, robot_observation
 from urbanvla_jax.serving.recording import Decision, Recorder
 from urbanvla_jax.serving.sensors import NmeaGnss, OpenCVCamera, Reading, stack_frames
 from urbanvla_jax.sim import env as env_lib
@@ -218,12 +217,9 @@ class Driver:
 
     def _observation(self, reading: Reading, metadata: dict) -> dict:
         """What the server is sent: the frames at the metadata's image size, with their capture time."""
-        observation = {"images": resize_images(reading.images[None], tuple(metadata["image_size"]))[0],
-                       "gnss_pose": reading.gnss_pose, "nav_route": reading.route,
-                       "nav_route_len": np.int32(len(reading.route)), IMAGE_TIME_KEY: np.float64(reading.capture_time)}
-        if reading.turns:
-            observation[TURNS_KEY] = np.array(_turn_rows(reading.turns), np.float64)
-        return observation
+        return robot_observation(images=resize_images(reading.images[None], tuple(metadata["image_size"]))[0],
+                                 gnss_pose=reading.gnss_pose, nav_route=reading.route,
+                                 image_time=reading.capture_time, turns=turn_rows(reading.turns))
 
     def _decide(self, index: int, reading: Reading, now: float, started: float) -> Decision:
         if self.takeover:
@@ -450,7 +446,7 @@ def _sim_episode(args, client, robot: SimRobot, period, route, gnss, recorder, r
 
     _reset(client)
     meta = {"seed": robot.seed, "max_step_m": args.max_step_m,
-            "turns": _turn_rows(route[1] if route is not None else None)}
+            "turns": turn_rows(route[1] if route is not None else None)}
     with recorded_episode(recorder, driver, route[0] if route is not None else robot.read(0.0).route, meta,
                           records, robot.record, lambda: robot.done) as end:
         end[0] = drive(driver, read, SimClock(), max_decisions=args.max_decisions, finished=lambda: robot.done,
@@ -522,7 +518,7 @@ def _camera_loop(args, client, actuator, cameras, gnss, route_turns, clock, reco
             recorder.add(reading, decision, contact=decision.index in driver.contact_marks)
 
     _reset(client)
-    meta = {"route": str(args.route), "max_step_m": args.max_step_m, "turns": _turn_rows(turns)}
+    meta = {"route": str(args.route), "max_step_m": args.max_step_m, "turns": turn_rows(turns)}
     with recorded_episode(recorder, driver, route, meta, records, dict, lambda: False) as end:
         end[0] = drive(driver, read, clock, max_decisions=args.max_decisions, after=after)
 
@@ -550,11 +546,6 @@ def _origin(args, route: geo.GeoRoute) -> geo.Origin:
     if len(parts) not in (2, 3):
         raise SystemExit(f"--origin: expected LAT,LON[,ALT], got {args.origin!r}")
     return geo.Origin(*parts)
-
-
-def _turn_rows(turns) -> list | None:
-    """The app's turns as ``keys.TURNS_KEY`` rows [x, y metres, +1 left / -1 right], or None."""
-    return [[*map(float, t.position_xy), 1.0 if t.direction == "left" else -1.0] for t in turns] if turns else None
 
 
 def _metadata(client: PolicyClient) -> dict | None:
