@@ -201,7 +201,7 @@ def test_geo_frames_by_hand(tmp_path):
 
 def test_nmea_fixes_give_enu_poses_with_heading_from_the_course(tmp_path):
     _nmea_walk(tmp_path / "walk.nmea", ORIGIN)
-    assert geo.parse_fix("$GPGGA,garbage*00") is None
+    assert geo.parse_sentence("$GPGGA,garbage*00") == (None, None)
     gnss = robot.NmeaGnss(str(tmp_path / "walk.nmea"), geo.Origin(*ORIGIN), lambda: 0.0, replay=True)
     pose, stamp = gnss.latest(2.0)
     assert stamp == pytest.approx(2.0)

@@ -152,8 +152,8 @@ def test_an_unknown_heading_is_nan_until_motion_a_compass_or_the_user_gives_one(
     _nmea(tmp_path / "walking.nmea", walking)
     moving = NmeaGnss(str(tmp_path / "walking.nmea"), origin, lambda: 0.0, replay=True)
     assert np.isnan(moving.latest(1.0)[0][2]) and moving.latest(3.0)[0][2] == pytest.approx(math.pi / 2)
-    assert geo.parse_heading("$GPHDT,274.07,T*03") == pytest.approx(274.07)
-    assert geo.parse_heading("$GPHDT,274.07,T*00") is None and geo.parse_heading("$GPHDT,,T*1B") is None
+    assert geo.parse_sentence("$GPHDT,274.07,T*03") == (None, pytest.approx(274.07))
+    assert geo.parse_sentence("$GPHDT,274.07,T*00") == (None, None) == geo.parse_sentence("$GPHDT,,T*1B")
 
 
 def _info(num_cameras=2, h=6, w=10):

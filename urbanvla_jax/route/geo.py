@@ -9,8 +9,9 @@ longitude, altitude; by default the route's first point): x east, y north, metre
   route points whose name or description says "left" / "right" are the app's turns. GeoJSON:
   the first LineString (or MultiLineString) feature; Point features with a ``maneuver`` (or
   ``instruction``) property naming left / right are the turns.
-* ``parse_fix``: one NMEA sentence (GGA: position and fix quality; RMC: position, validity,
-  course and speed) as a ``Fix``; other sentences and invalid fixes give None.
+* ``parse_sentence``: one NMEA sentence (GGA: position and fix quality; RMC: position,
+  validity, course and speed) as a ``Fix``, or (HDT) a true heading; other sentences and invalid
+  fixes give neither.
 """
 from __future__ import annotations
 
@@ -193,38 +194,31 @@ def _seconds(t: datetime.time | None) -> float:
     return t.hour * 3600 + t.minute * 60 + t.second + t.microsecond / 1e6
 
 
-def parse_fix(sentence: str) -> Fix | None:
-    """The fix of a GGA or RMC sentence; None for other sentences, no fix, or a bad checksum."""
+def parse_sentence(sentence: str) -> tuple[Fix | None, float | None]:
+    """(the fix of a GGA or RMC sentence, the true heading in degrees clockwise from north of an
+    HDT sentence: a compass or a dual-antenna receiver), each None where the sentence has none:
+    another kind, no fix, an empty heading, or a bad checksum. One parse per sentence."""
     try:
         message = pynmea2.parse(sentence.strip(), check=True)
     except (pynmea2.ParseError, ValueError, AttributeError):
-        return None
+        return None, None
     if isinstance(message, pynmea2.types.talker.GGA):
         if not message.gps_qual or message.latitude is None or not message.lat:
-            return None
-        return Fix(message.latitude, message.longitude, float(message.altitude or 0.0), _seconds(message.timestamp))
+            return None, None
+        return Fix(message.latitude, message.longitude, float(message.altitude or 0.0),
+                   _seconds(message.timestamp)), None
     if isinstance(message, pynmea2.types.talker.RMC):
         if message.status != "A" or not message.lat:
-            return None
+            return None, None
         course = float(message.true_course) if message.true_course not in (None, "") else None
         speed = float(message.spd_over_grnd) * 0.514444 if message.spd_over_grnd not in (None, "") else None
-        return Fix(message.latitude, message.longitude, 0.0, _seconds(message.timestamp), course, speed)
-    return None
-
-
-def parse_heading(sentence: str) -> float | None:
-    """The true heading (degrees clockwise from north) of an HDT sentence (a compass or a dual-
-    antenna receiver); None for other sentences, an empty heading, or a bad checksum."""
-    try:
-        message = pynmea2.parse(sentence.strip(), check=True)
-    except (pynmea2.ParseError, ValueError, AttributeError):
-        return None
-    if not isinstance(message, pynmea2.types.talker.HDT) or message.heading in (None, ""):
-        return None
-    try:
-        return float(message.heading)
-    except ValueError:
-        return None
+        return Fix(message.latitude, message.longitude, 0.0, _seconds(message.timestamp), course, speed), None
+    if isinstance(message, pynmea2.types.talker.HDT) and message.heading not in (None, ""):
+        try:
+            return None, float(message.heading)
+        except ValueError:
+            return None, None
+    return None, None
 
 
 def course_to_yaw(course_deg: float) -> float:

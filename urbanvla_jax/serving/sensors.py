@@ -124,20 +124,18 @@ class NmeaGnss:
     def _replay(self, lines: list[str], start: float) -> None:
         t0, last = None, None
         for line in lines:
-            fix = geo.parse_fix(line)
+            fix, heading = geo.parse_sentence(line)
             if fix is not None:
                 t0 = fix.time_s if t0 is None else t0
                 last = start + (fix.time_s - t0)
                 self.fixes.append((last, fix))
-                continue
-            heading = geo.parse_heading(line)
-            if heading is not None and last is not None:       # a heading is as old as the fix before it
+            elif heading is not None and last is not None:     # a heading is as old as the fix before it
                 self.headings.append((last, heading))
 
     def _read(self, path: str) -> None:
         with open(path, errors="replace") as stream:
             for line in stream:
-                fix, heading = geo.parse_fix(line), geo.parse_heading(line)
+                fix, heading = geo.parse_sentence(line)
                 with self._lock:
                     if fix is not None:
                         self.fixes.append((self.clock(), fix))
