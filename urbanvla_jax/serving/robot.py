@@ -364,29 +364,23 @@ def recorded_episode(recorder: Recorder | None, driver: Driver, route: np.ndarra
     ends (``yield`` gives a list to put its end reason in), its ``outcome()`` with the driver's
     counts appended to ``records`` and the recording ended. A recording that fails to end is
     raised, unless the drive itself raised (then it is logged and the drive's error goes on)."""
-    end = ["interrupted"]
+    end, raised = ["interrupted"], False
     try:
         if recorder is not None:
             recorder.begin(route, meta)
         yield end
     except BaseException as e:
-        end[0] = end_reason(e)
+        end[0], raised = end_reason(e), True
         raise
     finally:
         records.append({**outcome(), **driver.counts, "end": end[0]})
         if recorder is not None:
-            _end_recording(recorder, terminal=terminal(), reason=end[0],
-                           meta={**driver.counts, "model": driver.model})
-
-
-def _end_recording(recorder: Recorder, **end) -> None:
-    propagating = sys.exc_info()[1] is not None
-    try:
-        recorder.end(**end)
-    except RuntimeError as e:
-        if not propagating:
-            raise
-        print(f"deploy: {e}", file=sys.stderr)
+            try:
+                recorder.end(terminal=terminal(), reason=end[0], meta={**driver.counts, "model": driver.model})
+            except RuntimeError as e:
+                if not raised:
+                    raise
+                print(f"deploy: {e}", file=sys.stderr)
 
 
 # ----------------------------------------------------------------------------- command line
