@@ -37,7 +37,7 @@ def test_perturb_plan_by_hand():
     gate, lateral, yaw = draws.random(), draws.normal(0.0, 0.6), draws.normal(0.0, 0.3)
     assert gate < 1.0
     out = expert_lib.perturb_plan(plan, rng, prob=1.0, lateral_m=0.6, yaw_rad=0.3)
-    ramp = np.array([0.25, 0.5, 0.75, 1.0])
+    ramp = np.array([1.0, 2.0, 3.0, 4.0])           # decisions: waypoint 1 swerves by one draw
     np.testing.assert_allclose(out[:, 0], 0.0)
     np.testing.assert_allclose(out[:, 1], lateral * ramp, rtol=1e-6)
     np.testing.assert_allclose(out[:, 2], yaw * ramp, rtol=1e-6)

@@ -6,12 +6,14 @@ and runs once per episode *outside* jit: `make_params(config, seeds)` returns a 
 `step(params, state, trajectory)` are pure, so `jax.jit(jax.vmap(step))` steps a batch of
 episodes at once.
 
-Dynamics: the policy acts at 2 Hz with a trajectory of N egocentric waypoints
-(x forward, y left, yaw; metres, radians) from the current pose; the wheelchair (1.5 m x 1.0 m
-footprint, centred on the pose) drives along the polyline origin -> waypoints at a constant
-speed for 5 substeps of 0.1 s, at most 1.5 m per decision, its heading following the polyline's
-tangent (reversed when the waypoint yaws point backwards: it can back up), or turning in place
-to the last waypoint's yaw when the polyline is shorter than 5 cm. Each substep checks contacts
+Dynamics: the policy acts at 2 Hz with a *timed trajectory*: N egocentric waypoints (x forward,
+y left, yaw; metres, radians, in the frame of the current pose), waypoint i being where the robot
+is to be i decisions (i x 0.5 s) from now. One tracking controller, `track_motion`, turns it into
+the next decision's motion: the circular arc tangent to the current heading through waypoint 1
+(forward, or backing up when waypoint 1 lies behind), at most 1.5 m of it; turning in place to
+waypoint 1's yaw when waypoint 1 is within 5 cm of the robot (a trajectory that stops, stops).
+The wheelchair (1.5 m x 1.0 m footprint, centred on the pose) drives that motion at a constant
+speed for 5 substeps of 0.1 s, its heading following the path's tangent. Each substep checks contacts
 with objects (exact footprint-vs-disc / separating-axis box tests against the decision's nearest
 objects), pedestrians (footprint vs disc), buildings and the road (footprint samples on the
 raster; crosswalks are walkable). Contacts never end an episode; arriving (within goal_radius_m
@@ -45,8 +47,11 @@ from urbanvla_jax.sim import world as world_lib
 
 TASKS = ("pointnav", "socialnav")
 # Bumped whenever a change makes the same seeds simulate differently (collected datasets are
-# cached under it); 2: arrival at arrival_completion of the route.
-SIM_VERSION = 2
+# cached under it); 2: arrival at arrival_completion of the route; 3: timed trajectories
+# executed by `track_motion`.
+SIM_VERSION = 3
+# Waypoint i of a timed trajectory is the pose i decisions ahead (seconds: i / decision_hz).
+TRAJECTORY_KIND = "timed"
 ROUTE_NOISES = ("sim", "app")
 SPLITS = tuple(world_lib.SPLITS) + ("c_turn",)
 CONTACT_KINDS = ("object", "pedestrian", "building", "road")
@@ -352,6 +357,46 @@ def sanitize_trajectory(trajectory, num_waypoints: int | None = None):
     return safe, ~finite
 
 
+def arc_poses(curvature, arc_m):
+    """Egocentric poses (..., 3) at signed arc lengths ``arc_m`` (...,) metres along the circle of
+    ``curvature`` (1/m, + = left) tangent to the x axis at the origin (negative arc: backwards)."""
+    k = jnp.where(jnp.abs(curvature) < 1e-4, jnp.where(curvature < 0, -1e-4, 1e-4), curvature)
+    theta = k * arc_m
+    return jnp.stack([jnp.sin(theta) / k, (1.0 - jnp.cos(theta)) / k, theta], -1)
+
+
+def timed_arc(curvature, arc_m, num_waypoints: int):
+    """A timed trajectory (N, 3) that drives ``arc_m`` metres (signed) of the arc of ``curvature``
+    in the first decision and then goes on straight at the same speed (forward), or stands
+    (after backing up); the behaviours' way of saying "this arc now"."""
+    first = arc_poses(curvature, arc_m)
+    i = jnp.arange(num_waypoints, dtype=jnp.float32)
+    ahead = jnp.maximum(arc_m, 0.0) * i
+    xy = first[:2] + ahead[:, None] * jnp.stack([jnp.cos(first[2]), jnp.sin(first[2])])
+    return jnp.concatenate([xy, jnp.broadcast_to(first[2], (num_waypoints, 1))], -1)
+
+
+def track_motion(trajectory, max_step_m: float, points: int = 8):
+    """The tracking controller: the next decision's path (points, 3) egocentric of a timed
+    trajectory (N, 3) (waypoint i = the pose i decisions ahead).
+
+    The path is the arc tangent to the robot's heading that ends at waypoint 1 (curvature
+    2 y / (x^2 + y^2)), the shorter way round: forward when waypoint 1 is ahead, backing up when it
+    is behind; at most ``max_step_m`` of it. Within 5 cm of the robot, waypoint 1 asks to turn in
+    place to its yaw (or to stand still). `follow_poses` executes the path.
+    """
+    x, y = trajectory[0, 0], trajectory[0, 1]
+    d_sq = x * x + y * y
+    k = 2.0 * y / jnp.maximum(d_sq, 1e-12)
+    k_safe = jnp.where(jnp.abs(k) < 1e-4, 1e-4, k)
+    arc_m = jnp.arctan2(k_safe * x, 1.0 - k_safe * y) / k_safe
+    arc_m = jnp.clip(arc_m, -max_step_m, max_step_m)
+    frac = jnp.arange(1, points + 1, dtype=jnp.float32) / points
+    path = arc_poses(k_safe, arc_m * frac)
+    spin = jnp.zeros((points, 3)).at[:, 2].set(trajectory[0, 2] * frac)
+    return jnp.where(d_sq < 0.05**2, spin, path)
+
+
 def follow_poses(pose, trajectory, max_step_m: float, substeps: int):
     """World poses (substeps, 3) after each substep of following an egocentric trajectory.
 
@@ -467,14 +512,15 @@ def _substep(params: EnvParams, nearby, carry, target_pose):
 def step(params: EnvParams, state: EnvState, trajectory):
     """Advance one decision (0.5 s, `substeps` physics substeps) following `trajectory`.
 
-    trajectory: (N, 3) egocentric (x, y, yaw) metres / radians. Returns (state, observation,
+    trajectory: (N, 3) timed trajectory, egocentric (x, y, yaw) metres / radians (waypoint i the
+    pose i decisions ahead; `track_motion` executes its first decision). Returns (state, observation,
     reward_terms {"completion": route-completion increment, "collision": object/pedestrian/
     building contact flag, "deviation": road contact or corridor exit flag}, done, info).
     Once done, further steps leave the state unchanged and return zero rewards.
     """
     config = params.config
     safe, invalid = sanitize_trajectory(trajectory)
-    targets = follow_poses(state.pose, safe, config.max_step_m, config.substeps)
+    targets = follow_poses(state.pose, track_motion(safe, config.max_step_m), config.max_step_m, config.substeps)
     key, obs_key = jax.random.split(state.key)
     carry = (state.replace(key=key), jnp.zeros(len(CONTACT_KINDS), bool), jnp.array(jnp.inf))
     nearby = (nearest_objects(params.world, state.pose[:2], config.nearby_objects),

@@ -6,8 +6,12 @@ walkable path). Each decision the local planner scores a fan of constant-curvatu
 same curvature) by: progress towards a carrot 4 m further along the route, lateral offset from
 the route, clearance of the 1.5 m x 1.0 m footprint from objects, from pedestrians at their
 constant-velocity predicted positions, and from building / road cells of the raster. The
-first decision's part of the best arc is returned in the policy's trajectory format: (N, 3)
-egocentric (x forward, y left, yaw) metres / radians. Pure JAX; vmap over episodes.
+first decision's part of the best arc is returned as a timed trajectory (``env.timed_arc``: that
+arc now, straight on after it; turning in place or backing up, then standing): (N, 3) egocentric
+(x forward, y left, yaw) metres / radians, waypoint i the pose i decisions ahead. Only waypoint 1
+is executed (``env.track_motion`` drives exactly the chosen arc); what the expert does after is
+what its next decisions choose, which is what collected labels record. Pure JAX; vmap over
+episodes.
 """
 from __future__ import annotations
 
@@ -49,27 +53,18 @@ class ExpertConfig:
     spin_cost: float = 3.0
 
 
-def _arc(curvature, length, u):
-    """Egocentric (x, y, yaw) at arc positions u (S,) of an arc of curvature starting at 0."""
-    k = jnp.where(jnp.abs(curvature) < 1e-4, 1e-4, curvature)
-    theta = k * u
-    return jnp.stack([jnp.sin(theta) / k, (1.0 - jnp.cos(theta)) / k, theta], -1)
-
-
 def _candidates(config: ExpertConfig, num_waypoints: int, decision_s: float):
-    """(Q, S, 3) look-ahead samples over two decisions, (Q, N, 3) first-decision trajectories,
-    (S,) sample times in seconds."""
+    """(Q, S, 3) look-ahead samples over two decisions, (Q, N, 3) timed trajectories that drive
+    each candidate's first decision, (S,) sample times in seconds."""
     curv, length = np.meshgrid(np.asarray(config.curvatures), np.asarray(config.step_lengths),
                                indexing="ij")
     curv, length = curv.ravel(), length.ravel()
     frac = jnp.arange(1, config.samples + 1) / config.samples
-    look = jax.vmap(lambda k, d: _arc(k, 2 * d, 2 * d * frac))(curv, length)
-    first = jax.vmap(lambda k, d: _arc(k, d, d * jnp.arange(1, num_waypoints + 1) / num_waypoints))(
-        curv, length)
+    look = jax.vmap(lambda k, d: env_lib.arc_poses(k, 2 * d * frac))(curv, length)
+    first = jax.vmap(lambda k, d: env_lib.timed_arc(k, d, num_waypoints))(curv, length)
     back = np.asarray(config.reverse_curvatures)
-    back_look = jax.vmap(lambda k: _arc(k, -config.reverse_m, -config.reverse_m * frac))(back)
-    back_first = jax.vmap(lambda k: _arc(k, -config.reverse_m, -config.reverse_m * jnp.arange(
-        1, num_waypoints + 1) / num_waypoints))(back)
+    back_look = jax.vmap(lambda k: env_lib.arc_poses(k, -config.reverse_m * frac))(back)
+    back_first = jax.vmap(lambda k: env_lib.timed_arc(k, -config.reverse_m, num_waypoints))(back)
     spins = np.asarray(config.spins_rad)
     spin_look = jnp.zeros((len(spins), config.samples, 3)).at[:, :, 2].set(spins[:, None] * frac)
     spin_first = jnp.zeros((len(spins), num_waypoints, 3)).at[:, :, 2].set(spins[:, None])
@@ -79,7 +74,7 @@ def _candidates(config: ExpertConfig, num_waypoints: int, decision_s: float):
 
 def plan(params: env_lib.EnvParams, privileged: env_lib.Privileged,
          config: ExpertConfig = ExpertConfig(), num_waypoints: int = 8) -> jax.Array:
-    """Expert trajectory (N, 3) egocentric for one episode from privileged state."""
+    """Expert timed trajectory (N, 3) egocentric for one episode from privileged state."""
     env_config = params.config
     half = jnp.asarray(env_config.footprint_m, jnp.float32) / 2
     pose = privileged.pose
@@ -168,13 +163,13 @@ class ExpertPolicy:
 
 def perturb_plan(plan: np.ndarray, rng: np.random.Generator, *, prob: float, lateral_m: float,
                  yaw_rad: float) -> np.ndarray:
-    """A swerved copy of an expert trajectory (N, 3), with probability `prob`: a lateral offset
-    (std `lateral_m` metres at the last waypoint) and a heading error (std `yaw_rad` radians), both
-    growing linearly along the waypoints; else `plan` itself."""
+    """A swerved copy of an expert timed trajectory (N, 3), with probability `prob`: a lateral
+    offset (std `lateral_m` metres at waypoint 1, the executed one) and a heading error (std
+    `yaw_rad` radians), both growing by as much again with every later waypoint (decision); else
+    `plan` itself."""
     if rng.random() >= prob:
         return plan
-    n = len(plan)
-    ramp = np.arange(1, n + 1) / n
+    ramp = np.arange(1, len(plan) + 1)
     out = plan.copy()
     out[:, 1] += rng.normal(0.0, lateral_m) * ramp
     out[:, 2] += rng.normal(0.0, yaw_rad) * ramp

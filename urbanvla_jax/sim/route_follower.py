@@ -14,11 +14,12 @@ from urbanvla_jax.sim import env as env_lib
 
 def route_follower_trajectory(gnss_pose, nav_route, nav_route_len, *, lookahead_m: float = 3.0,
                               step_m: float = 1.5, num_waypoints: int = 8):
-    """Blind pure pursuit along the nav-app route: (N, 3) egocentric trajectory for one episode.
+    """Blind pure pursuit along the nav-app route: (N, 3) egocentric timed trajectory for one episode.
 
     gnss_pose (3,) world pose as the policy sees it; nav_route (R, 2) world metres, nav_route_len
     () valid points. The carrot is lookahead_m past the closest route point; the trajectory is
-    the pure-pursuit arc (curvature 2 y / d^2 to the carrot) over min(step_m, distance to end).
+    the pure-pursuit arc (curvature 2 y / d^2 to the carrot) over min(step_m, distance to end)
+    in the next decision, straight on after it (``env.timed_arc``).
     """
     r = nav_route.shape[0]
     valid_seg = jnp.arange(r - 1) < nav_route_len - 1
@@ -34,10 +35,7 @@ def route_follower_trajectory(gnss_pose, nav_route, nav_route_len, *, lookahead_
     local = env_lib.world_to_ego(gnss_pose, target)
     d_sq = jnp.maximum(jnp.sum(local**2), 1e-6)
     curvature = 2.0 * local[1] / d_sq
-    length = jnp.minimum(step_m, jnp.maximum(total - s, 0.0))
-    u = length * jnp.arange(1, num_waypoints + 1) / num_waypoints
-    k = jnp.where(jnp.abs(curvature) < 1e-4, 1e-4, curvature)
-    return jnp.stack([jnp.sin(k * u) / k, (1.0 - jnp.cos(k * u)) / k, k * u], -1)
+    return env_lib.timed_arc(curvature, jnp.minimum(step_m, jnp.maximum(total - s, 0.0)), num_waypoints)
 
 
 class RouteFollower:
