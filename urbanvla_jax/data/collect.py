@@ -1,4 +1,4 @@
-"""Collect simulator episodes into an episode dataset, each step labelled with the expert's plan.
+"""Collect simulator episodes into an episode dataset, each step labelled with the expert's timed trajectory.
 
     python -m urbanvla_jax.data.collect --task pointnav|socialnav --split train --episodes N \
         --out DIR [--policy expert|noisy_expert|drifting_expert|route_follower|checkpoint:RUN|bundle:DIR]
@@ -10,18 +10,22 @@ Episodes are simulated B at a time (vmapped env and expert). Episode i always ha
 B), so reruns with the same arguments give the same bytes, and an interrupted collection resumes
 by skipping the committed episodes. Each episode is committed on its own (atomic rename), and
 the manifest is rebuilt from the committed shards at the end; until then the dataset reads as
-incomplete. `noisy_expert` executes a perturbed expert trajectory (a random lateral swerve and
-heading error on a fraction of the decisions) while storing the clean expert plan as the SFT
-target, so RFT data holds collisions and deviations. `drifting_expert` hands the wheel, for
-random stretches of decisions, to the blind route follower (`sim.route_follower`), which drifts
-along the nav-app route's offset exactly as a policy that trusts the roadbook does, and stores the
-expert's plan back to the reference route as the target: states where the roadbook says "you
-are on the route" and only the cameras show that the sidewalk is elsewhere (DAgger's
-aggregation, with the blind follower standing in for the learner's failure mode).
+incomplete.
+
+The label of every step, whatever drove into it, is where the privileged expert would be over
+the next N decisions (``expert.continuation``: a branch of the simulation from that step's state,
+physics only); for the clean expert that is its recorded future, which is used as it is. Every
+step also stores the privileged scene features (``sim.scene``: where the walkway is, the nearest
+objects and pedestrians). `noisy_expert` executes a perturbed expert trajectory (a random
+lateral swerve and heading error on a fraction of the decisions), so the labels show recoveries
+and RFT data holds collisions and deviations. `drifting_expert` hands the wheel, for random
+stretches of decisions, to the blind route follower (`sim.route_follower`), which drifts along the
+nav-app route's offset exactly as a policy that trusts the roadbook does: states where the
+roadbook says "you are on the route" and only the cameras show that the sidewalk is elsewhere
+(DAgger's aggregation, with the blind follower standing in for the learner's failure mode).
 `checkpoint:RUN` / `bundle:DIR` execute a trained policy (the newest checkpoint of training run
-RUN, or an exported bundle; `urbanvla_jax.policy.registry`), again
-storing the expert plan as the target: the simulator analogue of the paper's annotated real
-deployments for RFT.
+RUN, or an exported bundle; `urbanvla_jax.policy.registry`): DAgger with the learner, and the
+simulator analogue of the paper's annotated real deployments for RFT.
 """
 from __future__ import annotations
 
@@ -40,6 +44,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from urbanvla_jax import geometry
 from urbanvla_jax.data import episodes as E
 from urbanvla_jax.policy import registry
 from urbanvla_jax.sim import env as env_lib
@@ -47,6 +52,8 @@ from urbanvla_jax.sim import expert as expert_lib
 from urbanvla_jax.sim import render as render_lib
 from urbanvla_jax.sim import rollout as rollout_lib
 from urbanvla_jax.sim import route_follower
+from urbanvla_jax.sim import scene as scene_lib
+from urbanvla_jax.sim import walkway as walkway_lib
 
 # Behaviours simulated here (they need the expert's plan or the env's feedback); every other
 # policy of the registry (route_follower, checkpoint:RUN, bundle:DIR) drives as it is.
@@ -142,29 +149,9 @@ def _driving_policy(spec: str, num_waypoints: int):
     return registry.make_policy(spec, num_waypoints=num_waypoints)
 
 
-class Labelled:
-    """A policy that drives as it is, with the expert's plan of each decision beside its own
-    trajectory (``expert_plan``, the SFT target of what it drove into)."""
-
-    def __init__(self, policy, expert: expert_lib.ExpertPolicy):
-        self.policy, self.expert = policy, expert
-        self.expert_plan: np.ndarray | None = None
-
-    def bind(self, params: env_lib.EnvParams) -> None:
-        self.expert.bind(params)
-
-    def reset(self, batch_size: int) -> None:
-        self.policy.reset(batch_size)
-
-    def __call__(self, observation: env_lib.Observation) -> np.ndarray:
-        self.expert_plan = self.expert(observation)
-        return np.asarray(self.policy(observation), np.float32)
-
-
 def behaviour_policy(config: CollectConfig):
-    """The policy that drives a collection (``config.policy``), with ``expert_plan`` after every
-    decision: the expert, the noisy or drifting expert of the config's settings, or a
-    registry policy ``Labelled`` with the expert's plans."""
+    """The policy that drives a collection (``config.policy``): the expert, the noisy or drifting
+    expert of the config's settings, or a registry policy as it is."""
     expert = _expert(config.num_waypoints)
     if config.policy == "expert":
         return expert
@@ -175,7 +162,28 @@ def behaviour_policy(config: CollectConfig):
         return expert_lib.DriftingExpertPolicy(expert, _route_follower(config.num_waypoints),
                                                prob=config.drift_prob, mean_steps=config.drift_steps,
                                                max_m=config.drift_max_m, seed=config.seed)
-    return Labelled(_driving_policy(config.policy, config.num_waypoints), expert)
+    return _driving_policy(config.policy, config.num_waypoints)
+
+
+def branches_needed(config: CollectConfig, t: int, limit: int) -> bool:
+    """Whether decision ``t`` of a group whose episodes end by decision ``limit`` needs a branch
+    for its label: always, unless the clean expert drives (its recorded future is the branch),
+    whose last decisions still do (the future past ``limit`` was not recorded)."""
+    return config.policy != "expert" or t + config.num_waypoints > limit
+
+
+def timed_labels(poses: np.ndarray, branches: dict[int, np.ndarray], num_waypoints: int) -> np.ndarray:
+    """Labels (T, N, 3) egocentric of an episode's steps: poses (T + 1, 3) world, the pose at each
+    step and after the last; ``branches`` {step: (N, 3) world poses of the expert's continuation}.
+    A step without a branch takes its recorded future, held at the last pose (a finished episode
+    stands)."""
+    steps = len(poses) - 1
+    ahead = np.minimum(np.arange(steps)[:, None] + np.arange(1, num_waypoints + 1)[None], steps)
+    future = poses[ahead]
+    for t, branch in branches.items():
+        if t < steps:
+            future[t] = branch
+    return geometry.world_to_ego_poses(future, poses[:steps]).astype(np.float32)
 
 
 def _trimmed(route: np.ndarray, length: int | None = None) -> np.ndarray:
@@ -189,36 +197,57 @@ def _trimmed(route: np.ndarray, length: int | None = None) -> np.ndarray:
 def rollout_group(config: CollectConfig, indices: list[int], on_step=None, *,
                   privileged: bool = False) -> list[dict]:
     """Simulate the episodes `indices` (one batch group, ``sim.rollout.run`` with
-    ``behaviour_policy``) and return, per episode, its steps, routes and meta. on_step(n) is
-    called after every decision with the number of episode steps it recorded (progress reporting).
+    ``behaviour_policy``) and return, per episode, its steps, routes and meta. Each step's label is
+    the expert's continuation from it (``timed_labels``, ``expert.continuation``) and its
+    ``scene`` the privileged scene features (``sim.scene``). on_step(n) is called after every
+    decision with the number of episode steps it recorded (progress reporting).
     privileged=True adds "pedestrians": per step (ped_xy (P, 2), ped_valid (P,)) and "world"
     (the episode's world.World as numpy), for questions about the scene."""
     group = list(indices) + [indices[0]] * (config.batch_size - len(indices))   # fixed batch shape
     seeds = [config.episode_seed(i) for i in group]
     policy = behaviour_policy(config)
+    expert = _expert(config.num_waypoints)
     steps = [[] for _ in group]
     peds = [[] for _ in group]
+    branches = [{} for _ in group]
+
+    def branch(rollout: rollout_lib.Rollout) -> None:
+        limit = min(rollout.horizon, config.max_steps) if config.max_steps else rollout.horizon
+        if branches_needed(config, rollout.t, min(limit, int(np.min(np.asarray(rollout.params.time_limit))))):
+            poses = expert.continuations(rollout.params, rollout.state)
+            for b in np.flatnonzero(~rollout.ended):
+                branches[b][rollout.t] = poses[b]
 
     def record(rollout: rollout_lib.Rollout, decision: rollout_lib.Decision) -> None:
-        o, rewards, plan = jax.tree.map(np.asarray, decision.observation), decision.rewards, policy.expert_plan
+        o, rewards = jax.tree.map(np.asarray, decision.observation), decision.rewards
         for b in np.flatnonzero(decision.running):
             steps[b].append(E.StepRecord(
                 images=o.images[b], pose=o.pose[b], gnss_pose=o.gnss_pose[b],
                 reference_route_id=E.route_id(group[b], "reference"), nav_route_id=E.route_id(group[b], "nav"),
-                action=decision.action[b], expert_trajectory=plan[b],
+                action=decision.action[b], expert_trajectory=decision.action[b],
                 reward_terms=E.RewardTerms(float(rewards["completion"][b]), bool(rewards["collision"][b] > 0),
                                            bool(rewards["deviation"][b] > 0)),
                 done=bool(decision.done[b]), time_s=0.5 * decision.t))
-            if privileged:
-                peds[b].append((o.privileged.ped_xy[b], o.privileged.ped_valid[b]))
+            peds[b].append((o.privileged.ped_xy[b], o.privileged.ped_velocity[b], o.privileged.ped_valid[b]))
         if on_step is not None:
             on_step(int(decision.running[:len(indices)].sum()))
 
-    rollout = rollout_lib.run(env_config(config), seeds, policy, max_steps=config.max_steps, on_decision=record)
+    rollout = rollout_lib.run(env_config(config), seeds, policy, max_steps=config.max_steps, on_decision=record,
+                              before_decision=branch)
     p = jax.tree.map(np.asarray, rollout.params)
+    final_pose = np.asarray(rollout.state.pose)
     out = []
     for b, index in enumerate(indices):
         outcome = rollout.outcome(b)
+        world = jax.tree.map(lambda a, b=b: a[b], p.world)
+        reference = _trimmed(p.reference_route[b])
+        poses = np.stack([s.pose for s in steps[b]] + [final_pose[b]]).astype(np.float64)
+        labels = timed_labels(poses, branches[b], config.num_waypoints)
+        ped_xy, ped_velocity, ped_valid = (np.stack(x) for x in zip(*peds[b]))
+        scene = scene_lib.scene_features(world, walkway_lib.ReferenceRoute.create(reference), poses[:-1],
+                                         ped_xy, ped_velocity, ped_valid)
+        episode_steps = [dataclasses.replace(s, expert_trajectory=labels[t], scene=scene[t])
+                         for t, s in enumerate(steps[b])]
         meta = {"seed": outcome["seed"], "task": config.task, "split": config.split, "policy": config.policy,
                 "steps": outcome["steps"], "reached_goal": outcome["reached_goal"],
                 "out_of_corridor": outcome["out_of_corridor"], "route_completion": outcome["route_completion"],
@@ -226,13 +255,13 @@ def rollout_group(config: CollectConfig, indices: list[int], on_step=None, *,
                 "driven_m": outcome["driven_length_m"],               # the stored name (schema 1)
                 "contact_steps": outcome["contact_steps"], "nav_noise_m": outcome["nav_noise_m"],
                 "success": outcome["success"],
-                "truncated": not steps[b][-1].done}                    # stopped by max_steps: no terminal state
-        routes = {E.route_id(index, "reference"): _trimmed(p.reference_route[b]),
+                "truncated": not episode_steps[-1].done}               # stopped by max_steps: no terminal state
+        routes = {E.route_id(index, "reference"): reference,
                   E.route_id(index, "nav"): _trimmed(p.nav_route[b], int(p.nav_route_len[b]))}
-        out.append({"index": index, "steps": steps[b], "routes": routes, "meta": meta})
+        out.append({"index": index, "steps": episode_steps, "routes": routes, "meta": meta})
         if privileged:
-            out[-1]["pedestrians"] = peds[b]
-            out[-1]["world"] = jax.tree.map(lambda a, b=b: a[b], p.world)
+            out[-1]["pedestrians"] = [(xy, valid) for xy, _, valid in peds[b]]
+            out[-1]["world"] = world
     return out
 
 

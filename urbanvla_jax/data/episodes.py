@@ -42,7 +42,9 @@ from array_record.python.array_record_module import ArrayRecordReader, ArrayReco
 
 from urbanvla_jax.file_modes import umask
 
-SCHEMA_VERSION = 1
+# 2: trajectories are timed (waypoint i the pose i decisions ahead, ``sim.env``); steps may hold
+# the simulator's scene features.
+SCHEMA_VERSION = 2
 MANIFEST = "manifest.json"
 ROUTES = "routes.json"
 SHARDS = "shards"
@@ -147,12 +149,16 @@ class StepRecord:
     pose: (3,) float32 world [x, y, yaw] (metres, radians) — the true pose.
     gnss_pose: (3,) float32 world pose as a noisy GNSS receiver reports it, or None.
     reference_route_id / nav_route_id: keys into the dataset's routes (world polylines).
-    action: (N, 3) float32 egocentric trajectory executed at this step (x fwd, y left, yaw).
-    expert_trajectory: (N, 3) float32 egocentric future trajectory used as the SFT target.
+    action: (N, 3) float32 egocentric timed trajectory executed at this step (x fwd, y left, yaw;
+      waypoint i the pose i decisions ahead).
+    expert_trajectory: (N, 3) float32 the SFT target: egocentric poses 1..N decisions ahead of the
+      expert's continuation from this step (a simulator branch, or the recorded future).
     reward_terms: RewardTerms of the transition from this step to the next.
     done: the episode terminated at this step (goal, corridor exit, horizon); an episode cut short
       (truncated) ends with done False.
     time_s: seconds since the episode start.
+    scene: (F,) float32 the simulator's privileged scene features at this step (``sim.scene``),
+      or None (real data).
     """
     images: np.ndarray
     pose: np.ndarray
@@ -164,6 +170,7 @@ class StepRecord:
     done: bool = False
     time_s: float = 0.0
     gnss_pose: np.ndarray | None = None
+    scene: np.ndarray | None = None
 
 
 def encode_step(step: StepRecord, *, episode: int, index: int, codec: str) -> bytes:
@@ -183,6 +190,7 @@ def encode_step(step: StepRecord, *, episode: int, index: int, codec: str) -> by
                    "collision": bool(step.reward_terms.collision),
                    "deviation": bool(step.reward_terms.deviation)},
         "done": bool(step.done),
+        "scene": None if step.scene is None else np.asarray(step.scene, np.float32),
     })
 
 
@@ -202,7 +210,7 @@ def decode_step(data: bytes, *, decode_images: bool = True) -> tuple[dict, StepR
             action=obj["action"], expert_trajectory=obj["expert_trajectory"],
             reward_terms=RewardTerms(float(reward["completion"]), bool(reward["collision"]),
                                      bool(reward["deviation"])),
-            done=bool(obj["done"]), time_s=float(obj["time_s"]))
+            done=bool(obj["done"]), time_s=float(obj["time_s"]), scene=obj["scene"])
         header = {"episode": int(obj["episode"]), "step": int(obj["step"])}
     except KeyError as e:
         raise ValueError(f"record lacks the field {e.args[0]!r}") from None
@@ -679,8 +687,10 @@ def _load_manifest(root: str) -> dict:
                            "(the manifest is written last)")
     manifest = load_json(path, "manifest")
     if manifest.get("schema_version") != SCHEMA_VERSION:
+        old = " (schema 1 labels are one-decision arcs, not timed trajectories: collect it again)" \
+            if manifest.get("schema_version") == 1 else ""
         raise DatasetError(path, None, f"schema_version: expected {SCHEMA_VERSION}, "
-                           f"got {manifest.get('schema_version')!r}")
+                           f"got {manifest.get('schema_version')!r}{old}")
     if manifest.get("complete") is not True:
         raise DatasetError(path, None, "dataset is marked incomplete")
     for key in ("episodes", "cameras", "routes_file", "source", "split"):
@@ -716,6 +726,8 @@ def _check_step(step: StepRecord, info: DatasetInfo, known_routes) -> str | None
               ("expert_trajectory", step.expert_trajectory, (info.num_waypoints, 3))]
     if step.gnss_pose is not None:
         checks.append(("gnss_pose", step.gnss_pose, (3,)))
+    if step.scene is not None:
+        checks.append(("scene", step.scene, (np.size(step.scene),)))
     for name, value, shape in checks:
         if np.shape(value) != shape:
             return f"{name}: expected shape {shape}, got {np.shape(value)}"

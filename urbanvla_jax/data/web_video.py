@@ -129,11 +129,11 @@ def interpolate_poses(t: np.ndarray, poses: np.ndarray, query_t: np.ndarray) -> 
 
 
 def future_trajectories(t: np.ndarray, poses: np.ndarray, step_t: np.ndarray, num_waypoints: int,
-                        horizon_s: float) -> np.ndarray:
-    """Expert-format targets: for each step time, the path over the next `horizon_s` seconds as
-    N egocentric poses at times step_t + (j + 1) / N * horizon_s (as the simulator's expert plans
-    one decision ahead). t (K,), poses (K, 3) the smoothed track; step_t (S,) -> (S, N, 3)."""
-    query = step_t[:, None] + horizon_s * np.arange(1, num_waypoints + 1)[None] / num_waypoints
+                        decision_dt_s: float) -> np.ndarray:
+    """Timed-trajectory targets: for each step time, the recorded poses N decisions ahead, as N
+    egocentric poses at times step_t + (j + 1) * decision_dt_s (held at the track's end). t (K,),
+    poses (K, 3) the smoothed track; step_t (S,) -> (S, N, 3)."""
+    query = step_t[:, None] + decision_dt_s * np.arange(1, num_waypoints + 1)[None]
     here = interpolate_poses(t, poses, step_t)
     return geometry.world_to_ego_poses(interpolate_poses(t, poses, query), here).astype(np.float32)
 

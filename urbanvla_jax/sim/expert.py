@@ -136,6 +136,26 @@ def plan(params: env_lib.EnvParams, privileged: env_lib.Privileged,
     return first[jnp.argmin(cost)]
 
 
+def continuation(params: env_lib.EnvParams, state: env_lib.EnvState, config: ExpertConfig = ExpertConfig(),
+                 num_waypoints: int = 8) -> jax.Array:
+    """World poses (N, 3) of the expert driving on from ``state`` for N decisions: the label of a
+    step whatever drove into it (a branch of the episode: the same pedestrians, no perturbation,
+    physics only, no rendering; the episode's time limit does not cut it). A finished episode
+    (goal reached, corridor left) stands where it ended. For an episode the expert itself drives,
+    this is its recorded future."""
+    quiet = params.replace(config=dataclasses.replace(params.config, render=False),
+                           time_limit=jnp.asarray(np.iinfo(np.int32).max, jnp.int32))
+
+    def decide(s: env_lib.EnvState, _):
+        peds = s.pedestrians
+        seen = env_lib.Privileged(pose=s.pose, progress_m=s.progress_m, ped_xy=peds.xy,
+                                  ped_velocity=peds.velocity, ped_valid=peds.valid)
+        after = env_lib.step(quiet, s, plan(quiet, seen, config, num_waypoints=1))[0]
+        return after, after.pose
+
+    return jax.lax.scan(decide, state, None, length=num_waypoints)[1]
+
+
 class ExpertPolicy:
     """Batched privileged expert behind the `policy.Policy` protocol (needs `bind(params)`).
     ``expert_plan`` is its last plan (B, N, 3) numpy, as for the behaviours built on it."""
@@ -145,6 +165,7 @@ class ExpertPolicy:
         self.num_waypoints = num_waypoints
         self._params = None
         self._plan = jax.jit(jax.vmap(lambda p, o: plan(p, o, config, num_waypoints)))
+        self._continue = jax.jit(jax.vmap(lambda p, s: continuation(p, s, config, num_waypoints)))
         self.expert_plan: np.ndarray | None = None
 
     def bind(self, params: env_lib.EnvParams) -> None:
@@ -153,6 +174,10 @@ class ExpertPolicy:
 
     def reset(self, batch_size: int) -> None:
         del batch_size
+
+    def continuations(self, params: env_lib.EnvParams, state: env_lib.EnvState) -> np.ndarray:
+        """(B, N, 3) world poses of ``continuation`` for a batch (params, state)."""
+        return np.asarray(self._continue(params, state), np.float32)
 
     def __call__(self, observation: env_lib.Observation) -> np.ndarray:
         if self._params is None:

@@ -105,14 +105,18 @@ def start(policy, rollout: Rollout) -> None:
 
 
 def run(config: env_lib.EnvConfig, seeds: Sequence[int], policy, *, max_steps: int = 0,
-        on_decision: Callable[[Rollout, Decision], None] | None = None) -> Rollout:
+        on_decision: Callable[[Rollout, Decision], None] | None = None,
+        before_decision: Callable[[Rollout], None] | None = None) -> Rollout:
     """Drives the episodes ``seeds`` with ``policy`` until every one is over (or ``max_steps``
-    decisions, 0: the horizon); ``on_decision(rollout, decision)`` after each. Returns the
+    decisions, 0: the horizon); ``before_decision(rollout)`` before each (its ``state`` is the
+    one the decision is taken in), ``on_decision(rollout, decision)`` after each. Returns the
     rollout (``outcome(b)`` per episode)."""
     rollout = Rollout(config, seeds)
     start(policy, rollout)
     limit = min(rollout.horizon, max_steps) if max_steps else rollout.horizon
     while rollout.t < limit and not rollout.ended.all():
+        if before_decision is not None:
+            before_decision(rollout)
         decision = rollout.step(policy(rollout.obs))
         if hasattr(policy, "observe"):
             policy.observe(decision.info)
