@@ -111,17 +111,23 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
                 # a reduced-depth navfom7b is how bench/train_step.py times its layers on one chip.
                 "llm_layers": 0,
                 "vision_layers": 0,
-                # (x m, y m, yaw rad) divisors of the trajectory targets; () = the preset's.
-                # For the simulator: the 99th percentiles of the expert's 8-waypoint plans
-                # (data.collect statistics, max over PointNav/SocialNav), so that lateral and
-                # heading targets are O(1) and weigh in the MSE as much as the forward one.
-                "trajectory_scale": () if size == "navfom7b" else (1.5, 0.4, 0.85),
+                # (x m, y m, yaw rad) divisors of the last waypoint of the trajectory targets
+                # (waypoint i's are i / N of them: models.heads.waypoint_scales); () = the
+                # preset's. For the simulator's 4 s labels: x and yaw their 99th percentiles
+                # (12 m, 1.9 rad), y 4 m (its spread at 4 s, under its 99th percentile of 10 m, made
+                # by corners), so that the executed first waypoint's lateral part still weighs.
+                "trajectory_scale": () if size == "navfom7b" else (12.0, 4.0, 1.9),
                 # R of the numeric roadbook token (models.roadbook_token); 0 = the roadbook as
                 # text only, as in the paper; -1 = the preset's (20 tiny/small, 0 navfom7b).
                 "roadbook_waypoints": -1,
                 # text.chat format of instructions and VideoQA prompts: "none", "chatml"; "" = the
                 # LLM's (ChatML for a Qwen2 tokenizer, with init.llm), else none.
                 "chat_format": "",
+                # The oracle-perception diagnostic: the simulator's privileged scene (sim.scene:
+                # where the walkway is, the nearest objects and pedestrians) as one extra input
+                # token, the cameras grey. It measures the ceiling of labels + controller +
+                # imitation; its policies drive only in the simulator.
+                "oracle_perception": False,
             },
             # Pretrained weights of a new run (train.pretrained); "" = fresh. llm / dinov2 / siglip:
             # a downloaded Hugging Face directory or its third_party_weights/convert.py output;

@@ -10,7 +10,9 @@ An observation (what the simulator or a robot gives a policy, batch first):
 The model's navigation inputs (``policy.transforms.model_inputs`` builds them, batch first):
   images (B, T, C, H, W, 3) uint8, frame_mask (B, T) bool, frame_time (B, T) seconds,
   azimuth (B, C) radians, camera_mask (B, C) bool, tokens (B, L) int32, token_mask (B, L) bool;
-  roadbook (B, R, 2) egocentric metres when the model reads the roadbook's waypoints.
+  roadbook (B, R, 2) egocentric metres when the model reads the roadbook's waypoints;
+  scene (B, F) the simulator's privileged scene features, scaled, when the model reads them (the
+  oracle-perception diagnostic; an observation then carries them as ``scene`` (B, F) too).
 """
 
 OBSERVATION_KEYS = ("images", "gnss_pose", "nav_route", "nav_route_len")
@@ -21,3 +23,4 @@ OPTIONAL_OBSERVATION_KEYS = (TURNS_KEY, IMAGE_TIME_KEY)
 OBSERVATION_NDIM = {"images": 4, "gnss_pose": 1, "nav_route": 2, "nav_route_len": 0, TURNS_KEY: 2, IMAGE_TIME_KEY: 0}
 INPUT_KEYS = ("images", "frame_mask", "frame_time", "azimuth", "camera_mask", "tokens", "token_mask")
 ROADBOOK_KEY = "roadbook"
+SCENE_KEY = "scene"

@@ -17,7 +17,9 @@ deployed policy builds its inputs with, and its label:
   tokens (L,) int32 / token_mask (L,) bool: the roadbook instruction, right-padded with pad_id
   roadbook (R, 2) float32: the roadbook's egocentric waypoints, metres (R = horizon / step),
                           when `inputs.roadbook_token`
-  trajectory (N, 3) float32: the expert's future trajectory (egocentric) / inputs.trajectory_scale
+  scene (F,) float32: the step's stored scene features / inputs.scene_scale, when the spec has them
+  trajectory (N, 3) float32: the expert's timed trajectory (egocentric poses 1..N decisions
+                             ahead) / transforms.waypoint_scales
 The route of the roadbook is, with probability `htl_probability`, an HTL-lifted route of the
 episode's whole ground-truth route (the expert's reference route in simulator data, the recorded
 trajectory in web video): one of `htl_routes` routes lifted once per episode, so that, as a
@@ -25,7 +27,7 @@ nav-app route, it is fixed for the episode and keeps its turns up to the corner 
 the nav-app route when HTL rejects the ground truth); else the episode's nav-app route. The
 roadbook is made at the GNSS pose when the dataset has one (what the deployed policy sees), else
 the true pose.
-IQL samples add `action` (N, 3) normalised, `reward` () float32 =
+IQL samples add `action` (N, 3) normalised likewise, `reward` () float32 =
 λc·Δcompletion − λcol·collision − λdev·deviation (λ from the manifest unless configured),
 `done` () bool, and `next_<key>` for each model input at step t + 1 with the same route (at a
 terminal step, s' repeats s and done masks it; the last step of a truncated episode is dropped).
@@ -45,7 +47,8 @@ import numpy as np
 from urbanvla_jax import geometry
 from urbanvla_jax.data import episodes as E
 from urbanvla_jax.data import videoqa as vqa
-from urbanvla_jax.policy.transforms import InputSpec, frame_times, model_inputs, nominal_frame_times, window_steps
+from urbanvla_jax.policy.transforms import (InputSpec, frame_times, model_inputs, nominal_frame_times, waypoint_scales,
+                                            window_steps)
 from urbanvla_jax.route import htl
 from urbanvla_jax.route.roadbook import turns_from_corners
 from urbanvla_jax.text.tokenizer import Tokenizer
@@ -146,7 +149,7 @@ class NavigationSampler:
     def __init__(self, dataset: E.Dataset, config: PipelineConfig, tokenizer: Tokenizer):
         self.ds, self.config, self.tokenizer = dataset, config, tokenizer
         spec = config.inputs
-        self.scale = np.asarray(spec.trajectory_scale, np.float32)
+        self.scale = waypoint_scales(spec.trajectory_scale, spec.num_waypoints)
         info = dataset.info
         if info.num_waypoints != spec.num_waypoints:
             raise ValueError(f"num_waypoints: dataset {dataset.root} stores {info.num_waypoints}, "
@@ -233,7 +236,7 @@ class NavigationSampler:
         pose = current.gnss_pose if current.gnss_pose is not None else current.pose
         state = model_inputs(spec, self.tokenizer, images=images, frame_mask=valid,
                              frame_time=frame_times(nominal, recorded, valid), azimuths=self.azimuths, pose=pose,
-                             route_xy=route_xy, turns=turns)
+                             route_xy=route_xy, turns=turns, scene=current.scene)
         return state, current
 
     def unlabelled(self, episode: int, step: int) -> bool:

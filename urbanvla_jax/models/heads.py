@@ -29,16 +29,26 @@ _KERNEL_INIT = nn.initializers.lecun_normal()
 _BIAS_INIT = nn.initializers.zeros_init()
 
 
+def waypoint_scales(scale: Sequence[float] | jax.Array, num_waypoints: int) -> jax.Array:
+    """(N, 3) scales of a timed trajectory's waypoints: ``scale`` (3,) (x m, y m, yaw rad) is the
+    last waypoint's, waypoint i's is ``scale * i / N`` (how far the robot can be grows with time),
+    so that every waypoint's error counts relative to its own spread. ``policy.transforms``
+    normalises training targets by the same rule."""
+    growth = jnp.arange(1, num_waypoints + 1, dtype=jnp.float32) / num_waypoints
+    return growth[:, None] * jnp.asarray(scale, jnp.float32)
+
+
 def normalize(trajectory: jax.Array, scale: Sequence[float] | jax.Array) -> jax.Array:
     """Metres/radians -> normalised units.
 
     Args:
-      trajectory: (..., N, 3) egocentric waypoints (x m, y m, yaw rad).
-      scale: (3,) per-dimension scales (x m, y m, yaw rad).
+      trajectory: (..., N, 3) egocentric timed waypoints (x m, y m, yaw rad).
+      scale: (3,) per-dimension scales of the last waypoint (x m, y m, yaw rad; ``waypoint_scales``).
     Returns:
-      (..., N, 3) trajectory / scale.
+      (..., N, 3) trajectory / waypoint_scales.
     """
-    return trajectory / jnp.asarray(scale, dtype=jnp.result_type(trajectory, jnp.float32))
+    dtype = jnp.result_type(trajectory, jnp.float32)
+    return trajectory / waypoint_scales(scale, trajectory.shape[-2]).astype(dtype)
 
 
 def denormalize(trajectory: jax.Array, scale: Sequence[float] | jax.Array) -> jax.Array:
@@ -46,11 +56,12 @@ def denormalize(trajectory: jax.Array, scale: Sequence[float] | jax.Array) -> ja
 
     Args:
       trajectory: (..., N, 3) normalised waypoints.
-      scale: (3,) per-dimension scales (x m, y m, yaw rad).
+      scale: (3,) per-dimension scales of the last waypoint (x m, y m, yaw rad).
     Returns:
       (..., N, 3) egocentric waypoints (x m, y m, yaw rad).
     """
-    return trajectory * jnp.asarray(scale, dtype=jnp.result_type(trajectory, jnp.float32))
+    dtype = jnp.result_type(trajectory, jnp.float32)
+    return trajectory * waypoint_scales(scale, trajectory.shape[-2]).astype(dtype)
 
 
 def trajectory_mse(

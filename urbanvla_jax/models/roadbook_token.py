@@ -40,7 +40,8 @@ class RoadbookToken(nn.Module):
 
     @nn.compact
     def __call__(self, waypoints: jax.Array) -> jax.Array:
-        """(B, R, 2) egocentric waypoints (x forward, y left, metres) -> (B, 1, D) float32."""
+        """(B, R, 2) egocentric waypoints (x forward, y left, metres) -> (B, 1, D) float32; any
+        (B, ...) vector input is flattened the same way (the scene token's (B, F) features)."""
         x = (waypoints.astype(jnp.float32) / self.scale_m).reshape(waypoints.shape[0], -1)
         h = nn.Dense(self.hidden, dtype=jnp.float32, name="dense_0",
                      kernel_init=nn.with_logical_partitioning(_KERNEL_INIT, (None, "mlp")),

@@ -3,7 +3,7 @@
 One sequence per sample (paper §III-B, NavFoM layout)::
 
     [text prefix][visual blocks, frames oldest -> newest, cameras in order][instruction tokens]
-    [roadbook token, if configured][action token]
+    [roadbook token, if configured][scene token, if configured][action token]
 
 The text prefix is fixed token ids of the config (a chat format's opening turns, ``text.chat``;
 empty for the presets trained from scratch).
@@ -29,7 +29,10 @@ Input keys (``urbanvla_jax.keys``; built by ``policy.transforms.model_inputs``):
   tokens      (B, L) int32 instruction ids, right-padded; token_mask (B, L) bool;
   roadbook    (B, R, 2) float32 the roadbook's egocentric waypoints (x forward, y left,
               metres), needed by the navigation pass when ``config.roadbook_waypoints = R > 0``
-              (``models.roadbook_token``); VideoQA never reads it.
+              (``models.roadbook_token``); VideoQA never reads it;
+  scene       (B, F) float32 the simulator's privileged scene features, scaled to O(1), needed by
+              the navigation pass when ``config.scene_features = F > 0`` (the oracle-perception
+              diagnostic: one token made by the same kind of MLP as the roadbook's).
 """
 from __future__ import annotations
 
@@ -41,7 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from urbanvla_jax.keys import INPUT_KEYS, ROADBOOK_KEY
+from urbanvla_jax.keys import INPUT_KEYS, ROADBOOK_KEY, SCENE_KEY
 from urbanvla_jax.models import heads
 from urbanvla_jax.models.qwen2 import Qwen2Config, Qwen2Model
 from urbanvla_jax.models.roadbook_token import RoadbookToken
@@ -69,6 +72,7 @@ class UrbanVLAConfig:
       roadbook_waypoints: R of the numeric roadbook token (``models.roadbook_token``);
         0 leaves the token out (the paper's text-only roadbook).
       roadbook_scale_m: metres per input unit of the roadbook token's MLP.
+      scene_features: F of the scene token (the oracle-perception diagnostic); 0 leaves it out.
       text_prefix: token ids placed before the visual blocks (a chat format's opening, ``text.chat``).
     """
 
@@ -84,6 +88,7 @@ class UrbanVLAConfig:
     value_head_hidden: int = 256
     roadbook_waypoints: int = 0
     roadbook_scale_m: float = 10.0
+    scene_features: int = 0
     text_prefix: tuple[int, ...] = ()
 
     def __post_init__(self):
@@ -111,6 +116,8 @@ class UrbanVLAConfig:
                      "value_head_hidden"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"UrbanVLAConfig.{name}: expected > 0, got {getattr(self, name)}")
+        if self.scene_features < 0:
+            raise ValueError(f"UrbanVLAConfig.scene_features: expected >= 0, got {self.scene_features}")
         if self.roadbook_waypoints < 0 or self.roadbook_scale_m <= 0:
             raise ValueError(
                 "UrbanVLAConfig.roadbook_waypoints / roadbook_scale_m: expected >= 0 / > 0, got "
@@ -172,8 +179,10 @@ def _is_concrete(x: Any) -> bool:
 
 
 def navigation_keys(config: UrbanVLAConfig) -> tuple[str, ...]:
-    """Input keys of the navigation pass: ``INPUT_KEYS``, plus ``roadbook`` when configured."""
-    return INPUT_KEYS + ((ROADBOOK_KEY,) if config.roadbook_waypoints else ())
+    """Input keys of the navigation pass: ``INPUT_KEYS``, plus ``roadbook`` and ``scene`` when
+    configured."""
+    return INPUT_KEYS + ((ROADBOOK_KEY,) if config.roadbook_waypoints else ()) + (
+        (SCENE_KEY,) if config.scene_features else ())
 
 
 def validate_inputs(config: UrbanVLAConfig, navigation: bool = False, **inputs: Any) -> None:
@@ -185,7 +194,7 @@ def validate_inputs(config: UrbanVLAConfig, navigation: bool = False, **inputs: 
     """
     required = navigation_keys(config) if navigation else INPUT_KEYS
     missing = [k for k in required if k not in inputs]
-    unknown = sorted(set(inputs) - set(INPUT_KEYS) - {ROADBOOK_KEY})
+    unknown = sorted(set(inputs) - set(INPUT_KEYS) - {ROADBOOK_KEY, SCENE_KEY})
     if missing or unknown:
         raise ValueError(f"inputs: expected keys {list(required)}, missing {missing}, unknown {unknown}")
     images = inputs["images"]
@@ -225,6 +234,11 @@ def validate_inputs(config: UrbanVLAConfig, navigation: bool = False, **inputs: 
                 f"roadbook: expected float waypoints of shape {want} (config.roadbook_waypoints), got "
                 f"{got} {jnp.result_type(inputs[ROADBOOK_KEY])}"
             )
+    if SCENE_KEY in inputs and config.scene_features:
+        want, got = (batch, config.scene_features), tuple(np.shape(inputs[SCENE_KEY]))
+        if got != want or not jnp.issubdtype(jnp.result_type(inputs[SCENE_KEY]), jnp.floating):
+            raise ValueError(f"scene: expected float features of shape {want} (config.scene_features), got "
+                             f"{got} {jnp.result_type(inputs[SCENE_KEY])}")
     for name in ("frame_mask", "camera_mask", "token_mask"):
         dtype = jnp.result_type(inputs[name])
         if not (dtype == jnp.bool_ or jnp.issubdtype(dtype, jnp.integer)):
@@ -263,6 +277,8 @@ def dummy_inputs(
     }
     if config.roadbook_waypoints:
         inputs[ROADBOOK_KEY] = np.zeros((b, config.roadbook_waypoints, 2), np.float32)
+    if config.scene_features:
+        inputs[SCENE_KEY] = np.zeros((b, config.scene_features), np.float32)
     return inputs
 
 
@@ -299,8 +315,8 @@ class UrbanVLA(nn.Module):
     """The route-conditioned VLA; methods share one set of parameters.
 
     Parameter subtrees: ``visual`` (encoders, projector, indicators), ``llm`` (Qwen2),
-    ``action_query`` (D,), ``action_head``, ``q_head``, ``v_head``, and ``roadbook_token``
-    when ``config.roadbook_waypoints > 0``. Initialise with
+    ``action_query`` (D,), ``action_head``, ``q_head``, ``v_head``, ``roadbook_token``
+    when ``config.roadbook_waypoints > 0`` and ``scene_token`` when ``config.scene_features > 0``. Initialise with
     ``init`` (``__call__`` touches every parameter).
     """
 
@@ -322,6 +338,8 @@ class UrbanVLA(nn.Module):
         if cfg.roadbook_waypoints:
             self.roadbook_token = RoadbookToken(cfg.llm.hidden_size, cfg.action_head_hidden,
                                                 cfg.roadbook_scale_m)
+        if cfg.scene_features:
+            self.scene_token = RoadbookToken(cfg.llm.hidden_size, cfg.action_head_hidden, 1.0)
 
     def _sequence(self, inputs: dict, with_action: bool):
         """Embeddings (B, S, D), key mask (B, S) bool, positions (B, S) int32, and the index of
@@ -341,9 +359,11 @@ class UrbanVLA(nn.Module):
         if with_action:
             if self.config.roadbook_waypoints:
                 parts.append(self.roadbook_token(inputs[ROADBOOK_KEY]).astype(dtype))
+            if self.config.scene_features:
+                parts.append(self.scene_token(inputs[SCENE_KEY]).astype(dtype))
             parts.append(jnp.broadcast_to(self.action_query.astype(dtype), (batch, 1, width)))
         embeds = nn.with_logical_constraint(jnp.concatenate(parts, axis=1), ("batch", "length", "embed"))
-        trailing = (1 + bool(self.config.roadbook_waypoints)) if with_action else 0
+        trailing = (1 + bool(self.config.roadbook_waypoints) + bool(self.config.scene_features)) if with_action else 0
         mask, positions = sequence_mask_and_positions(
             inputs["frame_mask"], inputs["camera_mask"], block_index, inputs["token_mask"], trailing, len(prefix)
         )

@@ -40,7 +40,8 @@ class PolicyRecord:
         pairs = {"num_frames": (s.num_frames, m.max_frames), "num_cameras": (s.num_cameras, m.num_cameras),
                  "image_size": (s.image_size, tuple(m.image_size)), "num_waypoints": (s.num_waypoints, m.num_waypoints),
                  "trajectory_scale": (s.trajectory_scale, tuple(m.trajectory_scale)),
-                 "roadbook_token": (s.roadbook_token, bool(m.roadbook_waypoints))}
+                 "roadbook_token": (s.roadbook_token, bool(m.roadbook_waypoints)),
+                 "scene_features": (s.scene_features, m.scene_features)}
         for name, (spec_value, model_value) in pairs.items():
             if spec_value != model_value:
                 raise ValueError(f"policy record: inputs.{name} {spec_value} does not match the model's {model_value}")

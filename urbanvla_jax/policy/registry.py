@@ -16,6 +16,7 @@ from urbanvla_jax.policy import bundle, checkpoint
 from urbanvla_jax.policy.protocol import Policy
 from urbanvla_jax.serving.client import TOKEN_ENV, RemotePolicy
 from urbanvla_jax.sim import expert as expert_lib
+from urbanvla_jax.sim import scene as scene_lib
 from urbanvla_jax.sim.route_follower import RouteFollower
 
 POLICIES = ("expert", "noisy_expert", "route_follower", "checkpoint:DIR", "bundle:DIR", "remote:URL")
@@ -44,8 +45,9 @@ def make_policy(spec: str, *, num_waypoints: int = 8, seed: int = 0, check_examp
         return expert_lib.NoisyExpertPolicy(num_waypoints=num_waypoints, seed=seed)
     if spec == "route_follower":
         return RouteFollower(num_waypoints=num_waypoints)
-    if spec.startswith("checkpoint:"):
-        return checkpoint.load_policy(spec[len("checkpoint:"):])
     if spec.startswith("remote:"):
         return RemotePolicy(spec[len("remote:"):], token=os.environ.get(TOKEN_ENV) or None, timeout_s=REMOTE_TIMEOUT_S)
-    return bundle.load_bundle(spec[len("bundle:"):], check_example=check_example)
+    learned = checkpoint.load_policy(spec[len("checkpoint:"):]) if spec.startswith("checkpoint:") else \
+        bundle.load_bundle(spec[len("bundle:"):], check_example=check_example)
+    # An oracle-perception policy reads the simulator's privileged scene (sim.scene).
+    return scene_lib.SceneObserved(learned) if learned.spec.scene_features else learned

@@ -27,11 +27,15 @@ from typing import Any
 import cv2
 import numpy as np
 
-from urbanvla_jax.keys import IMAGE_TIME_KEY, INPUT_KEYS, OBSERVATION_KEYS, ROADBOOK_KEY, TURNS_KEY
+from urbanvla_jax.keys import IMAGE_TIME_KEY, INPUT_KEYS, OBSERVATION_KEYS, ROADBOOK_KEY, SCENE_KEY, TURNS_KEY
 from urbanvla_jax.route.roadbook import Turn, make_roadbook
 from urbanvla_jax.text import chat
 from urbanvla_jax.text.tokenizer import Tokenizer
 
+# Waypoint i of a trajectory is the pose i decisions ahead (``sim.env``).
+TRAJECTORY_KIND = "timed"
+# Mid-grey, what a policy with ``InputSpec.grey_cameras`` sees.
+GREY = 128
 # The paper's roadbook: R = 20 egocentric waypoints every 2 m over the next 40 m of the route.
 ROADBOOK_HORIZON_M = 40.0
 ROADBOOK_STEP_M = 2.0
@@ -52,9 +56,16 @@ class InputSpec:
       roadbook_horizon_m, roadbook_step_m: the roadbook's extent and waypoint spacing, metres.
       roadbook_token: whether the model reads the roadbook's waypoints (``roadbook``) besides its text.
       num_waypoints: N waypoints of the trajectory.
-      trajectory_scale: (3,) scales (x m, y m, yaw rad) of the model's normalised trajectory.
+      trajectory_scale: (3,) scales (x m, y m, yaw rad) of the model's normalised trajectory at its
+        last waypoint (``waypoint_scales``).
       chat_format: ``text.chat`` format wrapping the instruction (its suffix follows the roadbook
         text; the prefix is part of the model).
+      scene_scale: (F,) divisors of the model's scene input (``scene``: the simulator's
+        privileged scene features, ``sim.scene``; the oracle-perception diagnostic); () for none.
+      grey_cameras: every image is replaced by mid-grey before the model sees it (the diagnostic
+        greys the cameras, in training and when driving).
+      trajectory_kind: what the trajectory means; "timed": waypoint i is the pose i decisions
+        (i x ``decision_dt_s``) ahead, executed by ``sim.env.track_motion``.
     """
 
     num_frames: int
@@ -70,9 +81,18 @@ class InputSpec:
     num_waypoints: int
     trajectory_scale: tuple[float, float, float]
     chat_format: str = "none"
+    scene_scale: tuple[float, ...] = ()
+    grey_cameras: bool = False
+    trajectory_kind: str = TRAJECTORY_KIND
 
     def __post_init__(self):
         chat.get(self.chat_format)
+        if self.trajectory_kind != TRAJECTORY_KIND:
+            raise ValueError(f"InputSpec.trajectory_kind: expected {TRAJECTORY_KIND!r} (waypoint i the pose i "
+                             f"decisions ahead), got {self.trajectory_kind!r}")
+        object.__setattr__(self, "scene_scale", tuple(float(s) for s in self.scene_scale))
+        if any(not s > 0 for s in self.scene_scale):
+            raise ValueError(f"InputSpec.scene_scale: expected positive divisors, got {self.scene_scale}")
         object.__setattr__(self, "image_size", tuple(int(s) for s in self.image_size))
         object.__setattr__(self, "azimuths", tuple(float(a) for a in self.azimuths))
         object.__setattr__(self, "trajectory_scale", tuple(float(s) for s in self.trajectory_scale))
@@ -95,9 +115,15 @@ class InputSpec:
         return int(round(self.roadbook_horizon_m / self.roadbook_step_m))
 
     @property
+    def scene_features(self) -> int:
+        """F of the model's scene input (0: it has none)."""
+        return len(self.scene_scale)
+
+    @property
     def model_keys(self) -> tuple[str, ...]:
         """Names of the model inputs, in a fixed order."""
-        return INPUT_KEYS + ((ROADBOOK_KEY,) if self.roadbook_token else ())
+        return INPUT_KEYS + ((ROADBOOK_KEY,) if self.roadbook_token else ()) + (
+            (SCENE_KEY,) if self.scene_features else ())
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -106,7 +132,11 @@ class InputSpec:
     def from_dict(cls, data: Mapping[str, Any]) -> InputSpec:
         """Inverse of ``to_dict``; unknown or missing keys are a ``ValueError`` naming them."""
         fields = {f.name for f in dataclasses.fields(cls)}
-        data = {"chat_format": "none", **data}       # absent in records written before chat formats
+        if "trajectory_kind" not in data:
+            raise ValueError("input spec: no trajectory_kind; the policy was trained on one-decision arc labels "
+                             f"(before timed trajectories), which are not executed as {TRAJECTORY_KIND!r} "
+                             "trajectories: train it again on data collected now")
+        data = {"chat_format": "none", "scene_scale": (), "grey_cameras": False, **data}
         unknown, missing = sorted(set(data) - fields), sorted(fields - set(data))
         if unknown or missing:
             raise ValueError(f"input spec: unknown keys {unknown}, missing keys {missing}")
@@ -121,10 +151,20 @@ class InputSpec:
                   "token_mask": ((batch, self.max_tokens), "bool")}
         if self.roadbook_token:
             shapes[ROADBOOK_KEY] = ((batch, self.num_roadbook_waypoints, 2), "float32")
+        if self.scene_features:
+            shapes[SCENE_KEY] = ((batch, self.scene_features), "float32")
         return shapes
 
 
 # ----------------------------------------------------------------------------- pure pieces
+
+def waypoint_scales(scale: Sequence[float], num_waypoints: int) -> np.ndarray:
+    """(N, 3) float32 divisors of a timed trajectory's waypoints: ``scale`` (3,) (x m, y m, yaw
+    rad) is the last waypoint's, waypoint i's ``scale * i / N`` (``models.heads.waypoint_scales``,
+    the model's side of the same rule)."""
+    growth = np.arange(1, num_waypoints + 1, dtype=np.float32) / num_waypoints
+    return (growth[:, None] * np.asarray(scale, np.float32)).astype(np.float32)
+
 
 def window_steps(t: int, num_frames: int, stride: int) -> tuple[np.ndarray, np.ndarray]:
     """Steps of the frame window ending at step t (oldest first, (T,) int, clipped at 0) and
@@ -248,6 +288,13 @@ def observation_arrays(observation, num_cameras: int) -> dict[str, np.ndarray]:
     image_time = get(IMAGE_TIME_KEY)
     if image_time is not None:
         arrays[IMAGE_TIME_KEY] = _checked_image_time(image_time, b)
+    scene = get(SCENE_KEY)
+    if scene is not None:
+        scene = np.asarray(scene)
+        if scene.ndim != 2 or scene.shape[0] != b or scene.dtype.kind != "f":
+            raise ValueError(f"observation.{SCENE_KEY}: expected ({b}, F) float scene features, got "
+                             f"{scene.shape} {scene.dtype}")
+        arrays[SCENE_KEY] = scene
     return arrays
 
 
@@ -356,7 +403,7 @@ class CameraHistory:
 
 def model_inputs(spec: InputSpec, tokenizer: Tokenizer, *, images: np.ndarray, frame_mask: np.ndarray,
                  frame_time: np.ndarray, azimuths: Sequence[float], pose: np.ndarray, route_xy: np.ndarray,
-                 turns: list[Turn] | None = None) -> dict[str, np.ndarray]:
+                 turns: list[Turn] | None = None, scene: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """One decision's model inputs (``spec.model_keys``, no batch axis): the function training
     samples (``data.pipeline``) and every deployed policy (``policy_inputs``) build them with.
 
@@ -369,6 +416,8 @@ def model_inputs(spec: InputSpec, tokenizer: Tokenizer, *, images: np.ndarray, f
       pose: (3,) world x, y metres, yaw radians at which the roadbook is made (the GNSS pose).
       route_xy: (M, 2) world metres, the route the roadbook follows.
       turns: the navigation app's turns; None: corner detection on the route.
+      scene: (F,) the simulator's scene features (``sim.scene``), when ``spec.scene_features``;
+        the model reads them divided by ``spec.scene_scale``.
     """
     t, c = spec.num_frames, spec.num_cameras
     images = np.asarray(images)
@@ -376,7 +425,7 @@ def model_inputs(spec: InputSpec, tokenizer: Tokenizer, *, images: np.ndarray, f
         raise ValueError(f"images: expected ({t}, {len(azimuths)}, h, w, 3) uint8 frames, "
                          f"got {images.shape} {images.dtype}")
     padded = np.zeros((t, c, *spec.image_size, 3), np.uint8)
-    padded[:, :len(azimuths)] = resize_images(images, spec.image_size)
+    padded[:, :len(azimuths)] = GREY if spec.grey_cameras else resize_images(images, spec.image_size)
     azimuth, camera_mask = camera_inputs(azimuths, c)
     roadbook = roadbook_inputs(np.asarray(route_xy, np.float64), np.asarray(pose, np.float64), tokenizer,
                                max_tokens=spec.max_tokens, horizon_m=spec.roadbook_horizon_m,
@@ -384,23 +433,36 @@ def model_inputs(spec: InputSpec, tokenizer: Tokenizer, *, images: np.ndarray, f
     inputs = {"images": padded, "frame_mask": np.asarray(frame_mask, bool),
               "frame_time": np.asarray(frame_time, np.float32), "azimuth": azimuth, "camera_mask": camera_mask,
               **roadbook}
+    if spec.scene_features:
+        inputs[SCENE_KEY] = scene_input(spec, scene)
     return {k: inputs[k] for k in spec.model_keys}
+
+
+def scene_input(spec: InputSpec, scene) -> np.ndarray:
+    """The model's ``scene`` input (F,) float32: the scene features divided by their scales."""
+    values = None if scene is None else np.asarray(scene, np.float32)
+    if values is None or values.shape != (spec.scene_features,) or not np.all(np.isfinite(values)):
+        got = "none" if values is None else f"{values.shape} {values.dtype}"
+        raise ValueError(f"scene: expected ({spec.scene_features},) finite scene features (the simulator's, "
+                         f"sim.scene) for a policy with scene_features, got {got}")
+    return values / np.asarray(spec.scene_scale, np.float32)
 
 
 def policy_inputs(spec: InputSpec, tokenizer: Tokenizer, history: CameraHistory,
                   arrays: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     """The model inputs (``spec.model_keys``, batch first) of a decision: ``model_inputs`` of each
     episode's history window (the newest frame already pushed; frames at their capture times
-    relative to the newest where the history has them, else nominal: ``frame_times``) and the
-    roadbook of its nav-app route at its GNSS pose."""
+    relative to the newest where the history has them, else nominal: ``frame_times``), the
+    roadbook of its nav-app route at its GNSS pose, and its scene features when it has them."""
     images, frame_mask = history.window()
     nominal = nominal_frame_times(spec.num_frames, spec.frame_stride, spec.decision_dt_s)
     capture_times = history.window_times()
-    turns = arrays.get(TURNS_KEY)
+    turns, scene = arrays.get(TURNS_KEY), arrays.get(SCENE_KEY)
     rows = [model_inputs(spec, tokenizer, images=images[b], frame_mask=frame_mask[b],
                          frame_time=frame_times(nominal, capture_times[b], frame_mask[b]),
                          azimuths=spec.azimuths, pose=pose, route_xy=route[: max(int(n), 2)],
-                         turns=None if turns is None else app_turns(turns[b]))
+                         turns=None if turns is None else app_turns(turns[b]),
+                         scene=None if scene is None else scene[b])
             for b, (route, n, pose) in enumerate(zip(arrays["nav_route"], arrays["nav_route_len"],
                                                      arrays["gnss_pose"]))]
     return {k: np.stack([row[k] for row in rows]) for k in spec.model_keys}

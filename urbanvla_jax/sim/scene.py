@@ -18,8 +18,11 @@ Numpy, outside jit.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
+from urbanvla_jax.keys import OBSERVATION_KEYS, SCENE_KEY
 from urbanvla_jax.sim import walkway as walkway_lib
 from urbanvla_jax.sim.world import World
 
@@ -86,3 +89,50 @@ def scene_features(world: World, route: walkway_lib.ReferenceRoute, poses, ped_x
         pedestrians = np.where(present[..., None],
                                np.concatenate([xy, v_ego, np.ones_like(xy[..., :1])], -1), 0.0)
     return np.concatenate([walkway, objects.reshape(n, -1), pedestrians.reshape(n, -1)], -1).astype(np.float32)
+
+
+def _route_of(params, b: int) -> walkway_lib.ReferenceRoute:
+    """Episode b's reference route of batched EnvParams, without its padding."""
+    arc = np.asarray(params.reference_arc[b], np.float64)
+    count = int(np.searchsorted(arc, float(params.reference_length_m[b]) - 1e-6)) + 1
+    return walkway_lib.ReferenceRoute.create(np.asarray(params.reference_route[b], np.float64)[:count])
+
+
+class SceneObserved:
+    """A learned policy that reads the scene features (``InputSpec.scene_scale``), driven in the
+    simulator: ``bind`` takes the batch's worlds and reference routes, and each observation is
+    handed on as a mapping with ``scene`` (B, NUM_FEATURES) added, computed from its privileged
+    state. Other attributes are the policy's."""
+
+    def __init__(self, policy):
+        self.policy = policy
+        self._episodes: list[tuple[World, walkway_lib.ReferenceRoute]] = []
+
+    def __getattr__(self, name):
+        return getattr(self.policy, name)
+
+    def bind(self, params) -> None:
+        seeds = np.asarray(params.seed)
+        self._episodes = [(episode_world(params.world, b), _route_of(params, b)) for b in range(len(seeds))]
+
+    def reset(self, batch_size: int) -> None:
+        self.policy.reset(batch_size)
+
+    def __call__(self, observation):
+        if not self._episodes:
+            raise ValueError("SceneObserved: call bind(params) with the batch's EnvParams first (the scene "
+                             "features are the simulator's)")
+        seen = observation.privileged
+        pose, ped_xy = np.asarray(seen.pose), np.asarray(seen.ped_xy)
+        ped_velocity, ped_valid = np.asarray(seen.ped_velocity), np.asarray(seen.ped_valid)
+        scene = np.concatenate([scene_features(world, route, pose[b:b + 1], ped_xy[b:b + 1], ped_velocity[b:b + 1],
+                                               ped_valid[b:b + 1])
+                                for b, (world, route) in enumerate(self._episodes)])
+        inputs = {k: getattr(observation, k) for k in OBSERVATION_KEYS}
+        return self.policy({**inputs, SCENE_KEY: scene})
+
+
+def episode_world(world: World, b: int) -> World:
+    """Episode b's ``World`` of a batched one, as numpy arrays."""
+    return World(**{f.name: None if getattr(world, f.name) is None else np.asarray(getattr(world, f.name)[b])
+                    for f in dataclasses.fields(world)})

@@ -310,6 +310,9 @@ def _check_model(config) -> None:
     waypoints = _get(config, "model.roadbook_waypoints")
     if waypoints is not None and not (_is_integer(waypoints) and waypoints >= -1):
         _fail("model.roadbook_waypoints", "an integer >= 0, or -1 (the preset's)", waypoints)
+    oracle = _get(config, "model.oracle_perception")
+    if oracle is not None and not isinstance(oracle, bool):
+        _fail("model.oracle_perception", "True or False", oracle)
     dtype = _get(config, "model.dtype")
     if dtype is not None and dtype not in COMPUTE_DTYPES:
         _fail("model.dtype", f"one of {COMPUTE_DTYPES}", dtype)

@@ -13,6 +13,7 @@ from urbanvla_jax.policy.checkpoint import PolicyRecord
 from urbanvla_jax.policy.transforms import ROADBOOK_HORIZON_M, ROADBOOK_STEP_M, InputSpec
 from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import render as render_lib
+from urbanvla_jax.sim import scene as scene_lib
 from urbanvla_jax.text import chat
 from urbanvla_jax.text.tokenizer import IM_END_TOKEN, IM_START_TOKEN, Tokenizer
 from urbanvla_jax.train import pretrained
@@ -53,8 +54,11 @@ def text_setup(config) -> tuple[Tokenizer, str]:
 
 def model_config(config, text: tuple[Tokenizer, str] | None = None) -> UrbanVLAConfig:
     """The model of a run ``config``: ``presets.from_config`` of its ``model`` section, with the
-    chat format's prefix (``text_setup``, or ``text`` when given) as its text prefix."""
+    chat format's prefix (``text_setup``, or ``text`` when given) as its text prefix and, with
+    ``model.oracle_perception``, the scene token."""
     model = presets.from_config(config.model)
+    if config.model.get("oracle_perception", False):     # absent in older runs' configs
+        model = dataclasses.replace(model, scene_features=scene_lib.NUM_FEATURES)
     tokenizer, chat_format = text or text_setup(config)
     prefix = chat.get(chat_format).prefix
     return dataclasses.replace(model, text_prefix=tuple(tokenizer.encode(prefix)) if prefix else ())
@@ -125,7 +129,8 @@ def check_batch_split(config, shards: int, processes: int) -> None:
 def input_spec(config, model: UrbanVLAConfig, chat_format: str = "none") -> InputSpec:
     """How the run's policy builds its inputs: the model's frames, cameras, image size and
     waypoints, ``data.frame_stride`` and ``data.max_tokens``, the paper's roadbook, and the
-    simulator's camera rig and decision rate (where its data and evaluation come from)."""
+    simulator's camera rig and decision rate (where its data and evaluation come from); a model
+    with the scene token (oracle perception) reads the scene features and grey cameras."""
     return InputSpec(
         num_frames=model.max_frames, frame_stride=config.data.frame_stride,
         decision_dt_s=1.0 / env_lib.EnvConfig().decision_hz, image_size=tuple(model.image_size),
@@ -133,6 +138,8 @@ def input_spec(config, model: UrbanVLAConfig, chat_format: str = "none") -> Inpu
         max_tokens=config.data.max_tokens, roadbook_horizon_m=ROADBOOK_HORIZON_M, roadbook_step_m=ROADBOOK_STEP_M,
         roadbook_token=bool(model.roadbook_waypoints), num_waypoints=model.num_waypoints,
         trajectory_scale=tuple(model.trajectory_scale), chat_format=chat_format,
+        scene_scale=tuple(scene_lib.SCALE.tolist()) if model.scene_features else (),
+        grey_cameras=bool(model.scene_features),
     )
 
 
