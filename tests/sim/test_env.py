@@ -37,7 +37,8 @@ def hand_world(objects=(), size=(160, 320), building_rows=None, road_cols=None):
 
 
 CONFIG = env.EnvConfig(task="pointnav", render=False, camera=render.CameraConfig(height=8, width=8))
-STRAIGHT = np.stack([np.linspace(0.375, 3.0, 8), np.zeros(8), np.zeros(8)], -1).astype(np.float32)
+# A timed trajectory asking for 3 m per decision straight ahead (the robot is capped at 1.5 m).
+STRAIGHT = np.stack([3.0 * np.arange(1, 9), np.zeros(8), np.zeros(8)], -1).astype(np.float32)
 
 
 def episode(world, start=(5.0, 20.0, 0.0), goal=(75.0, 20.0), config=CONFIG, seed=0):
@@ -66,16 +67,43 @@ def test_straight_trajectory_moves_at_most_1_5_m_per_decision():
 def test_turning_trajectory_follows_the_arc():
     params = episode(hand_world())
     state, _ = reset(params, jax.random.key(0))
-    # Quarter circle of radius 2 m to the left, waypoints every pi/16: the agent covers 1.5 m,
-    # ending near the arc point at 0.75 rad (x = 2 sin(0.75), y = 2 (1 - cos(0.75))), on the chord
-    # between the waypoints at 3pi/16 and 4pi/16, whose direction is 3.5pi/16.
-    theta = np.linspace(np.pi / 16, np.pi / 2, 8)
+    # Waypoint 1 is 1.5 m along the circle of radius 2 m tangent to the heading: the agent drives
+    # that arc and ends on it, facing along it (0.75 rad); later waypoints do not change the motion.
+    theta = 0.75 * np.arange(1, 9)
     arc = np.stack([2 * np.sin(theta), 2 * (1 - np.cos(theta)), theta], -1).astype(np.float32)
-    state, *_ = step(params, state, arc)
-    # The polyline's chords are slightly shorter than the arc, so allow a few centimetres.
-    np.testing.assert_allclose(state.pose[:2], [5.0 + 2 * np.sin(0.75), 20.0 + 2 * (1 - np.cos(0.75))],
-                               atol=0.03)
-    assert float(state.pose[2]) == pytest.approx(3.5 * np.pi / 16, abs=1e-4)
+    for later in (arc[1:], np.zeros((7, 3), np.float32)):
+        moved, *_ = step(params, state, np.concatenate([arc[:1], later]))
+        np.testing.assert_allclose(moved.pose, [5.0 + 2 * np.sin(0.75), 20.0 + 2 * (1 - np.cos(0.75)), 0.75],
+                                   atol=1e-4)
+        assert float(moved.driven_m) == pytest.approx(1.5, abs=2e-3)   # along the arc (5 chords of it)
+
+
+@pytest.mark.parametrize("first, pose", [
+    ((0.0, 0.0, 0.0), (5.0, 20.0, 0.0)),          # a trajectory that stops: the robot stands
+    ((0.5, 0.0, 0.0), (5.5, 20.0, 0.0)),          # slowing: half a metre in the decision
+    ((-0.5, 0.0, 0.0), (4.5, 20.0, 0.0)),         # waypoint 1 behind: it backs up, facing ahead
+    ((0.0, 0.0, 0.6), (5.0, 20.0, 0.6)),          # within 5 cm: it turns in place to the yaw
+])
+def test_the_tracking_controller_drives_to_waypoint_one(first, pose):
+    params = episode(hand_world())
+    state, _ = reset(params, jax.random.key(0))
+    trajectory = np.tile(np.asarray(first, np.float32), (8, 1))
+    trajectory[1:, 0] += 1.5 * np.arange(1, 8)      # where it is to be later does not move it now
+    for _ in range(3 if first == (0.0, 0.0, 0.0) else 1):
+        state, *_ = step(params, state, trajectory)
+    np.testing.assert_allclose(state.pose, pose, atol=1e-4)
+
+
+def test_a_timed_arc_drives_its_arc_then_goes_straight():
+    arc = np.asarray(env.timed_arc(0.5, 1.2, 4))
+    theta = 0.6
+    first = [np.sin(theta) / 0.5, (1 - np.cos(theta)) / 0.5, theta]
+    np.testing.assert_allclose(arc[0], first, atol=1e-6)
+    np.testing.assert_allclose(arc[3, :2], np.array(first[:2]) + 3 * 1.2 * np.array([np.cos(theta), np.sin(theta)]),
+                               atol=1e-5)
+    np.testing.assert_allclose(arc[:, 2], theta, atol=1e-6)
+    backing = np.asarray(env.timed_arc(0.0, -0.6, 3))
+    np.testing.assert_allclose(backing, np.tile([-0.6, 0.0, 0.0], (3, 1)), atol=1e-4)   # backs up, then stands
 
 
 def test_contacts_with_hand_placed_object_building_and_road():
@@ -97,7 +125,8 @@ def test_contacts_with_hand_placed_object_building_and_road():
     state, _ = reset(walled, jax.random.key(0))
     _, _, _, _, info = step(walled, state, STRAIGHT)
     assert not bool(info["contacts"][2])
-    left = np.stack([np.zeros(8), np.linspace(0.1, 0.8, 8), np.full(8, np.pi / 2)], -1).astype(np.float32)
+    # A quarter circle of radius 0.8 m to the left: facing +y at (5.8, 20.8), the footprint reaches y = 21.55.
+    left = np.tile(np.array([0.8, 0.8, np.pi / 2], np.float32), (8, 1))
     state, _, rewards, _, info = step(walled, state, left)
     assert bool(info["contacts"][2]) and float(rewards["collision"]) == 1.0
     # Road columns x in [7, 8) m: reached after the first 1.5 m.
@@ -127,22 +156,22 @@ def test_bad_trajectories_stop_the_agent_and_are_flagged():
     for shape in ((8, 2), (0, 3)):
         safe, invalid = env.sanitize_trajectory(jnp.ones(shape, jnp.float32))
         assert bool(invalid) and not np.asarray(safe).any()
-        np.testing.assert_allclose(env.follow_poses(state.pose, safe, 1.5, 5)[-1], state.pose)
+        np.testing.assert_allclose(env.track_motion(safe, 1.5, 5)[-1], np.zeros(3))
 
 
 def test_leaving_corridor_ends_episode_and_finished_state_freezes():
     params = episode(hand_world())
     state, _ = reset(params, jax.random.key(0))
-    # Turn left while moving 1.5 m sideways, then drive straight (now away from the route):
-    # lateral offsets 1.5, 3.0, 4.5, 6.0 m -> the corridor (5 m) is left on the 4th decision.
-    left = np.stack([np.zeros(8), np.linspace(0.2, 1.6, 8), np.full(8, np.pi / 2)], -1).astype(np.float32)
+    # Turn left in place, then drive straight (now away from the route): lateral offsets 1.5,
+    # 3.0, 4.5, 6.0 m -> the corridor (5 m) is left on the 4th straight decision.
+    left = np.tile(np.array([0.0, 0.0, np.pi / 2], np.float32), (8, 1))
     state, _, rewards, done, info = step(params, state, left)
     assert float(state.pose[2]) == pytest.approx(np.pi / 2, abs=1e-4)
     for k in range(5):  # noqa: B007 -- k is read after the loop: the decision that ended the episode
         state, _, rewards, done, info = step(params, state, STRAIGHT)
         if bool(done):
             break
-    assert k == 2 and bool(state.out_of_corridor) and float(rewards["deviation"]) == 1.0
+    assert k == 3 and bool(state.out_of_corridor) and float(rewards["deviation"]) == 1.0
     assert float(state.pose[1]) == pytest.approx(26.0, abs=1e-3)
     frozen, _, rewards, done, info = step(params, state, STRAIGHT)
     np.testing.assert_allclose(frozen.pose, state.pose)
@@ -271,14 +300,3 @@ def test_bad_config_values_raise():
         env.EnvConfig(route_noise="gps")
     with pytest.raises(ValueError, match="seeds"):
         env.make_params(CONFIG, [])
-
-
-def test_follow_poses_heads_along_the_last_moving_segment_when_waypoints_repeat():
-    # 1 m along +x then 1 m along +y; the path cut at 1.5 m repeats its cut point. The agent ends
-    # halfway up the second leg heading +y, as when the path goes on beyond 1.5 m.
-    pose = jnp.zeros(3)
-    cut = jnp.array([[1.0, 0.0, 0.0], [1.0, 0.5, 1.5708], [1.0, 0.5, 1.5708]])
-    longer = jnp.array([[1.0, 0.0, 0.0], [1.0, 1.0, 1.5708], [1.0, 2.0, 1.5708]])
-    for trajectory in (cut, longer):
-        final = np.asarray(env.follow_poses(pose, trajectory, 1.5, 5))[-1]
-        np.testing.assert_allclose(final, [1.0, 0.5, np.pi / 2], atol=1e-4)

@@ -360,7 +360,7 @@ def sanitize_trajectory(trajectory, num_waypoints: int | None = None):
 def arc_poses(curvature, arc_m):
     """Egocentric poses (..., 3) at signed arc lengths ``arc_m`` (...,) metres along the circle of
     ``curvature`` (1/m, + = left) tangent to the x axis at the origin (negative arc: backwards)."""
-    k = jnp.where(jnp.abs(curvature) < 1e-4, jnp.where(curvature < 0, -1e-4, 1e-4), curvature)
+    k = jnp.where(jnp.abs(curvature) < 1e-6, jnp.where(curvature < 0, -1e-6, 1e-6), curvature)
     theta = k * arc_m
     return jnp.stack([jnp.sin(theta) / k, (1.0 - jnp.cos(theta)) / k, theta], -1)
 
@@ -376,57 +376,23 @@ def timed_arc(curvature, arc_m, num_waypoints: int):
     return jnp.concatenate([xy, jnp.broadcast_to(first[2], (num_waypoints, 1))], -1)
 
 
-def track_motion(trajectory, max_step_m: float, points: int = 8):
-    """The tracking controller: the next decision's path (points, 3) egocentric of a timed
-    trajectory (N, 3) (waypoint i = the pose i decisions ahead).
+def track_motion(trajectory, max_step_m: float, substeps: int):
+    """The tracking controller: egocentric poses (substeps, 3) after each substep of the next
+    decision, for a timed trajectory (N, 3) (waypoint i = the pose i decisions ahead).
 
-    The path is the arc tangent to the robot's heading that ends at waypoint 1 (curvature
+    The robot drives the arc tangent to its heading that ends at waypoint 1 (curvature
     2 y / (x^2 + y^2)), the shorter way round: forward when waypoint 1 is ahead, backing up when it
-    is behind; at most ``max_step_m`` of it. Within 5 cm of the robot, waypoint 1 asks to turn in
-    place to its yaw (or to stand still). `follow_poses` executes the path.
+    is behind; at most ``max_step_m`` of it, at a constant speed, heading along the arc's tangent.
+    Within 5 cm of the robot, waypoint 1 asks to turn in place to its yaw (or to stand still).
     """
     x, y = trajectory[0, 0], trajectory[0, 1]
     d_sq = x * x + y * y
     k = 2.0 * y / jnp.maximum(d_sq, 1e-12)
-    k_safe = jnp.where(jnp.abs(k) < 1e-4, 1e-4, k)
-    arc_m = jnp.arctan2(k_safe * x, 1.0 - k_safe * y) / k_safe
-    arc_m = jnp.clip(arc_m, -max_step_m, max_step_m)
-    frac = jnp.arange(1, points + 1, dtype=jnp.float32) / points
-    path = arc_poses(k_safe, arc_m * frac)
-    spin = jnp.zeros((points, 3)).at[:, 2].set(trajectory[0, 2] * frac)
-    return jnp.where(d_sq < 0.05**2, spin, path)
-
-
-def follow_poses(pose, trajectory, max_step_m: float, substeps: int):
-    """World poses (substeps, 3) after each substep of following an egocentric trajectory.
-
-    The path is the polyline origin -> trajectory[:, :2]; the agent covers min(length,
-    max_step_m) of it in equal increments, heading along the tangent; if the path is shorter
-    than 5 cm it turns in place towards trajectory[-1, 2].
-    """
-    pts = jnp.concatenate([jnp.zeros((1, 2)), trajectory[:, :2]], 0)
-    seg = jnp.sqrt(jnp.sum(jnp.diff(pts, axis=0) ** 2, -1) + 1e-12) - 1e-6
-    seg = jnp.maximum(seg, 0.0)
-    arc = jnp.concatenate([jnp.zeros(1), jnp.cumsum(seg)])
-    travel = jnp.minimum(arc[-1], max_step_m)
-    s = travel * jnp.arange(1, substeps + 1) / substeps
-    x = jnp.interp(s, arc, pts[:, 0])
-    y = jnp.interp(s, arc, pts[:, 1])
-    idx = jnp.clip(jnp.searchsorted(arc, s, side="left") - 1, 0, seg.shape[0] - 1)
-    # A zero-length segment (repeated waypoints, e.g. a path cut at max_step_m) has no tangent:
-    # take the last segment of positive length at or before it.
-    last_moving = jax.lax.cummax(jnp.where(seg > 0.0, jnp.arange(seg.shape[0]), 0))
-    idx = last_moving[idx]
-    d = pts[1:] - pts[:-1]
-    tangent = jnp.arctan2(d[idx, 1], d[idx, 0])
-    # Forward or reversing: the heading (tangent or tangent + pi) closer to the waypoint's yaw.
-    reverse = jnp.abs(wrap_angle(trajectory[idx, 2] - tangent)) > 0.5 * jnp.pi
-    tangent = jnp.where(reverse, wrap_angle(tangent + jnp.pi), tangent)
-    spin = trajectory[-1, 2] * jnp.arange(1, substeps + 1) / substeps
-    moving = arc[-1] > 0.05
-    yaw_ego = jnp.where(moving, tangent, spin)
-    xy = ego_to_world(pose, jnp.stack([x, y], -1))
-    return jnp.concatenate([xy, wrap_angle(pose[2] + yaw_ego)[:, None]], -1)
+    k_safe = jnp.where(jnp.abs(k) < 1e-6, 1e-6, k)
+    arc_m = jnp.clip(jnp.arctan2(k_safe * x, 1.0 - k_safe * y) / k_safe, -max_step_m, max_step_m)
+    frac = jnp.arange(1, substeps + 1, dtype=jnp.float32) / substeps
+    spin = jnp.zeros((substeps, 3)).at[:, 2].set(trajectory[0, 2] * frac)
+    return jnp.where(d_sq < 0.05**2, spin, arc_poses(k_safe, arc_m * frac))
 
 
 def route_progress(route, arc, xy, progress_m, corridor_m: float):
@@ -520,7 +486,9 @@ def step(params: EnvParams, state: EnvState, trajectory):
     """
     config = params.config
     safe, invalid = sanitize_trajectory(trajectory)
-    targets = follow_poses(state.pose, track_motion(safe, config.max_step_m), config.max_step_m, config.substeps)
+    motion = track_motion(safe, config.max_step_m, config.substeps)
+    targets = jnp.concatenate([ego_to_world(state.pose, motion[:, :2]),
+                               wrap_angle(state.pose[2] + motion[:, 2])[:, None]], -1)
     key, obs_key = jax.random.split(state.key)
     carry = (state.replace(key=key), jnp.zeros(len(CONTACT_KINDS), bool), jnp.array(jnp.inf))
     nearby = (nearest_objects(params.world, state.pose[:2], config.nearby_objects),
