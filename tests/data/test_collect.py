@@ -1,13 +1,21 @@
 """Simulator collection: a tiny dataset, physics-consistent records, determinism and resume."""
 import os
+import sys
+from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
 from urbanvla_jax.data import collect as C
 from urbanvla_jax.data import episodes as E
+from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import expert as expert_lib
 from urbanvla_jax.sim import route_follower
+from urbanvla_jax.sim import scene as scene_lib
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "sim"))
+from test_env import CONFIG, hand_world  # noqa: E402  (the env tests' flat sidewalk world)
 
 
 def _config(out, **kw):
@@ -33,12 +41,15 @@ def test_collect_resume_and_determinism(tmp_path):
     assert steps[0].images.shape == (4, 16, 16, 3) and steps[0].images.dtype == np.uint8
     assert not any(s.done for s in steps)                  # cut by max_steps, not terminated
     assert ds.episodes[1]["meta"]["truncated"]
-    for a, b in zip(steps, steps[1:]):
-        # The agent ends each decision at the last waypoint of the executed trajectory (<= 1.5 m).
-        np.testing.assert_allclose(_ego(b.pose, a.pose), a.action[-1, :2], atol=0.05)
-        np.testing.assert_array_equal(a.action, a.expert_trajectory)                 # clean expert
+    for t, (a, b) in enumerate(zip(steps, steps[1:])):
+        # The agent ends each decision at waypoint 1 of the executed timed trajectory (<= 1.5 m),
+        # and the label's waypoint i is the recorded pose i decisions on.
+        np.testing.assert_allclose(_ego(b.pose, a.pose), a.action[0, :2], atol=1e-4)
+        for i, later in enumerate(steps[t + 1:]):
+            np.testing.assert_allclose(a.expert_trajectory[i, :2], _ego(later.pose, a.pose), atol=1e-4)
         assert b.time_s - a.time_s == 0.5
-    assert 0 < np.linalg.norm(steps[0].action[-1, :2]) <= 1.5 + 1e-5
+        assert a.scene.shape == (scene_lib.NUM_FEATURES,)
+    assert 0 < np.linalg.norm(steps[0].action[0, :2]) <= 1.5 + 1e-5
     ref = ds.route(E.route_id(1, "reference"))
     assert np.linalg.norm(ref[0] - steps[0].pose[:2]) < 3.0                           # route starts at the agent
 
@@ -63,8 +74,8 @@ def test_noisy_expert_perturbs_actions(tmp_path):
     steps = list(ds.iter_episode(0))
     assert all(not np.allclose(s.action, s.expert_trajectory) for s in steps)
     for a, b in zip(steps, steps[1:]):          # the perturbed trajectory is what was executed
-        if np.linalg.norm(a.action[-1, :2]) <= 1.5:
-            np.testing.assert_allclose(_ego(b.pose, a.pose), a.action[-1, :2], atol=0.05)
+        if np.linalg.norm(a.action[0, :2]) <= 1.5:
+            np.testing.assert_allclose(_ego(b.pose, a.pose), a.action[0, :2], atol=0.05)
 
 
 def test_next_drifting_by_hand():
@@ -89,13 +100,12 @@ def test_drifting_expert_hands_the_wheel_to_the_route_follower(tmp_path):
         steps = list(ds.iter_episode(e))
         nav = ds.route(steps[0].nav_route_id)
         # From the second decision on the blind follower drives (drift_prob 1, drifts never end):
-        # its executed trajectory is pure pursuit of the nav-app route, the target the expert's plan.
+        # its executed trajectory is pure pursuit of the nav-app route, the label the expert's way on.
         for step in steps[1:]:
             want = np.asarray(route_follower.route_follower_trajectory(
                 step.gnss_pose, np.asarray(nav, np.float32), len(nav)))
             np.testing.assert_allclose(step.action, want, atol=1e-4)
         assert any(not np.allclose(s.action, s.expert_trajectory, atol=1e-3) for s in steps[1:])
-        np.testing.assert_allclose(steps[0].action, steps[0].expert_trajectory)
 
 
 def test_bad_arguments():
@@ -179,3 +189,40 @@ def test_collecting_into_a_foreign_folder_is_refused(tmp_path):
     with pytest.raises(ValueError, match="is not empty and holds no collection of this project"):
         C.collect(_config(tmp_path / "notes"), progress=False)
     assert (tmp_path / "notes" / "thesis.tex").read_text() == "keep me"
+
+
+def test_timed_labels_by_hand():
+    poses = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 1.0, np.pi / 2], [2.0, 2.0, np.pi / 2]])
+    branch = np.array([[0.0, -1.0, -np.pi / 2], [0.0, -2.0, -np.pi / 2]])
+    labels = C.timed_labels(poses, {1: branch}, 2)
+    # Step 0: the recorded poses 1 and 2 decisions on; step 2: pose 3, then held (the episode ended).
+    np.testing.assert_allclose(labels[0], [[1.0, 0.0, 0.0], [2.0, 1.0, np.pi / 2]], atol=1e-6)
+    np.testing.assert_allclose(labels[2], [[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]], atol=1e-6)
+    # Step 1 has a branch: world (0, -1) seen from (1, 0) facing +x is 1 m behind, 1 m right.
+    np.testing.assert_allclose(labels[1], [[-1.0, -1.0, -np.pi / 2], [-1.0, -2.0, -np.pi / 2]], atol=1e-6)
+
+
+def test_the_label_of_a_robot_2_m_off_a_straight_walkway_converges_to_its_centreline():
+    route = np.stack([np.linspace(5.0, 75.0, 50), np.full(50, 20.0)], -1)
+    params = jax.device_put(env_lib.make_task_params(CONFIG, hand_world(), np.array([5.0, 22.0, 0.0]),
+                                                     np.array([75.0, 20.0]), route, 0))
+    state, _ = env_lib.reset(params, jax.random.key(0))
+    future = np.asarray(expert_lib.continuation(params, state))
+    label = C.timed_labels(np.concatenate([np.asarray(state.pose)[None], future]), {}, 8)[0]
+    lateral = label[:, 1]                          # the centreline is 2 m to the right (y = -2)
+    assert np.all(np.diff(lateral) <= 1e-4) and lateral[0] > -1.0
+    np.testing.assert_allclose(lateral[-4:], -2.0, atol=0.1)
+    np.testing.assert_allclose(label[-1, 2], 0.0, atol=0.05)     # heading along the walkway again
+    assert 8.0 < label[-1, 0] < 12.5                               # and on its way, at most 1.5 m a decision
+
+
+def test_the_branch_of_a_clean_expert_episode_equals_its_recorded_future(monkeypatch):
+    for task in ("pointnav", "socialnav"):
+        config = _config("unused", task=task, episodes=2, max_steps=14)
+        recorded = C.rollout_group(config, [0, 1])
+        monkeypatch.setattr(C, "branches_needed", lambda *_: True)
+        branched = C.rollout_group(config, [0, 1])
+        monkeypatch.undo()
+        for a, b in zip(recorded, branched):
+            for s, t in zip(a["steps"], b["steps"]):
+                np.testing.assert_allclose(s.expert_trajectory, t.expert_trajectory, atol=1e-5)

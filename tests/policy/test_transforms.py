@@ -173,3 +173,24 @@ def test_a_rejected_observation_leaves_the_camera_history_as_it_was(input_spec):
     inputs = transforms.decision_inputs(spec, tokenizer, history, obs(frames[2]))
     np.testing.assert_array_equal(inputs["images"][0, :, :4], np.stack([frames[0][0], frames[2][0]]))
     assert inputs["frame_mask"].tolist() == [[True, True]]
+
+
+def test_waypoint_scales_grow_with_time_as_the_models_do():
+    from urbanvla_jax.models import heads
+    scales = transforms.waypoint_scales((12.0, 4.0, 1.9), 4)
+    np.testing.assert_allclose(scales, [[3.0, 1.0, 0.475], [6.0, 2.0, 0.95], [9.0, 3.0, 1.425], [12.0, 4.0, 1.9]],
+                               rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(heads.waypoint_scales((12.0, 4.0, 1.9), 4)), scales, rtol=1e-6)
+
+
+def test_a_record_without_a_trajectory_kind_is_refused_naming_the_field():
+    spec = transforms.InputSpec(num_frames=2, frame_stride=1, decision_dt_s=0.5, image_size=(8, 8), azimuths=(0.0,),
+                                num_cameras=1, max_tokens=8, roadbook_horizon_m=40.0, roadbook_step_m=2.0,
+                                roadbook_token=True, num_waypoints=8, trajectory_scale=(12.0, 4.0, 1.9))
+    data = spec.to_dict()
+    assert transforms.InputSpec.from_dict(data) == spec
+    del data["trajectory_kind"]
+    with pytest.raises(ValueError, match="trajectory_kind.*arc labels"):
+        transforms.InputSpec.from_dict(data)
+    with pytest.raises(ValueError, match="trajectory_kind"):
+        transforms.InputSpec(**{**spec.to_dict(), "trajectory_kind": "arc"})

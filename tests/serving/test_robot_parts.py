@@ -51,10 +51,11 @@ def test_a_trajectory_that_must_not_be_executed_is_named():
 
 
 def test_clip_trajectory_by_hand():
-    # 1 m straight, then 1 m to the left: cut at 1.5 m, halfway up the second leg.
-    trajectory = np.array([[1.0, 0.0, 0.0], [1.0, 1.0, 1.57], [1.0, 2.0, 1.57]])
+    # Waypoint 1 at (3, 4), 5 m away in one decision: brought back to 1.5 m along its ray (0.9, 1.2);
+    # where the robot is to be later is not the next decision's motion, and stays.
+    trajectory = np.array([[3.0, 4.0, 0.5], [4.0, 6.0, 1.0], [5.0, 8.0, 1.2]])
     np.testing.assert_allclose(safety.clip_trajectory(trajectory, 1.5),
-                               [[1.0, 0.0, 0.0], [1.0, 0.5, 1.57], [1.0, 0.5, 1.57]], atol=1e-6)
+                               [[0.9, 1.2, 0.5], [4.0, 6.0, 1.0], [5.0, 8.0, 1.2]], atol=1e-6)
     short = np.array([[0.5, 0.0, 0.0], [1.0, 0.0, 0.0]])
     np.testing.assert_allclose(safety.clip_trajectory(short, 1.5), short)
 

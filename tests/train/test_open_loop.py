@@ -32,7 +32,9 @@ def test_errors_by_hand():
     assert out["lateral_m"] == pytest.approx(0.4, abs=1e-6)
     assert out["fde_m"] == pytest.approx(0.5, abs=1e-6)                  # the 0.3-0.4-0.5 triangle
     assert out["ade_m"] == pytest.approx((7 * 0.3 + 0.5) / 8, abs=1e-6)
-    mse = (8 * (0.3 / 1.5) ** 2 + (0.4 / 0.4) ** 2) / 24
+    assert out["first_lateral_m"] == pytest.approx(0.0, abs=1e-6)
+    # Waypoint i's scale is i / 8 of SCALE (heads.waypoint_scales).
+    mse = (sum((0.3 / (1.5 * i / 8)) ** 2 for i in range(1, 9)) + (0.4 / 0.4) ** 2) / 24
     assert out["mse"] == pytest.approx(mse, rel=1e-5)
 
 
@@ -40,8 +42,18 @@ def test_pure_pursuit_of_a_straight_roadbook_drives_straight():
     roadbook = np.zeros((2, 20, 2), np.float32)
     roadbook[:, :, 0] = np.linspace(2.0, 40.0, 20)
     plan = np.asarray(open_loop.follower(jnp.asarray(roadbook), 8))
-    np.testing.assert_allclose(plan[:, :, 0], np.tile(np.linspace(1.5 / 8, 1.5, 8), (2, 1)), atol=1e-4)
+    # 1.5 m a decision: where the follower is after 1..8 decisions.
+    np.testing.assert_allclose(plan[:, :, 0], np.tile(1.5 * np.arange(1, 9), (2, 1)), atol=1e-4)
     np.testing.assert_allclose(plan[:, :, 1:], 0.0, atol=2e-4)
+
+
+def test_pure_pursuit_of_an_offset_roadbook_converges_onto_it():
+    roadbook = np.zeros((1, 20, 2), np.float32)
+    roadbook[:, :, 0] = np.linspace(2.0, 40.0, 20)
+    roadbook[:, :, 1] = 2.0                                      # the route 2 m to the left
+    plan = np.asarray(open_loop.follower(jnp.asarray(roadbook), 8))[0]
+    assert plan[0, 1] < 0.5 and plan[:, 1].max() < 2.15          # turning in gradually, barely overshooting
+    np.testing.assert_allclose(plan[-1, 1], 2.0, atol=0.05)
 
 
 def test_a_policy_that_sees_beats_grey_frames_and_pure_pursuit():
@@ -50,14 +62,14 @@ def test_a_policy_that_sees_beats_grey_frames_and_pure_pursuit():
     are off by the label's lateral offset."""
     values = np.array([28, 78, 128, 178, 228], np.uint8)
     lateral = (values.astype(np.float32) - 128) / 100
-    target = np.stack([_straight(1.5, y) for y in lateral])
+    target = np.stack([_straight(12.0, y) for y in lateral])
     images = np.broadcast_to(values[:, None, None, None, None, None], (5, 1, 1, 2, 2, 3)).copy()
     roadbook = np.zeros((5, 20, 2), np.float32)
     roadbook[:, :, 0] = np.linspace(2.0, 40.0, 20)
 
     def predict(params, images, **_):
         y = (jnp.mean(images.astype(jnp.float32), axis=(1, 2, 3, 4, 5)) - 128) / 100 * params["gain"]
-        trajectory = jnp.stack([jnp.tile(jnp.linspace(1.5 / 8, 1.5, 8), (len(y), 1)),
+        trajectory = jnp.stack([jnp.tile(jnp.linspace(1.5, 12.0, 8), (len(y), 1)),
                                 y[:, None] * jnp.linspace(1 / 8, 1.0, 8), jnp.zeros((len(y), 8))], -1)
         return heads.normalize(trajectory, SCALE)
 

@@ -47,8 +47,14 @@ import numpy as np
 from urbanvla_jax import geometry
 from urbanvla_jax.data import episodes as E
 from urbanvla_jax.data import videoqa as vqa
-from urbanvla_jax.policy.transforms import (InputSpec, frame_times, model_inputs, nominal_frame_times, waypoint_scales,
-                                            window_steps)
+from urbanvla_jax.policy.transforms import (
+    InputSpec,
+    frame_times,
+    model_inputs,
+    nominal_frame_times,
+    waypoint_scales,
+    window_steps,
+)
 from urbanvla_jax.route import htl
 from urbanvla_jax.route.roadbook import turns_from_corners
 from urbanvla_jax.text.tokenizer import Tokenizer

@@ -45,20 +45,14 @@ def trajectory_problem(trajectory, num_waypoints: int, limits: TrajectoryLimits 
 
 
 def clip_trajectory(trajectory: np.ndarray, max_step_m: float) -> np.ndarray:
-    """(N, 3) egocentric trajectory whose path (origin -> waypoints) is cut at ``max_step_m``
-    metres: the first waypoint beyond moves back along its segment to that length, later ones
-    onto it; yaws are kept."""
-    trajectory = np.asarray(trajectory, np.float64)
-    points = np.concatenate([np.zeros((1, 2)), trajectory[:, :2]])
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
-    if arc[-1] <= max_step_m:
-        return trajectory.astype(np.float32)
-    out = trajectory.copy()
-    k = int(np.searchsorted(arc, max_step_m, side="right"))       # waypoint k-1 is the first beyond
-    fraction = (max_step_m - arc[k - 1]) / max(arc[k] - arc[k - 1], 1e-12)
-    cut = points[k - 1] + fraction * (points[k] - points[k - 1])
-    out[k - 1:, :2] = cut
-    out[k:, 2] = out[k - 1, 2]
+    """(N, 3) egocentric timed trajectory whose next decision's motion is at most ``max_step_m``
+    metres: waypoint 1 (where the robot is to be one decision from now, the part the tracking
+    controller executes, ``sim.env.track_motion``) moves back towards the robot to that distance,
+    its yaw kept; later waypoints (where it is to be afterwards) are as they were."""
+    out = np.array(trajectory, np.float64)
+    reach = float(np.hypot(out[0, 0], out[0, 1]))
+    if reach > max_step_m:
+        out[0, :2] *= max_step_m / reach
     return out.astype(np.float32)
 
 

@@ -6,12 +6,13 @@ compared with the label by three policies on the same samples:
 
 * the policy;
 * the policy fed mid-grey frames (what its cameras carry);
-* blind pure pursuit of the sample's roadbook (``sim.route_follower``: what the blind follower
-  would do).
+* blind pure pursuit of the sample's roadbook (``sim.route_follower``: where the blind follower,
+  driving N decisions from the sample's pose, would be).
 
-The number that matters is the lateral error of the last waypoint (metres, egocentric y): a
-policy that corrects the nav-app route from its cameras has a clearly smaller one than both
-others. It takes seconds, so SFT logs it during training (``eval.open_loop``, plotted in
+The number that matters is the lateral error of the last waypoint (metres, egocentric y; 4 s
+ahead): a policy that corrects the nav-app route from its cameras has a clearly smaller one than
+both others. The lateral error of waypoint 1 (the one the tracking controller executes) is
+reported beside it. It takes seconds, so SFT logs it during training (``eval.open_loop``, plotted in
 ``curves.png``) and ``bench/open_loop.py`` prints it per (task, split, behaviour).
 """
 from __future__ import annotations
@@ -36,7 +37,7 @@ from urbanvla_jax.sim.route_follower import route_follower_trajectory
 BEHAVIOURS = collect.SIM_BEHAVIOURS
 GREY = 128
 # Per-sample errors, for the policy, "grey_" the policy on grey frames, "follower_" pure pursuit.
-ERRORS = ("mse", "ade_m", "fde_m", "lateral_m")
+ERRORS = ("mse", "ade_m", "fde_m", "lateral_m", "first_lateral_m")
 PREFIXES = ("", "grey_", "follower_")
 
 Predict = Callable[..., jax.Array]
@@ -50,22 +51,30 @@ def errors(prediction: jax.Array, target: jax.Array, scale) -> dict[str, jax.Arr
       scale: (3,) the trajectory scale (x m, y m, yaw rad).
     Returns:
       ``{"mse": normalised MSE, "ade_m" / "fde_m": mean / last waypoint distance (m),
-      "lateral_m": |y| error of the last waypoint (m)}``, each (B,).
+      "lateral_m" / "first_lateral_m": |y| error of the last / first waypoint (m)}``, each (B,).
     """
     p, t = heads.denormalize(prediction, scale), heads.denormalize(target, scale)
     distance = jnp.linalg.norm(p[..., :2] - t[..., :2], axis=-1)
     return {"mse": jnp.mean((prediction - target) ** 2, axis=(1, 2)), "ade_m": distance.mean(-1),
-            "fde_m": distance[:, -1], "lateral_m": jnp.abs(p[:, -1, 1] - t[:, -1, 1])}
+            "fde_m": distance[:, -1], "lateral_m": jnp.abs(p[:, -1, 1] - t[:, -1, 1]),
+            "first_lateral_m": jnp.abs(p[:, 0, 1] - t[:, 0, 1])}
 
 
 def follower(roadbook: jax.Array, num_waypoints: int) -> jax.Array:
-    """(B, N, 3) egocentric trajectories (m, rad) of blind pure pursuit along roadbooks (B, R, 2)
-    egocentric metres, from the origin."""
-    def plan(route):
-        return route_follower_trajectory(jnp.zeros(3), route, jnp.int32(route.shape[0]),
-                                         num_waypoints=num_waypoints)
+    """(B, N, 3) egocentric timed trajectories (m, rad) of the blind follower's pure pursuit along
+    roadbooks (B, R, 2) egocentric metres: its poses after each of N decisions from the origin,
+    each decision the arc to its trajectory's waypoint 1 (as ``sim.env.track_motion`` drives it)."""
+    def drive(route):
+        def decide(pose, _):
+            first = route_follower_trajectory(pose, route, jnp.int32(route.shape[0]), num_waypoints=1)[0]
+            c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
+            after = jnp.stack([pose[0] + c * first[0] - s * first[1], pose[1] + s * first[0] + c * first[1],
+                               pose[2] + first[2]])
+            return after, after
 
-    return jax.vmap(plan)(roadbook)
+        return jax.lax.scan(decide, jnp.zeros(3), None, length=num_waypoints)[1]
+
+    return jax.vmap(drive)(roadbook)
 
 
 def make_errors_fn(predict: Predict, scale: Sequence[float]):
