@@ -146,6 +146,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
             "loss": {
                 "beta": 10.0,              # weight of the trajectory MSE (NavFoM's beta)
                 "videoqa_ratio": 0.25,     # fraction of each batch that is VideoQA samples
+                # Weight of the auxiliary walkway head (TransFuser-style, models.heads.WalkwayHead):
+                # the visual tokens predict where the walkway is (sim.walkway's fields, stored per
+                # collected step), so the encoders learn to see it during SFT; 0 = no head.
+                "walkway_aux": 0.0,
             },
             "data": _data(size),
             "steps": steps,

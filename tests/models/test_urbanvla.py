@@ -1,4 +1,5 @@
 """UrbanVLA assembly: masks and positions, KV-cache decoding, IQL heads, bad input, 8-device mesh."""
+import dataclasses
 import functools
 
 import flax.linen as nn
@@ -231,3 +232,22 @@ def test_small_on_8_device_mesh_equals_one_device():
     single = _jit(forward)(host_params, inputs)
     for name, a, b in zip(single._fields, sharded, single):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5, rtol=1e-5, err_msg=name)
+
+
+def test_the_walkway_head_pools_only_the_frames_that_exist():
+    config = dataclasses.replace(CFG, walkway_fields=6)
+    model = UrbanVLA(config)
+    abstract = jax.eval_shape(lambda rng: init_params(model, rng), jax.random.key(0))
+    params = _random_params(abstract, seed=3)
+    navigate = _jit(lambda p, x: model.apply({"params": p}, **x, method=UrbanVLA.navigate))
+    inputs = _inputs(seed=1, config=config)
+    inputs["frame_mask"][:, 0] = False                       # the oldest frame is before the start
+    out = navigate(params, inputs)
+    assert out.walkway.shape == (2, 6) and np.isfinite(np.asarray(out.walkway)).all()
+    other = {**inputs, "images": inputs["images"].copy()}
+    other["images"][:, 0] = 255 - other["images"][:, 0]     # what the masked frame holds changes nothing
+    np.testing.assert_allclose(navigate(params, other).walkway, out.walkway, atol=1e-7)
+    other["images"][:, 1] = 255 - other["images"][:, 1]     # the frame that exists does
+    assert np.abs(np.asarray(navigate(params, other).walkway) - np.asarray(out.walkway)).max() > 1e-5
+    assert MODEL.apply({"params": _random_params(jax.eval_shape(lambda r: init_params(MODEL, r), jax.random.key(0)))},
+                       **_inputs(), method=UrbanVLA.navigate).walkway is None

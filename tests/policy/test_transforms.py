@@ -8,6 +8,7 @@ import pytest
 from urbanvla_jax.data import episodes as E
 from urbanvla_jax.data import pipeline as P
 from urbanvla_jax.keys import IMAGE_TIME_KEY
+from urbanvla_jax.models import heads
 from urbanvla_jax.policy import transforms
 from urbanvla_jax.policy.runtime import RuntimePolicy
 from urbanvla_jax.policy.transforms import CameraHistory
@@ -176,7 +177,6 @@ def test_a_rejected_observation_leaves_the_camera_history_as_it_was(input_spec):
 
 
 def test_waypoint_scales_grow_with_time_as_the_models_do():
-    from urbanvla_jax.models import heads
     scales = transforms.waypoint_scales((12.0, 4.0, 1.9), 4)
     np.testing.assert_allclose(scales, [[3.0, 1.0, 0.475], [6.0, 2.0, 0.95], [9.0, 3.0, 1.425], [12.0, 4.0, 1.9]],
                                rtol=1e-6)

@@ -3,6 +3,7 @@ import math
 
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from urbanvla_jax.train import recipe, sft
 
@@ -94,3 +95,11 @@ def test_frozen_vision_encoders_cost_no_backward_pass(make_synthetic_data):
     saved = flops(jax.value_and_grad(loss), params) - flops(jax.value_and_grad(held), params)
     # Beyond the encoders' own backward pass, the projector's input gradient (~1 %) goes too.
     assert encoder_backward < saved < 1.05 * encoder_backward, (saved, encoder_backward)
+
+
+def test_walkway_mse_by_hand_counts_only_the_samples_with_scene_features():
+    prediction = jnp.array([[1.0, 2.0], [5.0, 5.0], [0.0, 0.0]])
+    target = jnp.array([[0.0, 0.0], [0.0, 0.0], [3.0, 4.0]])
+    mask = jnp.array([True, False, True])
+    assert float(sft.walkway_mse(prediction, target, mask)) == pytest.approx((1 + 4 + 9 + 16) / 4)
+    assert float(sft.walkway_mse(prediction, target, jnp.zeros(3, bool))) == 0.0

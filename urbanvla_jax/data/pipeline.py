@@ -18,6 +18,8 @@ deployed policy builds its inputs with, and its label:
   roadbook (R, 2) float32: the roadbook's egocentric waypoints, metres (R = horizon / step),
                           when `inputs.roadbook_token`
   scene (F,) float32: the step's stored scene features / inputs.scene_scale, when the spec has them
+  walkway (F,) float32 / walkway_mask () bool: with `walkway_targets`, the step's walkway fields
+                          (``walkway_target``), the auxiliary head's target
   trajectory (N, 3) float32: the expert's timed trajectory (egocentric poses 1..N decisions
                              ahead) / transforms.waypoint_scales
 The route of the roadbook is, with probability `htl_probability`, an HTL-lifted route of the
@@ -57,6 +59,8 @@ from urbanvla_jax.policy.transforms import (
 )
 from urbanvla_jax.route import htl
 from urbanvla_jax.route.roadbook import turns_from_corners
+from urbanvla_jax.sim import scene as scene_lib
+from urbanvla_jax.sim import walkway as walkway_lib
 from urbanvla_jax.text.tokenizer import Tokenizer
 
 MODES = ("sft", "iql")
@@ -75,6 +79,9 @@ class PipelineConfig:
       SFT pipeline yields {"navigation": batch, "videoqa": batch}.
     batch_size / videoqa_batch_size: global batch sizes (split evenly over JAX processes).
     videoqa_max_tokens: L of the VideoQA prompt+answer tokens.
+    walkway_targets: navigation samples carry their step's walkway fields as the auxiliary head's
+      target (``walkway`` (F,) float32 scaled by ``sim.scene.SCALE``, ``walkway_mask`` () bool: the
+      step has scene features; zeros and False where it has none).
     htl_probability: chance of an HTL-lifted route instead of the nav-app route.
     htl_routes: HTL routes lifted per episode (each once, seeded by `seed`, the episode and
       its number); a sample picks one of them at random.
@@ -94,6 +101,7 @@ class PipelineConfig:
     batch_size: int = 8
     videoqa_batch_size: int = 0
     videoqa_max_tokens: int = 48
+    walkway_targets: bool = False
     htl_probability: float = 0.5
     htl_routes: int = 4
     roadbook_shift_m: float = 0.0
@@ -269,6 +277,8 @@ class NavigationSampler:
             route_xy = self.shift_route(route_xy, rng)
             state, current = self._state(episode, step, route_xy, turns)
             out = {**state, "trajectory": (current.expert_trajectory / self.scale).astype(np.float32)}
+            if self.config.walkway_targets:
+                out.update(walkway_target(current.scene))
             if self.config.mode == "iql":
                 if step == last and not current.done:
                     return None
@@ -284,6 +294,16 @@ class NavigationSampler:
             self.skipped += 1
             logging.warning("skipping bad sample (episode %d step %d): %s", episode, step, err)
             return None
+
+
+def walkway_target(scene: np.ndarray | None) -> dict[str, np.ndarray]:
+    """The auxiliary walkway head's target of a step's scene features (None: the step has none):
+    ``walkway`` (F,) float32 scaled to O(1) and ``walkway_mask`` () bool."""
+    scale = scene_lib.SCALE[:walkway_lib.NUM_GEOMETRY]
+    if scene is None:
+        return {"walkway": np.zeros(len(scale), np.float32), "walkway_mask": np.bool_(False)}
+    return {"walkway": (np.asarray(scene, np.float32)[:len(scale)] / scale).astype(np.float32),
+            "walkway_mask": np.bool_(True)}
 
 
 class _Sample(grain.transforms.RandomMap):

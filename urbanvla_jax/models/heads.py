@@ -138,6 +138,28 @@ class ActionHead(nn.Module):
         return trajectory_mse(self(hidden_state), target, weights)
 
 
+class WalkwayHead(nn.Module):
+    """Auxiliary perception head (TransFuser-style): the mean of the visual tokens -> the walkway
+    fields (``sim.walkway.GEOMETRY_FIELDS``, normalised), trained beside the trajectory so that
+    the encoders learn where the walkway is from the frames themselves.
+
+    Attributes:
+      num_fields: F walkway fields predicted.
+      hidden: width of the hidden layers.
+    """
+
+    num_fields: int
+    hidden: int
+
+    @nn.compact
+    def __call__(self, visual: jax.Array, mask: jax.Array) -> jax.Array:
+        """(B, S, D) visual tokens and their (B, S) bool mask -> (B, F) normalised fields."""
+        weights = mask.astype(jnp.float32)[..., None]
+        pooled = jnp.sum(visual.astype(jnp.float32) * weights, 1) / jnp.maximum(jnp.sum(weights, 1), 1.0)
+        h = _dense(self.hidden, ("embed", "mlp"), "dense_0")(pooled)
+        return _MLPTail(self.hidden, self.num_fields, None, name="tail")(h)
+
+
 class _QNetwork(nn.Module):
     """One Q MLP on concat(value state, flattened trajectory), as a split first layer.
 

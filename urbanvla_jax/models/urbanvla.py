@@ -73,6 +73,8 @@ class UrbanVLAConfig:
         0 leaves the token out (the paper's text-only roadbook).
       roadbook_scale_m: metres per input unit of the roadbook token's MLP.
       scene_features: F of the scene token (the oracle-perception diagnostic); 0 leaves it out.
+      walkway_fields: F of the auxiliary walkway head on the visual tokens (``heads.WalkwayHead``);
+        0 leaves it out.
       text_prefix: token ids placed before the visual blocks (a chat format's opening, ``text.chat``).
     """
 
@@ -89,6 +91,7 @@ class UrbanVLAConfig:
     roadbook_waypoints: int = 0
     roadbook_scale_m: float = 10.0
     scene_features: int = 0
+    walkway_fields: int = 0
     text_prefix: tuple[int, ...] = ()
 
     def __post_init__(self):
@@ -116,8 +119,9 @@ class UrbanVLAConfig:
                      "value_head_hidden"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"UrbanVLAConfig.{name}: expected > 0, got {getattr(self, name)}")
-        if self.scene_features < 0:
-            raise ValueError(f"UrbanVLAConfig.scene_features: expected >= 0, got {self.scene_features}")
+        if self.scene_features < 0 or self.walkway_fields < 0:
+            raise ValueError(f"UrbanVLAConfig.scene_features / walkway_fields: expected >= 0, got "
+                             f"{self.scene_features} / {self.walkway_fields}")
         if self.roadbook_waypoints < 0 or self.roadbook_scale_m <= 0:
             raise ValueError(
                 "UrbanVLAConfig.roadbook_waypoints / roadbook_scale_m: expected >= 0 / > 0, got "
@@ -147,10 +151,12 @@ def _tuplify(value: Any) -> Any:
 
 
 class NavOutput(NamedTuple):
-    """trajectory (B, N, 3) float32 normalised; value_state (B, D) float32."""
+    """trajectory (B, N, 3) float32 normalised; value_state (B, D) float32; walkway (B, F)
+    float32 the auxiliary head's normalised walkway fields (None without the head)."""
 
     trajectory: jax.Array
     value_state: jax.Array
+    walkway: jax.Array | None = None
 
 
 class ValueOutput(NamedTuple):
@@ -316,7 +322,8 @@ class UrbanVLA(nn.Module):
 
     Parameter subtrees: ``visual`` (encoders, projector, indicators), ``llm`` (Qwen2),
     ``action_query`` (D,), ``action_head``, ``q_head``, ``v_head``, ``roadbook_token``
-    when ``config.roadbook_waypoints > 0`` and ``scene_token`` when ``config.scene_features > 0``. Initialise with
+    when ``config.roadbook_waypoints > 0``, ``scene_token`` when ``config.scene_features > 0`` and
+    ``walkway_head`` when ``config.walkway_fields > 0``. Initialise with
     ``init`` (``__call__`` touches every parameter).
     """
 
@@ -340,10 +347,13 @@ class UrbanVLA(nn.Module):
                                                 cfg.roadbook_scale_m)
         if cfg.scene_features:
             self.scene_token = RoadbookToken(cfg.llm.hidden_size, cfg.action_head_hidden, 1.0)
+        if cfg.walkway_fields:
+            self.walkway_head = heads.WalkwayHead(cfg.walkway_fields, cfg.action_head_hidden)
 
     def _sequence(self, inputs: dict, with_action: bool):
-        """Embeddings (B, S, D), key mask (B, S) bool, positions (B, S) int32, and the index of
-        the first instruction token (prefix + visual length).
+        """Embeddings (B, S, D), key mask (B, S) bool, positions (B, S) int32, the index of the
+        first instruction token (prefix + visual length), and the auxiliary walkway head's (B, F)
+        fields (None without the head).
 
         ``with_action``: the navigation sequence (roadbook token if configured, action token).
         """
@@ -367,14 +377,18 @@ class UrbanVLA(nn.Module):
         mask, positions = sequence_mask_and_positions(
             inputs["frame_mask"], inputs["camera_mask"], block_index, inputs["token_mask"], trailing, len(prefix)
         )
-        return embeds, mask, positions, len(prefix) + visual.shape[1]
+        walkway = None
+        if self.config.walkway_fields and with_action:
+            start = len(prefix)
+            walkway = self.walkway_head(visual, mask[:, start:start + visual.shape[1]])
+        return embeds, mask, positions, len(prefix) + visual.shape[1], walkway
 
     def _navigate(self, inputs: dict):
-        embeds, mask, positions, text_start = self._sequence(inputs, with_action=True)
+        embeds, mask, positions, text_start, walkway = self._sequence(inputs, with_action=True)
         out = self.llm(embeds, mask, positions, return_last_token_states=True)
         action_hidden = out.last_hidden_state[:, -1]
         value_state = out.last_token_states[self.config.value_layer].astype(jnp.float32)
-        nav = NavOutput(self.action_head(action_hidden), value_state)
+        nav = NavOutput(self.action_head(action_hidden), value_state, walkway)
         return nav, out.last_hidden_state, text_start
 
     def __call__(self, **inputs) -> UrbanVLAOutput:
@@ -394,7 +408,7 @@ class UrbanVLA(nn.Module):
 
         ``logits[:, l]`` is the next-token distribution after ``tokens[:, :l + 1]``.
         """
-        embeds, mask, positions, text_start = self._sequence(inputs, with_action=False)
+        embeds, mask, positions, text_start, _ = self._sequence(inputs, with_action=False)
         out = self.llm(embeds, mask, positions)
         return self.llm.logits(out.last_hidden_state[:, text_start:])
 

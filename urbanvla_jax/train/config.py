@@ -198,6 +198,7 @@ NUMBER_RANGES = (
     ("optimizer.clip_norm", 0.0, None, False, False),
     ("loss.beta", 0.0, None, True, False),
     ("loss.videoqa_ratio", 0.0, 1.0, True, False),
+    ("loss.walkway_aux", 0.0, None, True, False),
     ("loss.semantic", 0.0, None, True, False),
     ("loss.depth", 0.0, None, True, False),
     ("loss.geometry", 0.0, None, True, False),

@@ -14,6 +14,7 @@ from urbanvla_jax.policy.transforms import ROADBOOK_HORIZON_M, ROADBOOK_STEP_M, 
 from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import render as render_lib
 from urbanvla_jax.sim import scene as scene_lib
+from urbanvla_jax.sim import walkway as walkway_lib
 from urbanvla_jax.text import chat
 from urbanvla_jax.text.tokenizer import IM_END_TOKEN, IM_START_TOKEN, Tokenizer
 from urbanvla_jax.train import pretrained
@@ -54,14 +55,22 @@ def text_setup(config) -> tuple[Tokenizer, str]:
 
 def model_config(config, text: tuple[Tokenizer, str] | None = None) -> UrbanVLAConfig:
     """The model of a run ``config``: ``presets.from_config`` of its ``model`` section, with the
-    chat format's prefix (``text_setup``, or ``text`` when given) as its text prefix and, with
-    ``model.oracle_perception``, the scene token."""
+    chat format's prefix (``text_setup``, or ``text`` when given) as its text prefix, with
+    ``model.oracle_perception`` the scene token and with ``loss.walkway_aux`` > 0 the auxiliary
+    walkway head."""
     model = presets.from_config(config.model)
     if config.model.get("oracle_perception", False):     # absent in older runs' configs
         model = dataclasses.replace(model, scene_features=scene_lib.NUM_FEATURES)
+    if walkway_weight(config):
+        model = dataclasses.replace(model, walkway_fields=walkway_lib.NUM_GEOMETRY)
     tokenizer, chat_format = text or text_setup(config)
     prefix = chat.get(chat_format).prefix
     return dataclasses.replace(model, text_prefix=tuple(tokenizer.encode(prefix)) if prefix else ())
+
+
+def walkway_weight(config) -> float:
+    """The weight of the auxiliary walkway head's MSE in the SFT loss (0: no head)."""
+    return float(config.loss.get("walkway_aux", 0.0))     # absent in older runs' configs
 
 
 def tokens_per_sample(model: UrbanVLAConfig, max_tokens: int) -> int:
@@ -173,6 +182,7 @@ def pipeline_config(config, spec: InputSpec, navigation_datasets, videoqa_datase
         batch_size=navigation,
         videoqa_batch_size=videoqa,
         videoqa_max_tokens=d.videoqa_max_tokens,
+        walkway_targets=walkway_weight(config) > 0,
         htl_probability=d.htl_probability,
         roadbook_shift_m=d.get("roadbook_shift_m", 0.0),   # absent in older runs' configs
         tokenizer_json=tokenizer_json,

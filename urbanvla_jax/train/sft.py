@@ -67,18 +67,27 @@ def waypoint_errors(
     return jnp.mean(per_sample["ade_m"]), jnp.mean(per_sample["fde_m"])
 
 
+def walkway_mse(prediction: jax.Array, target: jax.Array, mask: jax.Array) -> jax.Array:
+    """Mean squared error (B, F) of the auxiliary walkway head over the samples of ``mask`` (B,)
+    bool (those whose step has scene features); 0 when none has."""
+    weights = mask.astype(jnp.float32)[:, None]
+    return jnp.sum(weights * (prediction - target) ** 2) / jnp.maximum(jnp.sum(weights) * target.shape[-1], 1.0)
+
+
 def sft_loss(
-    params, model: UrbanVLA, batch: dict, *, beta: float
+    params, model: UrbanVLA, batch: dict, *, beta: float, walkway_weight: float = 0.0
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """β · trajectory MSE + VideoQA CE, and per-term metrics.
+    """β · trajectory MSE + VideoQA CE (+ ``walkway_weight`` · the auxiliary walkway head's MSE,
+    when the model has the head), and per-term metrics.
 
     Returns ``(loss, metrics)`` with ``trajectory_mse``, ``videoqa_ce`` (0 without VideoQA),
-    ``ade_m`` / ``fde_m`` (average / final waypoint error, metres).
+    ``ade_m`` / ``fde_m`` (average / final waypoint error, metres) and, with the head,
+    ``walkway_mse``.
     """
     variables = {"params": params}
     nav = batch["navigation"]
-    prediction = model.apply(variables, **model_inputs(nav, navigation_keys(model.config)),
-                             method=UrbanVLA.navigate).trajectory
+    output = model.apply(variables, **model_inputs(nav, navigation_keys(model.config)), method=UrbanVLA.navigate)
+    prediction = output.trajectory
     mse = heads.trajectory_mse(prediction, nav["trajectory"])
     ade, fde = waypoint_errors(prediction, nav["trajectory"], model.config.trajectory_scale)
     ce = jnp.zeros((), jnp.float32)
@@ -87,7 +96,11 @@ def sft_loss(
         logits = model.apply(variables, **model_inputs(qa), method=UrbanVLA.videoqa)
         ce = answer_cross_entropy(logits, qa["tokens"], qa["loss_mask"])
     loss = beta * mse + ce
-    return loss, {"trajectory_mse": mse, "videoqa_ce": ce, "ade_m": ade, "fde_m": fde}
+    metrics = {"trajectory_mse": mse, "videoqa_ce": ce, "ade_m": ade, "fde_m": fde}
+    if output.walkway is not None:
+        metrics["walkway_mse"] = walkway_mse(output.walkway, nav["walkway"], nav["walkway_mask"])
+        loss = loss + walkway_weight * metrics["walkway_mse"]
+    return loss, metrics
 
 
 def make_sft_step(
@@ -95,6 +108,7 @@ def make_sft_step(
     tx: optax.GradientTransformation,
     *,
     beta: float,
+    walkway_weight: float = 0.0,
     schedule: Callable[[jax.Array], jax.Array] | None = None,
     freeze: Sequence[str] = (),
 ) -> Callable[[TrainState, dict], tuple[TrainState, dict]]:
@@ -109,7 +123,8 @@ def make_sft_step(
 
     def step(state: TrainState, batch: dict) -> tuple[TrainState, dict]:
         state, _ = state.next_rng()
-        loss_of = lambda params: sft_loss(optim.frozen_as_constants(params, freeze), model, batch, beta=beta)  # noqa: E731
+        loss_of = lambda params: sft_loss(optim.frozen_as_constants(params, freeze), model, batch,  # noqa: E731
+                                          beta=beta, walkway_weight=walkway_weight)
         (loss, metrics), grads = jax.value_and_grad(loss_of, has_aux=True)(state.params)
         learning_rate = schedule(state.step - state.skipped) if schedule is not None else jnp.zeros(())
         state, opt_metrics = optim.apply_gradients(state, grads, loss, tx)
@@ -165,8 +180,8 @@ def make_task(config, make_data: Callable[[], Any] | None = None, *, progress: b
     return loop.Task(
         init_params=lambda rng: init_params(model, rng),
         tx=tx,
-        step=make_sft_step(model, tx, beta=config.loss.beta, schedule=schedule,
-                           freeze=tuple(config.optimizer.freeze)),
+        step=make_sft_step(model, tx, beta=config.loss.beta, walkway_weight=recipe.walkway_weight(config),
+                           schedule=schedule, freeze=tuple(config.optimizer.freeze)),
         make_data=make_data,
         freeze=tuple(config.optimizer.freeze),
         tokens_per_sample=tokens,
