@@ -20,16 +20,18 @@ RAMP = np.arange(24, dtype=np.float32).reshape(8, 3)
 
 @contextlib.contextmanager
 def fake_server(metadata_delay_s: float = 0.0, reply_delay_s: float = 0.0, protocol: int = wire.PROTOCOL,
-                trajectory=RAMP):
+                trajectory=RAMP, trajectory_kind: str | None = "timed"):
     """(url, the requests it received): a server that waits ``metadata_delay_s`` before its metadata
     and ``reply_delay_s`` before each reply, answering every infer with ``trajectory`` (an (8, 3)
-    ramp)."""
+    ramp); its input spec says ``trajectory_kind`` (None: a spec without the field)."""
+    spec = {} if trajectory_kind is None else {"trajectory_kind": trajectory_kind}
     requests = []
 
     def handler(connection):
         time.sleep(metadata_delay_s)
         try:
-            connection.send(wire.pack({"type": "metadata", "protocol": protocol, "image_size": [48, 64]}))
+            connection.send(wire.pack({"type": "metadata", "protocol": protocol, "image_size": [48, 64],
+                                       "input_spec": spec}))
             for message in connection:
                 request = wire.unpack(message)
                 requests.append(request)
@@ -82,7 +84,8 @@ def test_a_call_that_fits_returns_and_connect_gives_the_metadata():
     with fake_server(metadata_delay_s=0.1, reply_delay_s=0.1) as (url, requests):
         robot = client_lib.PolicyClient(url, timeout_s=2.0)
         metadata = robot.connect()
-        assert metadata == {"type": "metadata", "protocol": wire.PROTOCOL, "image_size": [48, 64]}
+        assert metadata == {"type": "metadata", "protocol": wire.PROTOCOL, "image_size": [48, 64],
+                            "input_spec": {"trajectory_kind": "timed"}}
         assert robot.connect() is metadata                          # connected: no second handshake
         np.testing.assert_array_equal(robot.infer(_observation()), np.arange(24).reshape(8, 3))
         assert requests[0]["protocol"] == wire.PROTOCOL and 0 < requests[0]["timeout_ms"] <= 2000.0
@@ -105,6 +108,16 @@ def test_a_server_of_another_protocol_version_is_a_protocol_error():
         with pytest.raises(client_lib.ProtocolError, match="server speaks protocol 1, this client protocol 2"):
             robot.connect()
         assert issubclass(client_lib.ProtocolError, ConnectionError) and requests == []
+        robot.close()
+
+
+@pytest.mark.parametrize("kind", [None, "arc"])
+def test_a_server_whose_trajectories_are_not_timed_is_refused_before_any_request(kind):
+    with fake_server(trajectory_kind=kind) as (url, requests):
+        robot = client_lib.PolicyClient(url, timeout_s=2.0)
+        with pytest.raises(client_lib.RefusedError, match=f"trajectories of kind {kind!r}.*trajectory_kind"):
+            robot.connect()
+        assert requests == []
         robot.close()
 
 

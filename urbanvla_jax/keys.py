@@ -23,4 +23,7 @@ OPTIONAL_OBSERVATION_KEYS = (TURNS_KEY, IMAGE_TIME_KEY)
 OBSERVATION_NDIM = {"images": 4, "gnss_pose": 1, "nav_route": 2, "nav_route_len": 0, TURNS_KEY: 2, IMAGE_TIME_KEY: 0}
 INPUT_KEYS = ("images", "frame_mask", "frame_time", "azimuth", "camera_mask", "tokens", "token_mask")
 ROADBOOK_KEY = "roadbook"
+# What a policy's trajectory means (its input spec's ``trajectory_kind``): waypoint i is the pose
+# i decisions ahead, executed by the tracking controller (``sim.env.track_motion``).
+TRAJECTORY_KIND = "timed"
 SCENE_KEY = "scene"

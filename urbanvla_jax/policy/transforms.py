@@ -27,13 +27,19 @@ from typing import Any
 import cv2
 import numpy as np
 
-from urbanvla_jax.keys import IMAGE_TIME_KEY, INPUT_KEYS, OBSERVATION_KEYS, ROADBOOK_KEY, SCENE_KEY, TURNS_KEY
+from urbanvla_jax.keys import (
+    IMAGE_TIME_KEY,
+    INPUT_KEYS,
+    OBSERVATION_KEYS,
+    ROADBOOK_KEY,
+    SCENE_KEY,
+    TRAJECTORY_KIND,
+    TURNS_KEY,
+)
 from urbanvla_jax.route.roadbook import Turn, make_roadbook
 from urbanvla_jax.text import chat
 from urbanvla_jax.text.tokenizer import Tokenizer
 
-# Waypoint i of a trajectory is the pose i decisions ahead (``sim.env``).
-TRAJECTORY_KIND = "timed"
 # Mid-grey, what a policy with ``InputSpec.grey_cameras`` sees.
 GREY = 128
 # The paper's roadbook: R = 20 egocentric waypoints every 2 m over the next 40 m of the route.

@@ -28,7 +28,14 @@ import numpy as np
 from websockets.exceptions import InvalidStatus, WebSocketException
 from websockets.sync.client import ClientConnection, connect
 
-from urbanvla_jax.keys import IMAGE_TIME_KEY, OBSERVATION_KEYS, OBSERVATION_NDIM, OPTIONAL_OBSERVATION_KEYS, TURNS_KEY
+from urbanvla_jax.keys import (
+    IMAGE_TIME_KEY,
+    OBSERVATION_KEYS,
+    OBSERVATION_NDIM,
+    OPTIONAL_OBSERVATION_KEYS,
+    TRAJECTORY_KIND,
+    TURNS_KEY,
+)
 from urbanvla_jax.serving import wire
 from urbanvla_jax.serving.wire import PROTOCOL
 
@@ -181,6 +188,12 @@ class PolicyClient:
             self._failed()
             raise ProtocolError(f"{self.url}: the server speaks protocol {metadata.get('protocol')!r}, this client "
                                 f"protocol {PROTOCOL} (install the same urbanvla_jax version on both sides)")
+        kind = (metadata.get("input_spec") or {}).get("trajectory_kind")
+        if kind != TRAJECTORY_KIND:
+            self._failed()
+            raise RefusedError(f"{self.url}: the server's policy gives trajectories of kind {kind!r} "
+                               f"(input_spec.trajectory_kind), this client executes {TRAJECTORY_KIND!r} ones "
+                               "(waypoint i the pose i decisions ahead)")
         self._connection, self.metadata, self._failures = connection, metadata, 0
         return connection
 

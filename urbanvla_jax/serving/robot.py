@@ -47,7 +47,7 @@ import jax
 import numpy as np
 
 from urbanvla_jax.data import episodes as E
-from urbanvla_jax.policy.transforms import TRAJECTORY_KIND, resize_images, turn_rows
+from urbanvla_jax.policy.transforms import resize_images, turn_rows
 from urbanvla_jax.route import geo
 from urbanvla_jax.serving import actuators as actuators_lib
 from urbanvla_jax.serving import recording, safety
@@ -206,12 +206,7 @@ class Driver:
         return None
 
     def _model_problem(self, metadata: dict) -> str | None:
-        """Why the server's metadata may not be driven on: trajectories that are not timed (a policy
-        trained on one-decision arcs would be misread), or another model than at the start."""
-        kind = (metadata.get("input_spec") or {}).get("trajectory_kind")
-        if kind != TRAJECTORY_KIND:
-            return (f"server: its policy's trajectories are not {TRAJECTORY_KIND!r} (input_spec.trajectory_kind "
-                    f"{kind!r}); this loop executes waypoint 1 as the pose one decision ahead")
+        """Why the server's metadata may not be driven on: another model than at the start."""
         model = {k: metadata.get(k) for k in ("policy", "model", "input_spec")}
         if self.model is None:
             self.model = model

@@ -50,8 +50,6 @@ TASKS = ("pointnav", "socialnav")
 # cached under it); 2: arrival at arrival_completion of the route; 3: timed trajectories
 # executed by `track_motion`.
 SIM_VERSION = 3
-# Waypoint i of a timed trajectory is the pose i decisions ahead (seconds: i / decision_hz).
-TRAJECTORY_KIND = "timed"
 ROUTE_NOISES = ("sim", "app")
 SPLITS = tuple(world_lib.SPLITS) + ("c_turn",)
 CONTACT_KINDS = ("object", "pedestrian", "building", "road")
