@@ -195,14 +195,15 @@ def _trimmed(route: np.ndarray, length: int | None = None) -> np.ndarray:
 
 
 def rollout_group(config: CollectConfig, indices: list[int], on_step=None, *,
-                  privileged: bool = False) -> list[dict]:
+                  privileged: bool = False, labelled: bool = True) -> list[dict]:
     """Simulate the episodes `indices` (one batch group, ``sim.rollout.run`` with
     ``behaviour_policy``) and return, per episode, its steps, routes and meta. Each step's label is
     the expert's continuation from it (``timed_labels``, ``expert.continuation``) and its
     ``scene`` the privileged scene features (``sim.scene``). on_step(n) is called after every
     decision with the number of episode steps it recorded (progress reporting).
     privileged=True adds "pedestrians": per step (ped_xy (P, 2), ped_valid (P,)) and "world"
-    (the episode's world.World as numpy), for questions about the scene."""
+    (the episode's world.World as numpy), for questions about the scene. labelled=False skips the
+    branches (every step's label is then its recorded future), for uses that read no labels."""
     group = list(indices) + [indices[0]] * (config.batch_size - len(indices))   # fixed batch shape
     seeds = [config.episode_seed(i) for i in group]
     policy = behaviour_policy(config)
@@ -213,7 +214,8 @@ def rollout_group(config: CollectConfig, indices: list[int], on_step=None, *,
 
     def branch(rollout: rollout_lib.Rollout) -> None:
         limit = min(rollout.horizon, config.max_steps) if config.max_steps else rollout.horizon
-        if branches_needed(config, rollout.t, min(limit, int(np.min(np.asarray(rollout.params.time_limit))))):
+        limit = min(limit, int(np.min(np.asarray(rollout.params.time_limit))))
+        if labelled and branches_needed(config, rollout.t, limit):
             poses = expert.continuations(rollout.params, rollout.state)
             for b in np.flatnonzero(~rollout.ended):
                 branches[b][rollout.t] = poses[b]

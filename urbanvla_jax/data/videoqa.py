@@ -261,7 +261,7 @@ def generate_sim_videoqa(config: collect.CollectConfig, *, num_frames: int = 4, 
     the privileged state at the newest frame; balanced per category when `balanced`."""
     examples = []
     for group in collect.groups(config):
-        for episode in collect.rollout_group(config, group, privileged=True):
+        for episode in collect.rollout_group(config, group, privileged=True, labelled=False):
             reference = episode["routes"][E.route_id(episode["index"], "reference")]
             steps = episode["steps"]
             for t in range(num_frames - 1, len(steps), every):
