@@ -8,7 +8,7 @@ Held-out datasets are collected once into the dataset cache, on worlds of the he
 (task, split, behaviour policy), ``--episodes`` episodes of collection seed ``--collect-seed`` (episode
 seeds ``100,000 * collect_seed ..``: 1 and up give seeds above 10,000, for reported numbers; 0 gives
 development seeds, for choosing a recipe) on nav-app
-routes, every step labelled with the expert's plan, so that the perturbed and drifting behaviours
+routes, every step labelled with the expert's timed trajectory, so that the perturbed and drifting behaviours
 give recovery states. For each run it prints, on the same samples (nav-app routes as recorded, no
 HTL), the normalised trajectory MSE, the average and final waypoint errors (m) and the lateral
 error at the last waypoint (m), and the same with mid-grey camera frames (what the cameras carry)

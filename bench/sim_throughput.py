@@ -29,8 +29,8 @@ def tiled_params(config: env.EnvConfig, batch: int, distinct: int):
 
 
 def decisions_per_second(params, batch: int, seconds: float) -> float:
-    trajectory = jnp.tile(jnp.stack([jnp.linspace(0.2, 1.6, 8), jnp.zeros(8), jnp.zeros(8)], -1),
-                          (batch, 1, 1))
+    trajectory = jnp.tile(jnp.stack([1.5 * jnp.arange(1, 9), jnp.zeros(8), jnp.zeros(8)], -1),
+                          (batch, 1, 1))                                  # 1.5 m a decision, straight
     state, obs = env.batch_reset(params, jax.random.split(jax.random.key(0), batch))
     state, obs, *_ = env.batch_step(params, state, trajectory)     # compile
     jax.block_until_ready(obs.images)

@@ -24,19 +24,21 @@ def _padded_route(points, length=16):
 def test_route_follower_pure_pursuit_by_hand():
     route, n = _padded_route([[0.0, 0.0], [50.0, 0.0], [100.0, 0.0]])
     # Pose 1 m left of the route at s = 10: carrot (13, 0) is (3, -1) in the ego frame,
-    # curvature 2 y / d^2 = -0.2; 8 waypoints on that arc up to 1.5 m.
-    traj = follow(jnp.array([10.0, 1.0, 0.0]), route, n)
-    u = 1.5 * np.arange(1, 9) / 8
-    k = -0.2
-    expected = np.stack([np.sin(k * u) / k, (1 - np.cos(k * u)) / k, k * u], -1)
-    np.testing.assert_allclose(traj, expected, atol=1e-5)
+    # curvature 2 y / d^2 = -0.2; 1.5 m of that arc in the next decision, then straight on.
+    traj = np.asarray(follow(jnp.array([10.0, 1.0, 0.0]), route, n))
+    k, theta = -0.2, -0.2 * 1.5
+    first = np.array([np.sin(theta) / k, (1 - np.cos(theta)) / k])
+    np.testing.assert_allclose(traj[0], [*first, theta], atol=1e-5)
+    later = first + 1.5 * np.arange(8)[:, None] * np.array([np.cos(theta), np.sin(theta)])
+    np.testing.assert_allclose(traj[:, :2], later, atol=1e-4)
+    np.testing.assert_allclose(traj[:, 2], theta, atol=1e-6)
 
 
 def test_route_follower_stops_at_the_route_end_and_handles_heading():
     route, n = _padded_route([[0.0, 0.0], [0.0, 20.0]])
-    # Facing north at 0.6 m before the end: the path shrinks to the remaining 0.6 m.
+    # Facing north at 0.6 m before the end: the next decision drives the remaining 0.6 m.
     traj = np.asarray(follow(jnp.array([0.0, 19.4, np.pi / 2]), route, n))
-    np.testing.assert_allclose(traj[-1], [0.6, 0.0, 0.0], atol=1e-4)
+    np.testing.assert_allclose(traj[0], [0.6, 0.0, 0.0], atol=1e-4)
 
 
 def test_format_row_uses_spl_for_pointnav_and_sns_for_socialnav():

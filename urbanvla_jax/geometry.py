@@ -19,6 +19,10 @@ import numpy as np
 # _CHUNK * M * 2 bytes per temporary array for long polylines.
 _CHUNK = 256
 
+# Sharpest arc (1/m) the tracking controller drives (``sim.env.track_motion``; the robot side's
+# ``serving.safety.clip_trajectory`` follows the same arc): the expert's sharpest, 0.83 m radius.
+MAX_CURVATURE = 1.2
+
 
 def wrap_angle(angle) -> np.ndarray:
     """Wraps angles to (-pi, pi].

@@ -100,11 +100,12 @@ def test_drifting_expert_hands_the_wheel_to_the_route_follower(tmp_path):
         steps = list(ds.iter_episode(e))
         nav = ds.route(steps[0].nav_route_id)
         # From the second decision on the blind follower drives (drift_prob 1, drifts never end):
-        # its executed trajectory is pure pursuit of the nav-app route, the label the expert's way on.
-        for step in steps[1:]:
+        # what it drove in each decision is pure pursuit of the nav-app route, the label the expert's way on.
+        for step, after in zip(steps[1:], steps[2:]):
             want = np.asarray(route_follower.route_follower_trajectory(
                 step.gnss_pose, np.asarray(nav, np.float32), len(nav)))
-            np.testing.assert_allclose(step.action, want, atol=1e-4)
+            np.testing.assert_allclose(step.action[0], want[0], atol=1e-4)
+            np.testing.assert_allclose(_ego(after.pose, step.pose), want[0, :2], atol=1e-4)
         assert any(not np.allclose(s.action, s.expert_trajectory, atol=1e-3) for s in steps[1:])
 
 

@@ -123,8 +123,9 @@ def test_every_head_param_has_logical_axes(inputs):
 
 
 def test_normalize_denormalize_closed_form():
+    # The scale is the last waypoint's; waypoint 1 of 2 is divided by half of it.
     scale = (4.0, 2.0, np.pi)
     traj = np.array([[[2.0, -1.0, np.pi / 2], [4.0, 0.5, -np.pi]]], np.float32)
     normed = heads.normalize(traj, scale)
-    np.testing.assert_allclose(normed, [[[0.5, -0.5, 0.5], [1.0, 0.25, -1.0]]], rtol=1e-6)
+    np.testing.assert_allclose(normed, [[[1.0, -1.0, 1.0], [1.0, 0.25, -1.0]]], rtol=1e-6)
     np.testing.assert_allclose(heads.denormalize(normed, scale), traj, rtol=1e-6)

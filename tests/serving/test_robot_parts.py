@@ -5,6 +5,7 @@ import math
 import threading
 import time
 
+import jax.numpy as jnp
 import numpy as np
 import pymap3d
 import pynmea2
@@ -16,6 +17,7 @@ from urbanvla_jax.route import geo
 from urbanvla_jax.serving import actuators, recording, safety
 from urbanvla_jax.serving.recording import Decision, Recorder
 from urbanvla_jax.serving.sensors import NmeaGnss, Reading
+from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.text.tokenizer import Tokenizer
 
 ORIGIN = (48.1372, 11.5756, 520.0)
@@ -50,14 +52,21 @@ def test_a_trajectory_that_must_not_be_executed_is_named():
     assert safety.trajectory_problem(slightly_back, 8) is None
 
 
-def test_clip_trajectory_by_hand():
-    # Waypoint 1 at (3, 4), 5 m away in one decision: brought back to 1.5 m along its ray (0.9, 1.2);
-    # where the robot is to be later is not the next decision's motion, and stays.
-    trajectory = np.array([[3.0, 4.0, 0.5], [4.0, 6.0, 1.0], [5.0, 8.0, 1.2]])
-    np.testing.assert_allclose(safety.clip_trajectory(trajectory, 1.5),
-                               [[0.9, 1.2, 0.5], [4.0, 6.0, 1.0], [5.0, 8.0, 1.2]], atol=1e-6)
+def test_clip_trajectory_follows_the_controllers_arc():
+    # Waypoint 1 at (2, 1): the controller's arc has curvature 2 y / d^2 = 0.4 and reaches it after
+    # atan2(0.8, 0.6) / 0.4 = 2.318 m; cut at 1.5 m it ends at theta = 0.6 on that arc, facing along
+    # it. Where the robot is to be later is not the next decision's motion, and stays.
+    trajectory = np.array([[2.0, 1.0, 0.9], [4.0, 6.0, 1.0], [5.0, 8.0, 1.2]])
+    cut = safety.clip_trajectory(trajectory, 1.5)
+    np.testing.assert_allclose(cut[0], [np.sin(0.6) / 0.4, (1 - np.cos(0.6)) / 0.4, 0.6], atol=1e-6)
+    np.testing.assert_allclose(cut[1:], trajectory[1:], atol=1e-6)
+    # The simulator's controller drives the same motion for both.
+    drive = lambda t: np.asarray(env_lib.track_motion(jnp.asarray(t, jnp.float32), 1.5, 5))[-1]  # noqa: E731
+    np.testing.assert_allclose(drive(cut), drive(trajectory), atol=1e-5)
     short = np.array([[0.5, 0.0, 0.0], [1.0, 0.0, 0.0]])
     np.testing.assert_allclose(safety.clip_trajectory(short, 1.5), short)
+    spin = np.array([[0.0, 0.01, 1.0], [0.0, 0.0, 1.0]])
+    np.testing.assert_allclose(safety.clip_trajectory(spin, 1.5), spin)
 
 
 def test_a_stall_skips_the_missed_ticks_instead_of_bursting():

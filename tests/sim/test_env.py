@@ -94,6 +94,16 @@ def test_the_tracking_controller_drives_to_waypoint_one(first, pose):
     np.testing.assert_allclose(state.pose, pose, atol=1e-4)
 
 
+def test_a_waypoint_just_beside_the_robot_is_no_u_turn():
+    # Waypoint 1 6 cm to the left asks for a half circle of 3 cm radius; the controller drives at
+    # most the expert's sharpest arc (curvature 1.2 / m) towards it instead: a few cm, a small turn.
+    poses = np.asarray(env.track_motion(jnp.asarray([[0.001, 0.06, 0.0]]), 1.5, 5))
+    assert abs(poses[-1, 2]) < 0.1 and np.hypot(*poses[-1, :2]) < 0.1
+    # The expert's sharpest arc itself is driven exactly.
+    sharp = np.asarray(env.timed_arc(1.2, 1.5, 8))
+    np.testing.assert_allclose(np.asarray(env.track_motion(jnp.asarray(sharp), 1.5, 5))[-1], sharp[0], atol=1e-5)
+
+
 def test_a_timed_arc_drives_its_arc_then_goes_straight():
     arc = np.asarray(env.timed_arc(0.5, 1.2, 4))
     theta = 0.6

@@ -49,7 +49,7 @@ def test_model_config_applies_scale_and_dtype_overrides():
     from urbanvla_jax.train import config as config_lib
 
     small = config_lib.load_config("sft.py:small")
-    assert recipe.model_config(small).trajectory_scale == (1.5, 0.4, 0.85)
+    assert recipe.model_config(small).trajectory_scale == (12.0, 4.0, 1.9)
     config_lib.apply_overrides(small, [("model.dtype", "bfloat16")])
     model = recipe.model_config(small)
     assert model.llm.dtype == model.vision.dinov2.dtype == model.vision.siglip.dtype == "bfloat16"

@@ -67,8 +67,8 @@ class CollectConfig:
     """What to collect.
 
     perturb_prob: fraction of noisy_expert decisions that are perturbed; perturb_lateral_m /
-    perturb_yaw_rad: std of the swerve (lateral offset reached at the trajectory's end, metres)
-    and of the heading error (radians) of a perturbed decision.
+    perturb_yaw_rad: std of the swerve (lateral offset of waypoint 1, the executed one, metres)
+    and of the heading error (radians) of a perturbed decision (``expert.perturb_plan``).
     drift_prob: chance per expert decision of a drifting_expert episode to start a drift (the
     route follower drives); drift_steps: mean length of a drift, decisions (geometric); a drift
     also ends once the agent is drift_max_m from the reference route (inside the 5 m corridor,
@@ -198,8 +198,9 @@ def rollout_group(config: CollectConfig, indices: list[int], on_step=None, *,
                   privileged: bool = False, labelled: bool = True) -> list[dict]:
     """Simulate the episodes `indices` (one batch group, ``sim.rollout.run`` with
     ``behaviour_policy``) and return, per episode, its steps, routes and meta. Each step's label is
-    the expert's continuation from it (``timed_labels``, ``expert.continuation``) and its
-    ``scene`` the privileged scene features (``sim.scene``). on_step(n) is called after every
+    the expert's continuation from it (``timed_labels``, ``expert.continuation``), its action the
+    timed trajectory the behaviour drove (its recorded poses 1..N decisions on: what was executed,
+    for RFT) and its ``scene`` the privileged scene features (``sim.scene``). on_step(n) is called after every
     decision with the number of episode steps it recorded (progress reporting).
     privileged=True adds "pedestrians": per step (ped_xy (P, 2), ped_valid (P,)) and "world"
     (the episode's world.World as numpy), for questions about the scene. labelled=False skips the
@@ -245,10 +246,11 @@ def rollout_group(config: CollectConfig, indices: list[int], on_step=None, *,
         reference = _trimmed(p.reference_route[b])
         poses = np.stack([s.pose for s in steps[b]] + [final_pose[b]]).astype(np.float64)
         labels = timed_labels(poses, branches[b], config.num_waypoints)
+        executed = timed_labels(poses, {}, config.num_waypoints)
         ped_xy, ped_velocity, ped_valid = (np.stack(x) for x in zip(*peds[b]))
         scene = scene_lib.scene_features(world, walkway_lib.ReferenceRoute.create(reference), poses[:-1],
                                          ped_xy, ped_velocity, ped_valid)
-        episode_steps = [dataclasses.replace(s, expert_trajectory=labels[t], scene=scene[t])
+        episode_steps = [dataclasses.replace(s, action=executed[t], expert_trajectory=labels[t], scene=scene[t])
                          for t, s in enumerate(steps[b])]
         meta = {"seed": outcome["seed"], "task": config.task, "split": config.split, "policy": config.policy,
                 "steps": outcome["steps"], "reached_goal": outcome["reached_goal"],
@@ -291,7 +293,10 @@ NOT_CONTENT = ("out", "workers", "episodes")
 
 
 def _settings(config: CollectConfig) -> dict:
-    return {k: v for k, v in dataclasses.asdict(config).items() if k not in NOT_CONTENT}
+    """What shapes a collection's content: the config's fields (but ``NOT_CONTENT``), the
+    simulator's version and the dataset schema."""
+    return {**{k: v for k, v in dataclasses.asdict(config).items() if k not in NOT_CONTENT},
+            "sim_version": env_lib.SIM_VERSION, "schema_version": E.SCHEMA_VERSION}
 
 
 def claim(config: CollectConfig, *, overwrite: bool = False, keyed: bool = False) -> None:

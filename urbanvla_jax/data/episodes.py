@@ -726,7 +726,7 @@ def _check_step(step: StepRecord, info: DatasetInfo, known_routes) -> str | None
               ("expert_trajectory", step.expert_trajectory, (info.num_waypoints, 3))]
     if step.gnss_pose is not None:
         checks.append(("gnss_pose", step.gnss_pose, (3,)))
-    if step.scene is not None:
+    if step.scene is not None:                    # a flat vector of finite numbers (sim.scene's layout)
         checks.append(("scene", step.scene, (np.size(step.scene),)))
     for name, value, shape in checks:
         if np.shape(value) != shape:
@@ -784,7 +784,8 @@ def validate(root: str, *, skip_bad: bool = False) -> ValidationReport:
 
 
 def compute_statistics(ds: Dataset) -> dict:
-    """Dataset statistics: trajectory scales (per-dimension 99th percentile of |expert_trajectory|),
+    """Dataset statistics: trajectory scales (per-dimension 99th percentile of |expert_trajectory| at
+    its last waypoint, the scale ``models.heads.waypoint_scales`` grows to),
     episode lengths, reward-term rates. Reads every record's numeric fields (not the images)."""
     trajectories, lengths = [], []
     completion, collision, deviation = [], [], []
@@ -797,7 +798,7 @@ def compute_statistics(ds: Dataset) -> dict:
             deviation.append(step.reward_terms.deviation)
     if not trajectories:
         return {"num_steps": 0}
-    traj = np.abs(np.stack(trajectories).reshape(-1, 3))
+    traj = np.abs(np.stack(trajectories)[:, -1])
     scale = np.maximum(np.percentile(traj, 99, axis=0), 1e-3)
     return {"num_steps": len(completion), "trajectory_scale": [float(v) for v in scale],
             "episode_length_mean": float(np.mean(lengths)), "episode_length_max": int(np.max(lengths)),

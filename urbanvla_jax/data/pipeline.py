@@ -168,6 +168,9 @@ class NavigationSampler:
         if info.num_waypoints != spec.num_waypoints:
             raise ValueError(f"num_waypoints: dataset {dataset.root} stores {info.num_waypoints}, "
                              f"config wants {spec.num_waypoints}")
+        if abs(info.decision_dt_s - spec.decision_dt_s) > 1e-9:
+            raise ValueError(f"decision_dt_s: dataset {dataset.root} steps {info.decision_dt_s} s apart, the policy's "
+                             f"timed trajectories {spec.decision_dt_s} s (its labels would mean other times)")
         if len(info.cameras) > spec.num_cameras:
             raise ValueError(f"num_cameras: dataset {dataset.root} has {len(info.cameras)} cameras, "
                              f"config allows {spec.num_cameras}")

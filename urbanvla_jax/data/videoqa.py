@@ -29,6 +29,8 @@ from urbanvla_jax.route import corners as corners_lib
 from urbanvla_jax.text import chat
 
 KIND = "videoqa"
+# The VideoQA dataset layout (its own: the episodes' schema covers trajectories, which it has none of).
+SCHEMA_VERSION = 1
 EXAMPLES = "examples.array_record"
 _IMAGE_PLACEHOLDER = re.compile(r"\s*<(image|video)>\s*")
 
@@ -373,7 +375,7 @@ def write_videoqa(root: str, examples: Sequence[VideoQAExample], *, source: str,
     try:
         E.atomic_write_records(os.path.join(staging, EXAMPLES), (_encode(ex) for ex in examples))
         shapes = sorted({tuple(np.shape(ex.frames)[1:3]) for ex in examples})
-        manifest = {"schema_version": E.SCHEMA_VERSION, "kind": KIND, "complete": True, "source": source,
+        manifest = {"schema_version": SCHEMA_VERSION, "kind": KIND, "complete": True, "source": source,
                     "num_examples": len(examples), "image_sizes": [list(s) for s in shapes],
                     "max_frames": max((len(ex.frames) for ex in examples), default=0),
                     "answer_distribution": answer_distribution(examples), "attributes": dict(attributes or {})}
@@ -395,8 +397,8 @@ class VideoQADataset:
         if not os.path.exists(path):
             raise E.DatasetError(path, None, "manifest is missing: not a VideoQA dataset, or an incomplete one")
         self.manifest = E.load_json(path, "manifest")
-        if self.manifest.get("kind") != KIND or self.manifest.get("schema_version") != E.SCHEMA_VERSION:
-            raise E.DatasetError(path, None, f"expected kind {KIND!r} schema {E.SCHEMA_VERSION}, got kind "
+        if self.manifest.get("kind") != KIND or self.manifest.get("schema_version") != SCHEMA_VERSION:
+            raise E.DatasetError(path, None, f"expected kind {KIND!r} schema {SCHEMA_VERSION}, got kind "
                                  f"{self.manifest.get('kind')!r} schema {self.manifest.get('schema_version')!r}")
         self._reader = None
 

@@ -1,9 +1,10 @@
 """Output heads on the decoder's hidden states: action (trajectory), twin Q and V (IQL).
 
 The action head reads the hidden state at the action token and predicts the
-future trajectory, ``N`` egocentric waypoints ``(x, y, yaw)`` (x forward, y left,
-metres; yaw counter-clockwise, radians), each dimension divided by a fixed
-per-dimension scale stored in the model config (``normalize`` / ``denormalize``).
+future timed trajectory, ``N`` egocentric waypoints ``(x, y, yaw)`` (x forward, y left,
+metres; yaw counter-clockwise, radians; waypoint i the pose i decisions ahead), each
+divided by its own scale: waypoint i's is i / N of the per-dimension scale stored in the
+model config (``waypoint_scales``, ``normalize`` / ``denormalize``).
 The Q and V heads read the *value state* (hidden state of the last token after a
 chosen decoder layer) and, for Q, the flattened normalised trajectory.
 

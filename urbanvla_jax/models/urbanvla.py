@@ -65,8 +65,8 @@ class UrbanVLAConfig:
       num_cameras: most cameras C per frame.
       value_layer: decoder layer whose output at the last token is the value state,
         in HF hidden-state indexing (1 .. num_layers; num_layers = final-normed).
-      trajectory_scale: (3,) per-dimension scales (x m, y m, yaw rad) of normalised
-        trajectories.
+      trajectory_scale: (3,) per-dimension scales (x m, y m, yaw rad) of the normalised
+        trajectory's last waypoint (waypoint i's are i / N of them, ``heads.waypoint_scales``).
       action_head_hidden: hidden width of the action MLP.
       value_head_hidden: hidden width of the Q and V MLPs.
       roadbook_waypoints: R of the numeric roadbook token (``models.roadbook_token``);

@@ -92,6 +92,9 @@ def export_bundle(out: str | Path, record: PolicyRecord, params, *, batch: int =
     ``source``: where the params came from (workdir, step), recorded in the manifest.
     """
     check_options(batch, dtype, platforms)
+    if record.inputs.scene_features:
+        raise ValueError("record: an oracle-perception policy (it reads the simulator's privileged scene) is not "
+                         "exported; evaluate it with checkpoint:RUN in the simulator")
     out = Path(out).expanduser().resolve()
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ValueError(f"out: {out} exists and is not an empty directory; choose a new one")

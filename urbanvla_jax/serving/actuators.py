@@ -37,8 +37,10 @@ log = logging.getLogger(__name__)
 
 class Actuator(Protocol):
     def command(self, trajectory: np.ndarray, valid_for_s: float) -> None:
-        """Execute (N, 3) egocentric waypoints (x, y metres, yaw radians), already checked and
-        clipped, for at most ``valid_for_s`` seconds; then stand still unless commanded again."""
+        """Execute an (N, 3) egocentric timed trajectory (x, y metres, yaw radians; waypoint i the
+        pose i decisions ahead), already checked and clipped: reach waypoint 1 by the end of the
+        decision (``sim.env.track_motion`` is the simulator's way; later waypoints say where the
+        robot is headed), for at most ``valid_for_s`` seconds; then stand still unless commanded again."""
 
     def stop(self, reason: str) -> None:
         """Stand still (brakes on) now."""

@@ -135,7 +135,8 @@ class Driver:
       client: the server's client (``connect`` gives its metadata: image size, waypoints).
       actuator: what executes commands (``serving.actuators.Actuator``).
       period_s: the decision period; frames, fixes and replies older than it are refused.
-      max_step_m: trajectories are cut to this path length.
+      max_step_m: waypoint 1 of each trajectory (the next decision's motion) is brought back to this
+        arc length (``safety.clip_trajectory``).
       command_margin_s: a command stays valid for ``period_s`` plus this.
       limits: what a trajectory may hold (``safety.TrajectoryLimits``).
       dry_run: print the commands (``log``) and execute none.
@@ -586,7 +587,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--command-margin-s", type=float, default=0.25,
                    help="a command expires one decision plus this many seconds after it is sent")
     p.add_argument("--max-step-m", type=float, default=env_lib.EnvConfig().max_step_m,
-                   help="trajectories are cut to this path length, metres")
+                   help="the next decision's motion (to waypoint 1) is cut to this arc length, metres")
     p.add_argument("--max-backward-m", type=float, default=safety.TrajectoryLimits.max_backward_m,
                    help="refuse a trajectory with a waypoint further behind the robot than this, metres")
     p.add_argument("--max-reach-m", type=float, default=safety.TrajectoryLimits.max_reach_m,

@@ -9,6 +9,8 @@ import math
 
 import numpy as np
 
+from urbanvla_jax import geometry
+
 
 @dataclasses.dataclass(frozen=True)
 class TrajectoryLimits:
@@ -47,12 +49,19 @@ def trajectory_problem(trajectory, num_waypoints: int, limits: TrajectoryLimits 
 def clip_trajectory(trajectory: np.ndarray, max_step_m: float) -> np.ndarray:
     """(N, 3) egocentric timed trajectory whose next decision's motion is at most ``max_step_m``
     metres: waypoint 1 (where the robot is to be one decision from now, the part the tracking
-    controller executes, ``sim.env.track_motion``) moves back towards the robot to that distance,
-    its yaw kept; later waypoints (where it is to be afterwards) are as they were."""
+    controller executes, ``sim.env.track_motion``) moves back along the controller's arc to that
+    arc length, facing along it; later waypoints (where it is to be afterwards) are as they were."""
     out = np.array(trajectory, np.float64)
-    reach = float(np.hypot(out[0, 0], out[0, 1]))
-    if reach > max_step_m:
-        out[0, :2] *= max_step_m / reach
+    x, y = out[0, 0], out[0, 1]
+    d_sq = x * x + y * y
+    if d_sq < 0.05**2:
+        return out.astype(np.float32)
+    k = float(np.clip(2.0 * y / d_sq, -geometry.MAX_CURVATURE, geometry.MAX_CURVATURE))
+    k = k if abs(k) >= 1e-6 else 1e-6
+    arc_m = np.arctan2(k * x, 1.0 - k * y) / k
+    if abs(arc_m) > max_step_m:
+        theta = k * np.copysign(max_step_m, arc_m)
+        out[0] = [np.sin(theta) / k, (1.0 - np.cos(theta)) / k, theta]
     return out.astype(np.float32)
 
 

@@ -348,6 +348,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         parser.error(f"--token-file: {e}")
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     policy = registry.make_policy(args.policy, check_example=not args.no_example_check)
+    if policy.spec.scene_features:
+        parser.error(f"--policy: {args.policy} is an oracle-perception policy (it reads the simulator's privileged "
+                     "scene, which no robot sends); evaluate it in the simulator instead")
     server = PolicyServer(policy, name=args.policy, host=args.host, port=args.port, token=token,
                           max_batch=args.max_batch, batch_wait_s=args.batch_wait_ms / 1e3,
                           max_message_bytes=int(args.max_message_mb * 2**20))

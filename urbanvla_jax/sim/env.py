@@ -48,8 +48,8 @@ from urbanvla_jax.sim import world as world_lib
 TASKS = ("pointnav", "socialnav")
 # Bumped whenever a change makes the same seeds simulate differently (collected datasets are
 # cached under it); 2: arrival at arrival_completion of the route; 3: timed trajectories
-# executed by `track_motion`.
-SIM_VERSION = 3
+# executed by `track_motion`; 4: its curvature capped, the noisy expert swerving only moving plans.
+SIM_VERSION = 4
 ROUTE_NOISES = ("sim", "app")
 SPLITS = tuple(world_lib.SPLITS) + ("c_turn",)
 CONTACT_KINDS = ("object", "pedestrian", "building", "road")
@@ -374,23 +374,32 @@ def timed_arc(curvature, arc_m, num_waypoints: int):
     return jnp.concatenate([xy, jnp.broadcast_to(first[2], (num_waypoints, 1))], -1)
 
 
-def track_motion(trajectory, max_step_m: float, substeps: int):
+def track_motion(trajectory, max_step_m: float, substeps: int, max_curvature: float = geometry.MAX_CURVATURE):
     """The tracking controller: egocentric poses (substeps, 3) after each substep of the next
     decision, for a timed trajectory (N, 3) (waypoint i = the pose i decisions ahead).
 
     The robot drives the arc tangent to its heading that ends at waypoint 1 (curvature
-    2 y / (x^2 + y^2)), the shorter way round: forward when waypoint 1 is ahead, backing up when it
-    is behind; at most ``max_step_m`` of it, at a constant speed, heading along the arc's tangent.
-    Within 5 cm of the robot, waypoint 1 asks to turn in place to its yaw (or to stand still).
+    2 y / (x^2 + y^2), at most ``max_curvature`` 1/m: a sharper one ends on the capped arc, where
+    the ray from its centre to waypoint 1 meets it), the shorter way round: forward when waypoint 1
+    is ahead, backing up when it is behind; at most ``max_step_m`` of it, at a constant speed,
+    heading along the arc's tangent. Within 5 cm of the robot, waypoint 1 asks to turn in place to
+    its yaw (wrapped to (-pi, pi]) or to stand still.
     """
     x, y = trajectory[0, 0], trajectory[0, 1]
     d_sq = x * x + y * y
-    k = 2.0 * y / jnp.maximum(d_sq, 1e-12)
+    k = jnp.clip(2.0 * y / jnp.maximum(d_sq, 1e-12), -max_curvature, max_curvature)
     k_safe = jnp.where(jnp.abs(k) < 1e-6, 1e-6, k)
-    arc_m = jnp.clip(jnp.arctan2(k_safe * x, 1.0 - k_safe * y) / k_safe, -max_step_m, max_step_m)
+    arc_m = jnp.clip(arc_length_to(k_safe, x, y), -max_step_m, max_step_m)
     frac = jnp.arange(1, substeps + 1, dtype=jnp.float32) / substeps
-    spin = jnp.zeros((substeps, 3)).at[:, 2].set(trajectory[0, 2] * frac)
+    spin = jnp.zeros((substeps, 3)).at[:, 2].set(wrap_angle(trajectory[0, 2]) * frac)
     return jnp.where(d_sq < 0.05**2, spin, arc_poses(k_safe, arc_m * frac))
+
+
+def arc_length_to(curvature, x, y):
+    """Signed arc length (m) along the circle of ``curvature`` (non-zero, 1/m) tangent to the x axis
+    at the origin to where the ray from its centre through the point (x, y) meets it, the shorter
+    way round (negative: backwards)."""
+    return jnp.arctan2(curvature * x, 1.0 - curvature * y) / curvature
 
 
 def route_progress(route, arc, xy, progress_m, corridor_m: float):

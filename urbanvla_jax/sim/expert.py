@@ -191,8 +191,8 @@ def perturb_plan(plan: np.ndarray, rng: np.random.Generator, *, prob: float, lat
     """A swerved copy of an expert timed trajectory (N, 3), with probability `prob`: a lateral
     offset (std `lateral_m` metres at waypoint 1, the executed one) and a heading error (std
     `yaw_rad` radians), both growing by as much again with every later waypoint (decision); else
-    `plan` itself."""
-    if rng.random() >= prob:
+    `plan` itself. A plan that turns in place or stands (waypoint 1 within 5 cm) is not swerved."""
+    if rng.random() >= prob or np.hypot(plan[0, 0], plan[0, 1]) < 0.05:
         return plan
     ramp = np.arange(1, len(plan) + 1)
     out = plan.copy()
