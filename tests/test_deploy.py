@@ -17,12 +17,15 @@ import pytest
 from urbanvla_jax.data import episodes as E
 from urbanvla_jax.data import pipeline
 from urbanvla_jax.evaluation import closed_loop
+from urbanvla_jax.keys import OBSERVATION_KEYS
 from urbanvla_jax.policy import checkpoint as policy_checkpoint
+from urbanvla_jax.policy import registry
 from urbanvla_jax.route import geo
 from urbanvla_jax.serving import actuators, replay, robot, server
 from urbanvla_jax.serving.client import PolicyClient
 from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import render as render_lib
+from urbanvla_jax.sim import rollout as rollout_lib
 
 ORIGIN = (48.1372, 11.5756, 520.0)          # a pavement in Munich
 # The tiny run's params are random: its waypoints lie anywhere, behind the robot too. Where it
@@ -137,17 +140,35 @@ def test_sim_through_the_server_equals_in_process_evaluate(served, sft_run):
         assert got["driven_length_m"] == pytest.approx(want["driven_length_m"], abs=1e-4)
 
 
+class _Answers:
+    """A policy that hands each observation to ``policy`` and keeps (observation, trajectory)."""
+
+    def __init__(self, policy):
+        self.policy, self.seen = policy, []
+
+    def reset(self, batch_size):
+        self.policy.reset(batch_size)
+
+    def __call__(self, observation):
+        trajectory = np.asarray(self.policy(observation))
+        self.seen.append(({k: np.asarray(getattr(observation, k)) for k in OBSERVATION_KEYS}, trajectory))
+        return trajectory
+
+
 def test_evaluate_drives_the_simulator_through_a_running_server(served, sft_run):
     env = env_lib.EnvConfig(task="pointnav", split="test", route_noise="app",
                             camera=render_lib.CameraConfig(height=64, width=64))
     result = closed_loop.evaluate(env, f"remote:{served.url}", 2, seed=10, batch=2, show_progress=False)
     assert result["policy"] == f"remote:{served.url}" and [e["seed"] for e in result["per_episode"]] == [10, 11]
+    # Decision by decision, the server answers what the policy computes here on the same observations
+    # (the ends of two long closed loops are not compared: chaos amplifies the rounding of two paths).
+    remote = _Answers(registry.make_policy(f"remote:{served.url}"))
+    rollout_lib.run(env, [10], remote, max_steps=12)
     reference = policy_checkpoint.load_policy(sft_run[0])          # the server computes at batch 1
-    for got, seed in zip(result["per_episode"], [10, 11]):
-        want = closed_loop.rollout(env, [seed], reference)[0]
-        assert got["steps"] == want["steps"]
-        assert got["rc"] == pytest.approx(min(max(want["route_completion"], 0.0), 1.0), abs=1e-6)
-        assert got["driven_length_m"] == pytest.approx(want["driven_length_m"], abs=1e-4)
+    reference.reset(1)
+    assert len(remote.seen) == 12
+    for observation, answered in remote.seen:
+        np.testing.assert_allclose(reference(observation), answered, atol=1e-4)
 
 
 def _nmea_walk(path, origin, *, seconds=4.0, speed=1.2):

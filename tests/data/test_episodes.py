@@ -66,8 +66,9 @@ def test_round_trip_lossless(tmp_path, codec):
 def test_statistics_by_hand(tmp_path):
     _write(tmp_path)
     st = E.open_dataset(tmp_path).manifest["statistics"]
-    # |expert_trajectory| values are t for t in (0,1,2) and (0..4), 4*3 entries each -> per dim.
-    values = np.repeat(np.array([0, 1, 2, 0, 1, 2, 3, 4], float), 4)
+    # |expert_trajectory| is t at every entry for steps t in (0,1,2) and (0..4): the last waypoint's
+    # (the scale the per-waypoint scales grow to) are those t, per dim.
+    values = np.array([0, 1, 2, 0, 1, 2, 3, 4], float)
     assert st["trajectory_scale"] == pytest.approx([np.percentile(values, 99)] * 3)
     assert st["collision_rate"] == pytest.approx(2 / 8) and st["episode_length_mean"] == 4.0
 
@@ -130,7 +131,7 @@ def test_schema_and_bad_input(tmp_path):
     manifest = json.load(open(tmp_path / "manifest.json"))
     manifest["schema_version"] = 99
     E.atomic_write_json(str(tmp_path / "manifest.json"), manifest)
-    with pytest.raises(E.DatasetError, match="schema_version: expected 1, got 99"):
+    with pytest.raises(E.DatasetError, match="schema_version: expected 2, got 99"):
         E.open_dataset(tmp_path)
     w = E.DatasetWriter(tmp_path / "b", _info())
     steps = _steps(0, 2, np.random.default_rng(0))

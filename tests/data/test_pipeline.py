@@ -13,6 +13,7 @@ from urbanvla_jax.text.tokenizer import Tokenizer
 
 SCALE = (2.0, 1.0, 0.5)
 N = 4  # waypoints of the hand dataset (conftest)
+WAYPOINT_SCALES = np.arange(1, N + 1)[:, None] / N * np.array(SCALE)   # waypoint i's: i / N of SCALE
 
 
 SPEC_FIELDS = {f.name for f in dataclasses.fields(InputSpec)}
@@ -66,9 +67,9 @@ def test_roadbook_and_trajectory_match_the_poses(hand_dataset, hand):
     sampler = _sampler(hand_dataset, htl_probability=0.0)
     step = 5
     s = sampler.sample(step, np.random.default_rng(0))
-    # Target: the future poses (hand SE(2) in conftest) divided by the scales.
-    np.testing.assert_allclose(s["trajectory"] * np.array(SCALE), hand.future(step), atol=1e-5)
-    np.testing.assert_allclose(s["trajectory"][0], [1.5 / 2.0, 0.0, 0.0], atol=1e-6)
+    # Target: the future poses (hand SE(2) in conftest) divided by the scales, waypoint i's i / N of SCALE.
+    np.testing.assert_allclose(s["trajectory"] * WAYPOINT_SCALES, hand.future(step), atol=1e-5)
+    np.testing.assert_allclose(s["trajectory"][0], [1.5 / (2.0 / N), 0.0, 0.0], atol=1e-6)
     # Roadbook at the GNSS pose (7.8, -0.2, yaw 0.05) on the nav route (y = 1 leg, then north at x = 20):
     # its projection is at arc 7.8; waypoint i at arc 7.8 + 2 (i + 1).
     gx, gy, gyaw = hand.true_pose(step) + hand.GNSS_OFFSET
@@ -177,7 +178,7 @@ def test_iql_transition(hand_dataset, hand):
     rng = np.random.default_rng(0)
     s = sampler.sample(4, rng)                            # collision at step 4
     assert s["reward"] == pytest.approx(0.5 * 1.5 / 50 - 1.0) and not s["done"]
-    np.testing.assert_allclose(s["action"] * np.array(SCALE), hand.future(4) + [0.1, 0, 0], atol=1e-5)
+    np.testing.assert_allclose(s["action"] * WAYPOINT_SCALES, hand.future(4) + [0.1, 0, 0], atol=1e-5)
     assert s["next_images"][:, 0, 0, 0, 0].tolist() == [31, 41, 51]   # window at step 5
     assert s["next_frame_mask"].all()
     assert sampler.sample(6, rng)["reward"] == pytest.approx(0.5 * 1.5 / 50 - 1.0)   # deviation

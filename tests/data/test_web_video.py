@@ -70,26 +70,24 @@ def test_ingest_known_walk(tmp_path, input_spec):
     straight = (np.abs(truth[:, 0] - LEG1) > 3) & (truth[:, 0] > 3)  # away from the corner and start
     rms = lambda a: np.sqrt(np.mean(np.sum((a[straight] - truth[straight]) ** 2, -1)))  # noqa: E731
     assert rms(xy) < 0.6 * rms(raw)
-    # The target is the smoothed path over the next 0.5 s (N poses at (j + 1) / 8 of it) in the
-    # egocentric frame: its last pose is the next step's pose, computed here by hand.
+    # The target is the timed trajectory of the smoothed path: waypoint j is the pose j + 1 steps
+    # (0.5 s each) on, in the egocentric frame, computed here by hand from the steps' poses.
     for k in (10, 45):
         x0, y0, yaw0 = steps[k].pose
         c, s = np.cos(yaw0), np.sin(yaw0)
-        xj, yj, yawj = steps[k + 1].pose
-        dx, dy = xj - x0, yj - y0
         target = steps[k].expert_trajectory
-        np.testing.assert_allclose(target[-1, :2], [c * dx + s * dy, -s * dx + c * dy], atol=1e-4)
-        np.testing.assert_allclose(target[-1, 2], np.angle(np.exp(1j * (yawj - yaw0))), atol=1e-4)
-        # Walking straight at about 1.25 m/s: ~0.625 m ahead, the waypoints spread along it at
-        # roughly even spacing (the smoothed speed still wiggles within the 0.5 s).
+        for j in range(8):
+            xj, yj, yawj = steps[k + j + 1].pose
+            dx, dy = xj - x0, yj - y0
+            np.testing.assert_allclose(target[j, :2], [c * dx + s * dy, -s * dx + c * dy], atol=1e-4)
+            np.testing.assert_allclose(target[j, 2], np.angle(np.exp(1j * (yawj - yaw0))), atol=1e-4)
+        # Walking at about 1.25 m/s: waypoint j about 0.625 (j + 1) m away.
         norms = np.linalg.norm(target[:, :2], axis=1)
-        assert abs(norms[-1] - 0.625) < 0.15 and np.all(np.diff(norms) > 0)
-        np.testing.assert_allclose(norms, norms[-1] * np.arange(1, 9) / 8, atol=0.04)
+        assert abs(norms[0] - 0.625) < 0.15 and np.all(np.diff(norms) > 0)
     assert steps[-1].done and not steps[-2].done
-    # The last step is at 39.5 s and the poses end at 39.9 s: waypoints past it (39.94, 40 s) hold.
+    # The last step is at 39.5 s and the poses end at 39.9 s: every waypoint (40 s on) holds the end.
     last = steps[-1].expert_trajectory
-    np.testing.assert_array_equal(last[6], last[7])
-    assert not np.allclose(last[5], last[6])
+    np.testing.assert_allclose(last, np.repeat(last[:1], 8, 0), atol=1e-6)
     nav = ds.route(E.route_id(0, "nav"))
     assert np.max(np.min(np.linalg.norm(nav[:, None] - xy[None], axis=-1), axis=1)) < 4.5  # HTL corridor 4 m
     assert E.validate(str(tmp_path / "ds")).ok

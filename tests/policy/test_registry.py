@@ -32,16 +32,20 @@ def test_the_collector_takes_the_registry_and_its_own_drifting_expert():
 
 def test_perturb_plan_by_hand():
     plan = np.zeros((4, 3), np.float32)
+    plan[:, 0] = 1.5 * np.arange(1, 5)                          # straight on at 1.5 m a decision
     rng = np.random.default_rng(5)
     draws = np.random.default_rng(5)
     gate, lateral, yaw = draws.random(), draws.normal(0.0, 0.6), draws.normal(0.0, 0.3)
     assert gate < 1.0
     out = expert_lib.perturb_plan(plan, rng, prob=1.0, lateral_m=0.6, yaw_rad=0.3)
     ramp = np.array([1.0, 2.0, 3.0, 4.0])           # decisions: waypoint 1 swerves by one draw
-    np.testing.assert_allclose(out[:, 0], 0.0)
+    np.testing.assert_allclose(out[:, 0], plan[:, 0])
     np.testing.assert_allclose(out[:, 1], lateral * ramp, rtol=1e-6)
     np.testing.assert_allclose(out[:, 2], yaw * ramp, rtol=1e-6)
     assert expert_lib.perturb_plan(plan, np.random.default_rng(5), prob=0.0, lateral_m=0.6, yaw_rad=0.3) is plan
+    spin = np.zeros((4, 3), np.float32)
+    spin[:, 2] = 0.6                                            # turning in place: never swerved
+    assert expert_lib.perturb_plan(spin, np.random.default_rng(5), prob=1.0, lateral_m=0.6, yaw_rad=0.3) is spin
 
 
 def test_noisy_expert_swerves_the_experts_plan_reproducibly():

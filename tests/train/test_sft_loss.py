@@ -29,7 +29,7 @@ def test_waypoint_errors_in_metres():
     scale = (8.0, 8.0, math.pi)
     target = np.zeros((2, 2, 3), np.float32)
     prediction = np.zeros((2, 2, 3), np.float32)
-    prediction[0, 0, :2] = (3 / 8, 4 / 8)      # 5 m off at waypoint 0 of sample 0
+    prediction[0, 0, :2] = (3 / 4, 4 / 4)      # 5 m off at waypoint 0 of sample 0 (its scale: 1/2 of 8)
     prediction[1, 1, :2] = (6 / 8, 8 / 8)      # 10 m off at the final waypoint of sample 1
     prediction[:, :, 2] = 1.0                  # yaw errors do not count
     ade, fde = sft.waypoint_errors(jnp.asarray(prediction), jnp.asarray(target), scale)
