@@ -18,10 +18,10 @@ Numpy, outside jit.
 """
 from __future__ import annotations
 
-import dataclasses
-
+import jax
 import numpy as np
 
+from urbanvla_jax import geometry
 from urbanvla_jax.keys import OBSERVATION_KEYS, SCENE_KEY
 from urbanvla_jax.sim import walkway as walkway_lib
 from urbanvla_jax.sim.world import World
@@ -39,13 +39,6 @@ _OBJECT_SCALE = (5.0, 5.0, 1.0, 1.0)
 _PEDESTRIAN_SCALE = (5.0, 5.0, 1.0, 1.0, 1.0)
 SCALE = np.asarray(_WALKWAY_SCALE + _OBJECT_SCALE * NEAREST_OBJECTS + _PEDESTRIAN_SCALE * NEAREST_PEDESTRIANS,
                    np.float32)
-
-
-def _to_ego(poses: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """World points xy (N, K, 2) -> egocentric of poses (N, 3)."""
-    c, s = np.cos(poses[:, 2])[:, None], np.sin(poses[:, 2])[:, None]
-    d = xy - poses[:, None, :2]
-    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
 
 
 def _nearest(poses: np.ndarray, xy: np.ndarray, valid: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
@@ -73,7 +66,7 @@ def scene_features(world: World, route: walkway_lib.ReferenceRoute, poses, ped_x
     obj_xy = np.broadcast_to(np.asarray(world.object_xy, np.float64), (n, *np.shape(world.object_xy)))
     obj_valid = np.broadcast_to(np.asarray(world.object_valid, bool), obj_xy.shape[:2])
     index, present = _nearest(poses, obj_xy, obj_valid, NEAREST_OBJECTS)
-    xy = _to_ego(poses, np.take_along_axis(obj_xy, index[..., None], 1))
+    xy = geometry.world_to_ego_points(np.take_along_axis(obj_xy, index[..., None], 1), poses)
     radius = np.linalg.norm(np.asarray(world.object_size, np.float64), axis=-1)[index]
     objects = np.where(present[..., None], np.concatenate([xy, radius[..., None], np.ones_like(radius)[..., None]], -1),
                        0.0)
@@ -82,10 +75,9 @@ def scene_features(world: World, route: walkway_lib.ReferenceRoute, poses, ped_x
     else:
         ped_xy, ped_velocity = np.asarray(ped_xy, np.float64), np.asarray(ped_velocity, np.float64)
         index, present = _nearest(poses, ped_xy, np.asarray(ped_valid, bool), NEAREST_PEDESTRIANS)
-        xy = _to_ego(poses, np.take_along_axis(ped_xy, index[..., None], 1))
-        v = np.take_along_axis(ped_velocity, index[..., None], 1)
-        c, s = np.cos(poses[:, 2])[:, None], np.sin(poses[:, 2])[:, None]
-        v_ego = np.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], -1)
+        xy = geometry.world_to_ego_points(np.take_along_axis(ped_xy, index[..., None], 1), poses)
+        heading_only = poses * np.array([0.0, 0.0, 1.0])              # velocities rotate, not translate
+        v_ego = geometry.world_to_ego_points(np.take_along_axis(ped_velocity, index[..., None], 1), heading_only)
         pedestrians = np.where(present[..., None],
                                np.concatenate([xy, v_ego, np.ones_like(xy[..., :1])], -1), 0.0)
     return np.concatenate([walkway, objects.reshape(n, -1), pedestrians.reshape(n, -1)], -1).astype(np.float32)
@@ -134,5 +126,4 @@ class SceneObserved:
 
 def episode_world(world: World, b: int) -> World:
     """Episode b's ``World`` of a batched one, as numpy arrays."""
-    return World(**{f.name: None if getattr(world, f.name) is None else np.asarray(getattr(world, f.name)[b])
-                    for f in dataclasses.fields(world)})
+    return jax.tree.map(lambda a: np.asarray(a[b]), world)
