@@ -47,17 +47,17 @@ def main() -> None:
     parser.add_argument("--preset", default="small", choices=sorted(presets.PRESETS))
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--steps", type=int, default=5)
-    parser.add_argument("--tokens", type=int, default=160)
+    parser.add_argument("--tokens", type=int, default=0, help="instruction tokens L (0: the config's data.max_tokens)")
     args = parser.parse_args()
-    overrides = [("batch_size", str(args.batch)), ("data.max_tokens", str(args.tokens)),
-                 ("loss.videoqa_ratio", "0.0"), ("init_from", "")]
-
     sft_config = config_lib.load_config(f"sft.py:{args.preset}")
+    tokens = args.tokens or sft_config.data.max_tokens
+    overrides = [("batch_size", str(args.batch)), ("data.max_tokens", str(tokens)),
+                 ("loss.videoqa_ratio", "0.0"), ("init_from", "")]
     config_lib.apply_overrides(sft_config, overrides[:3])
     rft_config = config_lib.load_config(f"rft.py:{args.preset}")
     config_lib.apply_overrides(rft_config, overrides)
     model = recipe.model_config(sft_config)
-    navigation = synthetic_batch(model, args.batch, 0, args.tokens)["navigation"]
+    navigation = synthetic_batch(model, args.batch, 0, tokens, 0)["navigation"]
     rng = np.random.default_rng(1)
     transition = {**navigation, **{f"next_{k}": v for k, v in navigation.items() if k != "trajectory"}}
     transition["action"] = transition.pop("trajectory")
@@ -69,7 +69,7 @@ def main() -> None:
     iql_compile, iql_s = time_step(rft.make_task(rft_config, make_data=lambda: None),
                                    jax.device_put(transition), args.steps)
     print(json.dumps({
-        "preset": args.preset, "batch": args.batch, "tokens": args.tokens,
+        "preset": args.preset, "batch": args.batch, "tokens": tokens,
         "sft_step_s": round(sft_s, 4), "iql_step_s": round(iql_s, 4),
         "iql_over_sft": round(iql_s / sft_s, 3),
         "sft_compile_s": round(sft_compile, 1), "iql_compile_s": round(iql_compile, 1),

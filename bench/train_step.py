@@ -7,7 +7,9 @@
     python bench/train_step.py --preset navfom7b --flops-only [--compare REV]  # FLOPs from shapes
 
 Prints steps/s and samples/s of the jitted, donated SFT step (synthetic batches of the
-preset's shapes: 3/4 navigation, 1/4 VideoQA), the FLOPs of one step from XLA's cost
+preset's shapes: 3/4 navigation, 1/4 VideoQA; instructions of the config's ``data.max_tokens``
+(its instruction form's length) and VideoQA samples of ``data.videoqa_max_tokens``, unless
+``--tokens`` sets the navigation length), the FLOPs of one step and of one sample from XLA's cost
 analysis, and the model FLOP utilisation: achieved FLOP/s over the peak FLOP/s of a large
 float32 matmul measured in the same process (the baseline). ``--compare REV`` times git
 revision REV (checked out in a temporary worktree) and this checkout alternately, each run in
@@ -39,13 +41,15 @@ from urbanvla_jax.train import config as config_lib
 from urbanvla_jax.train import flops, loop, recipe, sft
 
 
-def synthetic_batch(model, navigation: int, videoqa: int, num_tokens: int, seed: int = 0) -> dict:
-    """Random SFT batch of the model's shapes (values do not matter for timing)."""
+def synthetic_batch(model, navigation: int, videoqa: int, num_tokens: int, videoqa_tokens: int,
+                    seed: int = 0) -> dict:
+    """Random SFT batch of the model's shapes, instructions of ``num_tokens`` and VideoQA samples of
+    ``videoqa_tokens`` (values do not matter for timing)."""
     rng = np.random.default_rng(seed)
     t, c = model.max_frames, model.num_cameras
     h, w = model.image_size
 
-    def part(b, cams, extra):
+    def part(b, cams, num_tokens, extra):
         out = {
             "images": rng.integers(0, 256, (b, t, cams, h, w, 3), dtype=np.uint8),
             "frame_mask": np.ones((b, t), bool),
@@ -58,11 +62,11 @@ def synthetic_batch(model, navigation: int, videoqa: int, num_tokens: int, seed:
         out.update(extra(b))
         return out
 
-    batch = {"navigation": part(navigation, c, lambda b: {
+    batch = {"navigation": part(navigation, c, num_tokens, lambda b: {
         "trajectory": rng.normal(size=(b, model.num_waypoints, 3)).astype(np.float32),
         "roadbook": rng.normal(0.0, 10.0, (b, model.roadbook_waypoints, 2)).astype(np.float32)})}
     if videoqa:
-        batch["videoqa"] = part(videoqa, 1, lambda b: {"loss_mask": np.ones((b, num_tokens), bool)})
+        batch["videoqa"] = part(videoqa, 1, videoqa_tokens, lambda b: {"loss_mask": np.ones((b, videoqa_tokens), bool)})
     return batch
 
 
@@ -145,11 +149,13 @@ def card_peak() -> float | None:
 
 def _setup(preset: str, batch_size: int, tokens: int, model_overrides=(), freeze=()):
     """(config, navigation and VideoQA samples per batch, model config, task, 1-device mesh,
-    state initialiser) of ``preset``'s SFT job at these shapes; ``freeze``: regexes of params
-    frozen on top of the preset's ``optimizer.freeze``."""
+    state initialiser) of ``preset``'s SFT job at these shapes; ``tokens``: the instruction length
+    (0: the config's ``data.max_tokens``); ``freeze``: regexes of params frozen on top of the
+    preset's ``optimizer.freeze``."""
     config = config_lib.load_config(f"sft.py:{preset}")
     frozen = (*config.optimizer.freeze, *freeze)
-    config_lib.apply_overrides(config, [("batch_size", str(batch_size)), ("data.max_tokens", str(tokens)),
+    tokens_override = [("data.max_tokens", str(tokens))] if tokens else []
+    config_lib.apply_overrides(config, [("batch_size", str(batch_size)), *tokens_override,
                                         ("optimizer.freeze", repr(frozen)), *model_overrides])
     navigation, videoqa = recipe.split_batch(config)
     task = sft.make_task(config, make_data=lambda: None)
@@ -164,12 +170,14 @@ def count_flops(preset: str, batch_size: int, tokens: int, model_overrides=(), f
     config, navigation, videoqa, model, task, mesh, init = _setup(preset, batch_size, tokens, model_overrides, freeze)
     state = jax.eval_shape(init, jax.random.key(0))
     batch = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype),
-                         synthetic_batch(model, navigation, videoqa, tokens))
+                         synthetic_batch(model, navigation, videoqa, config.data.max_tokens,
+                                         config.data.videoqa_max_tokens))
     with mesh_lib.use_mesh(mesh):
         flops_per_step = step_flops(task.step, state, batch)
     return {"preset": preset, "batch": batch_size, "navigation": navigation, "videoqa": videoqa,
             "llm_layers": model.llm.num_layers, "vision_layers": model.vision.dinov2.num_layers,
             "frozen": list(config.optimizer.freeze), "flops_per_step": flops_per_step,
+            "flops_per_sample": round(flops_per_step / batch_size),
             "dry_run_flops_per_step": task.flops_per_sample * batch_size}
 
 
@@ -183,7 +191,8 @@ def measure(preset: str, batch_size: int, steps: int, tokens: int, model_overrid
     """
     config, navigation, videoqa, model, task, mesh, init = _setup(preset, batch_size, tokens, model_overrides, freeze)
     state = init(jax.random.key(0))
-    batch = jax.device_put(synthetic_batch(model, navigation, videoqa, tokens))
+    batch = jax.device_put(synthetic_batch(model, navigation, videoqa, config.data.max_tokens,
+                                           config.data.videoqa_max_tokens))
     card = card_peak()
     peak_args = dict(n=2048 if card is None else 8192, dtype=model.llm.dtype)
     peak = matmul_peak(**peak_args)
@@ -204,10 +213,14 @@ def measure(preset: str, batch_size: int, steps: int, tokens: int, model_overrid
     step_s = float(np.median(times))
     result = {
         "preset": preset, "batch": batch_size, "navigation": navigation, "videoqa": videoqa,
-        "tokens_per_sample": recipe.tokens_per_sample(model, tokens), "devices": jax.device_count(),
+        "instruction": config.data.get("instruction", "roadbook"), "max_tokens": config.data.max_tokens,
+        "videoqa_max_tokens": config.data.videoqa_max_tokens,
+        "tokens_per_sample": recipe.tokens_per_sample(model, config.data.max_tokens), "devices": jax.device_count(),
         "compile_plus_first_step_s": round(compile_s, 2), "step_s_median": round(step_s, 4),
         "steps_per_s": round(1 / step_s, 3), "samples_per_s": round(batch_size / step_s, 2),
-        "flops_per_step": flops_per_step, "achieved_gflops": round(flops_per_step / step_s / 1e9, 2),
+        "navigation_samples_per_s": round(navigation / step_s, 2),
+        "flops_per_step": flops_per_step, "flops_per_sample": round(flops_per_step / batch_size),
+        "achieved_gflops": round(flops_per_step / step_s / 1e9, 2),
         "matmul_peak_gflops": round(peak / 1e9, 2), "mfu_vs_matmul_peak": round(flops_per_step / step_s / peak, 3),
         "llm_layers": model.llm.num_layers, "vision_layers": model.vision.dinov2.num_layers,
         "dtype": model.llm.dtype, "frozen": list(config.optimizer.freeze), "device": jax.devices()[0].device_kind,
@@ -228,8 +241,9 @@ def model_overrides(args) -> list[tuple[str, str]]:
 def _measure_in(root: pathlib.Path, args) -> dict:
     """``measure`` in a child process that imports the package (and configs) from ``root``."""
     command = [sys.executable, __file__, "--preset", args.preset, "--batch", str(args.batch),
-               "--steps", str(args.steps), "--tokens", str(args.tokens), "--llm-layers", str(args.llm_layers),
+               "--steps", str(args.steps), "--llm-layers", str(args.llm_layers),
                "--vision-layers", str(args.vision_layers), "--dtype", args.dtype]
+    command += ["--tokens", str(args.tokens)] if args.tokens else []   # each side's own config otherwise
     command += [f"--freeze={pattern}" for pattern in args.freeze] + (["--flops-only"] if args.flops_only else [])
     env = dict(os.environ, PYTHONPATH=str(root))
     out = subprocess.run(command, cwd=root, env=env, check=True, capture_output=True, text=True)
@@ -263,7 +277,8 @@ def compare(revision: str, args) -> dict:
             subprocess.run(["git", "-C", str(repo), "worktree", "remove", "--force", str(worktree)], check=True)
     summary = {"revision": revision, "rounds": args.rounds}
     keys = ("flops_per_step",) if args.flops_only else (
-        "step_s_median", "samples_per_s", "flops_per_step", "matmul_peak_gflops", "mfu_vs_matmul_peak")
+        "step_s_median", "samples_per_s", "navigation_samples_per_s", "flops_per_step", "flops_per_sample",
+        "matmul_peak_gflops", "mfu_vs_matmul_peak")
     for side, runs in results.items():
         summary[side] = {key: round(float(np.median([run[key] for run in runs])), 4) for key in keys}
     if args.flops_only:
@@ -278,7 +293,8 @@ def main() -> None:
     parser.add_argument("--preset", default="small", choices=sorted(presets.PRESETS))
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument("--steps", type=int, default=10)
-    parser.add_argument("--tokens", type=int, default=160, help="instruction / prompt tokens L")
+    parser.add_argument("--tokens", type=int, default=0,
+                        help="instruction tokens L of the navigation samples (0: the config's data.max_tokens)")
     parser.add_argument("--llm-layers", type=int, default=0, help="decoder depth (0: the preset's)")
     parser.add_argument("--vision-layers", type=int, default=0, help="depth of each ViT (0: the preset's)")
     parser.add_argument("--dtype", default="", help="compute dtype (empty: the preset's), e.g. bfloat16")

@@ -43,20 +43,23 @@ def best_time(fn, *args, repeats: int = 5) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="small", choices=sorted(presets.PRESETS))
-    parser.add_argument("--tokens", type=int, default=160, help="instruction / prompt tokens L")
+    parser.add_argument("--tokens", type=int, default=0, help="instruction tokens L (0: the config's data.max_tokens)")
     parser.add_argument("--trace", default="", help="write a jax.profiler trace of two train steps here")
     args = parser.parse_args()
 
     config = config_lib.load_config(f"sft.py:{args.preset}")
-    config_lib.apply_overrides(config, [("data.max_tokens", str(args.tokens))])
+    if args.tokens:
+        config_lib.apply_overrides(config, [("data.max_tokens", str(args.tokens))])
+    instruction_tokens = config.data.max_tokens
     navigation, videoqa = recipe.split_batch(config)
     model_cfg = recipe.model_config(config)
     model = UrbanVLA(model_cfg)
-    batch = jax.device_put(synthetic_batch(model_cfg, navigation, videoqa, args.tokens))
+    batch = jax.device_put(synthetic_batch(model_cfg, navigation, videoqa, instruction_tokens,
+                                           config.data.videoqa_max_tokens))
     params = nn.unbox(jax.jit(lambda rng: init_params(model, rng))(jax.random.key(0)))
 
     width, mlp = model_cfg.llm.hidden_size, model_cfg.llm.intermediate_size
-    length = recipe.tokens_per_sample(model_cfg, args.tokens)
+    length = recipe.tokens_per_sample(model_cfg, instruction_tokens)
     tokens = config.batch_size * length
     llm = qwen2.Qwen2Model(model_cfg.llm)
     embeds = jnp.full((config.batch_size, length, width), 0.1, jnp.float32)

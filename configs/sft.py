@@ -75,9 +75,14 @@ def _data(size: str) -> ml_collections.ConfigDict:
             # Pipeline (data.pipeline.PipelineConfig); frames, cameras, image size and
             # trajectory scales come from the model preset.
             "frame_stride": 1,                  # policy steps (0.5 s at 2 Hz) between frames
-            # Roadbook instruction tokens: ~120 (up to ~210) with the bundled tokenizer; Qwen2's
-            # splits numbers into digits: up to ~240 with the chat format's suffix.
-            "max_tokens": 256 if size == "navfom7b" else 160,
+            # The instruction (route.roadbook.INSTRUCTIONS): "roadbook", the paper's text of the 20
+            # waypoints and the next-turn cue (~120, up to ~210 tokens with the bundled tokenizer;
+            # Qwen2's splits numbers into digits: up to ~240 with the chat format's suffix), or
+            # "turn_cue", the cue alone (up to 14 tokens), the waypoints read only by the numeric
+            # roadbook token: the decoders trained from scratch use the token, not the digits
+            # (BENCHMARKS "The instruction as a config choice").
+            "instruction": "roadbook" if size == "navfom7b" else "turn_cue",
+            "max_tokens": {"tiny": 24, "small": 24, "navfom7b": 256}[size],
             "videoqa_max_tokens": 48,
             "htl_probability": 0.5,             # HTL-lifted route vs the nav-app route
             # Random world-frame translation (metres, uniform in a disc) of each sample's

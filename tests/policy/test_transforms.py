@@ -47,12 +47,13 @@ def _write_episode(root, num_waypoints, azimuths, rng, clock=None):
     return E.open_dataset(str(root)), records
 
 
-def _spec(preset, roadbook_token):
-    """(InputSpec of the preset with frames 2 decisions apart, its tokenizer)."""
+def _spec(preset, roadbook_token, instruction="roadbook"):
+    """(InputSpec of the preset with frames 2 decisions apart and this instruction, its tokenizer)."""
     config = config_lib.load_config(f"configs/sft.py:{preset}")
     tokenizer, chat_format = recipe.text_setup(config)
     spec = dataclasses.replace(recipe.input_spec(config, recipe.model_config(config), chat_format),
-                               roadbook_token=roadbook_token, frame_stride=2)
+                               roadbook_token=roadbook_token, frame_stride=2, instruction=instruction,
+                               max_tokens=160)
     return spec, tokenizer
 
 
@@ -84,9 +85,10 @@ def _assert_equal(trained, served, keys, step):
 
 
 @pytest.mark.parametrize("preset", ["tiny", "small"])
-@pytest.mark.parametrize("roadbook_token", [False, True])
-def test_a_training_sample_is_what_the_runtime_policy_builds(preset, roadbook_token, tmp_path):
-    spec, tokenizer = _spec(preset, roadbook_token)
+@pytest.mark.parametrize("roadbook_token, instruction", [(False, "roadbook"), (True, "roadbook"),
+                                                         (True, "turn_cue")])
+def test_a_training_sample_is_what_the_runtime_policy_builds(preset, roadbook_token, instruction, tmp_path):
+    spec, tokenizer = _spec(preset, roadbook_token, instruction)
     pairs = _replay(spec, tokenizer, tmp_path / "ds")
     for step, (trained, served) in enumerate(pairs):
         assert set(trained) - {"trajectory"} == set(served) == set(spec.model_keys)
@@ -194,3 +196,28 @@ def test_a_record_without_a_trajectory_kind_is_refused_naming_the_field():
         transforms.InputSpec.from_dict(data)
     with pytest.raises(ValueError, match="trajectory_kind"):
         transforms.InputSpec(**{**spec.to_dict(), "trajectory_kind": "arc"})
+
+
+def test_the_instruction_form_decides_the_instruction_tokens(input_spec):
+    tokenizer = Tokenizer.default()
+    route, pose = np.array([[0.0, 0.0], [30.0, 0.0], [30.0, -50.0]]), np.zeros(3)
+
+    def tokens(spec):
+        built = transforms.model_inputs(spec, tokenizer, images=np.zeros((4, 4, 8, 8, 3), np.uint8),
+                                        frame_mask=np.ones(4, bool), frame_time=np.zeros(4, np.float32),
+                                        azimuths=spec.azimuths, pose=pose, route_xy=route)
+        return built["tokens"][built["token_mask"]].tolist(), built["roadbook"]
+
+    cue, cue_roadbook = tokens(input_spec(instruction="turn_cue", max_tokens=24))
+    paper, paper_roadbook = tokens(input_spec())
+    assert cue == tokenizer.encode("Turn right in 30 meters.")
+    written = tokenizer.decode(paper)
+    assert len(paper) > 80 and written.startswith("Route: (2, 0) (4, 0)")
+    assert written.endswith("Turn right in 30 meters.")
+    np.testing.assert_array_equal(cue_roadbook, paper_roadbook)       # the waypoints, as numbers
+    with pytest.raises(ValueError, match="writes no waypoints.*roadbook_token=True"):
+        input_spec(instruction="turn_cue", roadbook_token=False)
+    with pytest.raises(ValueError, match="instruction: expected one of"):
+        input_spec(instruction="waypoints")
+    older = {k: v for k, v in input_spec().to_dict().items() if k != "instruction"}
+    assert transforms.InputSpec.from_dict(older).instruction == "roadbook"    # records before the choice

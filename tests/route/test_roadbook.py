@@ -154,3 +154,16 @@ def test_bad_turn_records():
         rb.Turn("left", position_xy=(0.0, 0.0), arc_m=3.0)
     with pytest.raises(ValueError, match="finite"):
         rb.Turn("left", arc_m=float("nan"))
+
+
+def test_the_turn_cue_instruction_is_the_cue_alone():
+    pose = [0.0, 0.0, 0.0]
+    book = rb.make_roadbook(L_ROUTE, pose, template=rb.instruction_template("turn_cue"))
+    assert book.text == "Turn right in 30 meters."
+    np.testing.assert_allclose(book.waypoints, l_shaped_waypoints(), atol=1e-5)   # still computed
+    paper = rb.make_roadbook(L_ROUTE, pose, template=rb.instruction_template("roadbook"))
+    assert paper.text.startswith("Route: (2, 0) (4, 0) (6, 0)") and paper.text.endswith(book.text)
+    ending = rb.make_roadbook([[0.0, 0.0], [12.0, 0.0]], pose, template=rb.instruction_template("turn_cue"))
+    assert ending.text == "The destination is 12 meters ahead."
+    with pytest.raises(ValueError, match=r"instruction: expected one of \('roadbook', 'turn_cue'\), got 'cue'"):
+        rb.instruction_template("cue")

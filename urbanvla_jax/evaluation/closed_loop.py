@@ -75,12 +75,14 @@ def shift_route_sideways(route: np.ndarray, length: int, offset_m: float) -> np.
 
 class AblatedPolicy:
     """`policy` seen through one input ablation of ABLATIONS (the `Policy` protocol; binds the
-    expert's privileged params through when the wrapped policy takes them)."""
+    expert's privileged params through when the wrapped policy takes them, and tells it which
+    episodes are over when it takes that: ``sim.rollout``)."""
 
     def __init__(self, policy: Policy, ablation: str, route_shift_m: float = ROUTE_SHIFT_M):
         if ablation not in ABLATIONS:
             raise ValueError(f"ablate: expected one of {ABLATIONS}, got {ablation!r}")
         self.policy, self.ablation, self.route_shift_m = policy, ablation, float(route_shift_m)
+        self._over = None
 
     def bind(self, params: env_lib.EnvParams) -> None:
         if isinstance(self.policy, PrivilegedPolicy):
@@ -88,12 +90,20 @@ class AblatedPolicy:
 
     def reset(self, batch_size: int) -> None:
         self.policy.reset(batch_size)
+        self._over = None
+
+    def retire(self, over) -> None:
+        self._over = np.asarray(over, bool)
+        if hasattr(self.policy, "retire"):
+            self.policy.retire(over)
 
     def __call__(self, observation: env_lib.Observation) -> jax.Array:
         if self.ablation == "cameras":
             observation = observation.replace(images=jnp.full_like(observation.images, GREY))
         elif self.ablation == "history":
             self.policy.reset(observation.images.shape[0])
+            if self._over is not None and hasattr(self.policy, "retire"):
+                self.policy.retire(self._over)       # the reset forgot them with the history
         elif self.ablation == "route":
             routes = np.asarray(observation.nav_route)
             lengths = np.asarray(observation.nav_route_len)

@@ -11,7 +11,8 @@ the run, so what the model saw in training is what it sees on the robot (no trai
   deployed policy's ``image_time`` capture times, ``frame_times``), at its nominal time otherwise;
 * images resized to the model's (H, W) with area interpolation;
 * cameras: their azimuths (radians, CCW from the heading) padded to the model's C with a mask;
-* the roadbook at the (GNSS) pose: its text tokenized and right-padded to L tokens, and its
+* the roadbook at the (GNSS) pose: its instruction text (the paper's roadbook text, or the
+  next-turn cue alone: ``InputSpec.instruction``) tokenized and right-padded to L tokens, and its
   R egocentric waypoints (metres, x forward, y left).
 
 Observation fields and model input names: ``urbanvla_jax.keys``. Observations come as
@@ -36,7 +37,7 @@ from urbanvla_jax.keys import (
     TRAJECTORY_KIND,
     TURNS_KEY,
 )
-from urbanvla_jax.route.roadbook import Turn, make_roadbook
+from urbanvla_jax.route.roadbook import Turn, instruction_template, make_roadbook
 from urbanvla_jax.text import chat
 from urbanvla_jax.text.tokenizer import Tokenizer
 
@@ -59,6 +60,9 @@ class InputSpec:
       azimuths: (C_obs,) azimuths, radians CCW, of the observation's cameras in their order.
       num_cameras: C of the model (>= C_obs; the rest are padded and masked).
       max_tokens: L of the roadbook instruction.
+      instruction: the instruction's form (``route.roadbook.INSTRUCTIONS``): "roadbook", the
+        paper's text of the waypoints and the next-turn cue, or "turn_cue", the cue alone (the
+        model then reads the waypoints only as numbers, ``roadbook_token``).
       roadbook_horizon_m, roadbook_step_m: the roadbook's extent and waypoint spacing, metres.
       roadbook_token: whether the model reads the roadbook's waypoints (``roadbook``) besides its text.
       num_waypoints: N waypoints of the trajectory.
@@ -87,12 +91,17 @@ class InputSpec:
     num_waypoints: int
     trajectory_scale: tuple[float, float, float]
     chat_format: str = "none"
+    instruction: str = "roadbook"
     scene_scale: tuple[float, ...] = ()
     grey_cameras: bool = False
     trajectory_kind: str = TRAJECTORY_KIND
 
     def __post_init__(self):
         chat.get(self.chat_format)
+        instruction_template(self.instruction)
+        if self.instruction == "turn_cue" and not self.roadbook_token:
+            raise ValueError("InputSpec.instruction 'turn_cue' writes no waypoints, so the model must read them "
+                             "as numbers: expected roadbook_token=True (a model with roadbook_waypoints > 0)")
         if self.trajectory_kind != TRAJECTORY_KIND:
             raise ValueError(f"InputSpec.trajectory_kind: expected {TRAJECTORY_KIND!r} (waypoint i the pose i "
                              f"decisions ahead), got {self.trajectory_kind!r}")
@@ -142,7 +151,7 @@ class InputSpec:
             raise ValueError("input spec: no trajectory_kind; the policy was trained on one-decision arc labels "
                              f"(before timed trajectories), which are not executed as {TRAJECTORY_KIND!r} "
                              "trajectories: train it again on data collected now")
-        data = {"chat_format": "none", "scene_scale": (), "grey_cameras": False, **data}
+        data = {"chat_format": "none", "instruction": "roadbook", "scene_scale": (), "grey_cameras": False, **data}
         unknown, missing = sorted(set(data) - fields), sorted(fields - set(data))
         if unknown or missing:
             raise ValueError(f"input spec: unknown keys {unknown}, missing keys {missing}")
@@ -230,14 +239,16 @@ def pad_tokens(ids: Sequence[int], length: int, pad_id: int) -> tuple[np.ndarray
 
 
 def roadbook_inputs(route_xy: np.ndarray, pose: np.ndarray, tokenizer: Tokenizer, *, max_tokens: int,
-                    horizon_m: float, step_m: float, turns=None, chat_format: str = "none") -> dict[str, np.ndarray]:
+                    horizon_m: float, step_m: float, turns=None, chat_format: str = "none",
+                    instruction: str = "roadbook") -> dict[str, np.ndarray]:
     """The roadbook's model inputs at `pose` (3,) on the world route `route_xy` (M, 2) metres.
 
-    Returns tokens (L,) int32 / token_mask (L,) bool (the instruction text and the chat format's
-    suffix, right-padded) and roadbook (R, 2) float32 egocentric waypoints, metres. `turns`: as
-    `make_roadbook` (None: corner detection on the route).
+    Returns tokens (L,) int32 / token_mask (L,) bool (the instruction text of form `instruction`
+    and the chat format's suffix, right-padded) and roadbook (R, 2) float32 egocentric waypoints,
+    metres. `turns`: as `make_roadbook` (None: corner detection on the route).
     """
-    roadbook = make_roadbook(route_xy, pose, horizon_m=horizon_m, step_m=step_m, turns=turns)
+    roadbook = make_roadbook(route_xy, pose, horizon_m=horizon_m, step_m=step_m, turns=turns,
+                             template=instruction_template(instruction))
     ids = tokenizer.encode(roadbook.text + chat.get(chat_format).suffix)
     if len(ids) > max_tokens:
         logging.warning("roadbook of %d tokens truncated to max_tokens=%d: %r", len(ids), max_tokens,
@@ -435,7 +446,8 @@ def model_inputs(spec: InputSpec, tokenizer: Tokenizer, *, images: np.ndarray, f
     azimuth, camera_mask = camera_inputs(azimuths, c)
     roadbook = roadbook_inputs(np.asarray(route_xy, np.float64), np.asarray(pose, np.float64), tokenizer,
                                max_tokens=spec.max_tokens, horizon_m=spec.roadbook_horizon_m,
-                               step_m=spec.roadbook_step_m, turns=turns, chat_format=spec.chat_format)
+                               step_m=spec.roadbook_step_m, turns=turns, chat_format=spec.chat_format,
+                               instruction=spec.instruction)
     inputs = {"images": padded, "frame_mask": np.asarray(frame_mask, bool),
               "frame_time": np.asarray(frame_time, np.float32), "azimuth": azimuth, "camera_mask": camera_mask,
               **roadbook}
@@ -455,43 +467,49 @@ def scene_input(spec: InputSpec, scene) -> np.ndarray:
 
 
 def policy_inputs(spec: InputSpec, tokenizer: Tokenizer, history: CameraHistory,
-                  arrays: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+                  arrays: Mapping[str, np.ndarray], rows: Sequence[int] | None = None) -> dict[str, np.ndarray]:
     """The model inputs (``spec.model_keys``, batch first) of a decision: ``model_inputs`` of each
     episode's history window (the newest frame already pushed; frames at their capture times
     relative to the newest where the history has them, else nominal: ``frame_times``), the
-    roadbook of its nav-app route at its GNSS pose, and its scene features when it has them."""
+    roadbook of its nav-app route at its GNSS pose, and its scene features when it has them.
+    ``rows``: the batch rows to build, in this order (None: all)."""
     images, frame_mask = history.window()
     nominal = nominal_frame_times(spec.num_frames, spec.frame_stride, spec.decision_dt_s)
     capture_times = history.window_times()
     turns, scene = arrays.get(TURNS_KEY), arrays.get(SCENE_KEY)
-    rows = [model_inputs(spec, tokenizer, images=images[b], frame_mask=frame_mask[b],
-                         frame_time=frame_times(nominal, capture_times[b], frame_mask[b]),
-                         azimuths=spec.azimuths, pose=pose, route_xy=route[: max(int(n), 2)],
-                         turns=None if turns is None else app_turns(turns[b]),
-                         scene=None if scene is None else scene[b])
-            for b, (route, n, pose) in enumerate(zip(arrays["nav_route"], arrays["nav_route_len"],
-                                                     arrays["gnss_pose"]))]
-    return {k: np.stack([row[k] for row in rows]) for k in spec.model_keys}
+    routes, lengths, poses = arrays["nav_route"], arrays["nav_route_len"], arrays["gnss_pose"]
+    built = [model_inputs(spec, tokenizer, images=images[b], frame_mask=frame_mask[b],
+                          frame_time=frame_times(nominal, capture_times[b], frame_mask[b]),
+                          azimuths=spec.azimuths, pose=poses[b], route_xy=routes[b][: max(int(lengths[b]), 2)],
+                          turns=None if turns is None else app_turns(turns[b]),
+                          scene=None if scene is None else scene[b])
+             for b in (range(len(routes)) if rows is None else rows)]
+    if not built:
+        shapes = spec.input_shapes(0)
+        return {k: np.zeros(shapes[k][0], shapes[k][1]) for k in spec.model_keys}
+    return {k: np.stack([row[k] for row in built]) for k in spec.model_keys}
 
 
 def next_inputs(spec: InputSpec, tokenizer: Tokenizer, history: CameraHistory, observation, *,
-                batch_size: int | None = None) -> tuple[dict[str, np.ndarray], CameraHistory]:
+                batch_size: int | None = None, rows: Sequence[int] | None = None,
+                ) -> tuple[dict[str, np.ndarray], CameraHistory]:
     """One decision's model inputs and the camera history they were made with, ``history`` with
     the observation's newest frames pushed; ``history`` itself is not touched, so a request that
     fails here or later leaves it as it was (``history.assign`` the returned one once the decision
     is made). The observation is checked first (``observation_arrays``; with ``batch_size``, also
-    its batch); its ``image_time`` (B,) seconds, when given, are the new frames' capture times."""
+    its batch); its ``image_time`` (B,) seconds, when given, are the new frames' capture times.
+    ``rows``: the batch rows whose inputs are built (None: all; every row's frames are pushed)."""
     arrays = observation_arrays(observation, len(spec.azimuths))
     if batch_size is not None and len(arrays["images"]) != batch_size:
         raise ValueError(f"observation.images: expected a batch of {batch_size}, got {len(arrays['images'])}")
     after = history.pushed(arrays["images"], arrays.get(IMAGE_TIME_KEY))
-    return policy_inputs(spec, tokenizer, after, arrays), after
+    return policy_inputs(spec, tokenizer, after, arrays, rows), after
 
 
 def decision_inputs(spec: InputSpec, tokenizer: Tokenizer, history: CameraHistory, observation, *,
-                    batch_size: int | None = None) -> dict[str, np.ndarray]:
-    """One decision's model inputs (``next_inputs``), its frames then pushed onto ``history``:
-    a bad observation raises before the history changes."""
-    inputs, after = next_inputs(spec, tokenizer, history, observation, batch_size=batch_size)
+                    batch_size: int | None = None, rows: Sequence[int] | None = None) -> dict[str, np.ndarray]:
+    """One decision's model inputs (``next_inputs``, of ``rows``), its frames then pushed onto
+    ``history``: a bad observation raises before the history changes."""
+    inputs, after = next_inputs(spec, tokenizer, history, observation, batch_size=batch_size, rows=rows)
     history.assign(after)
     return inputs

@@ -155,6 +155,20 @@ class RoadbookTemplate:
         return self.text.format(waypoints=points, cue=" ".join(cue) if cue else self.no_cue)
 
 
+# The instruction forms a policy may read (``policy.transforms.InputSpec.instruction``):
+# "roadbook", the paper's text (waypoints and cue), or "turn_cue", the cue alone, for a model that
+# reads the waypoints as numbers (``models.roadbook_token``), at a tenth of the text's tokens.
+INSTRUCTION_TEMPLATES = {"roadbook": RoadbookTemplate(), "turn_cue": RoadbookTemplate(text="{cue}")}
+INSTRUCTIONS = tuple(INSTRUCTION_TEMPLATES)
+
+
+def instruction_template(name: str) -> RoadbookTemplate:
+    """The template of the instruction form ``name`` (one of ``INSTRUCTIONS``)."""
+    if name not in INSTRUCTION_TEMPLATES:
+        raise ValueError(f"instruction: expected one of {INSTRUCTIONS}, got {name!r}")
+    return INSTRUCTION_TEMPLATES[name]
+
+
 @functools.lru_cache(maxsize=64)
 def _waypoints_format(template: RoadbookTemplate, num: int) -> str:
     """One format string for ``num`` waypoints taking x0, y0, x1, y1, ... positionally."""

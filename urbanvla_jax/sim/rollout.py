@@ -6,8 +6,10 @@ Evaluation (``urbanvla_jax.evaluate``), data collection (``data.collect``) and t
 
 A policy here is anything with ``reset(batch_size)`` and ``__call__(observation) -> (B, N, 3)``
 egocentric trajectories (x, y metres, yaw radians); one with ``bind(params)`` is given the
-batch's privileged ``EnvParams`` first (the expert and the behaviours built on it), and one with
-``observe(info)`` is told each decision's outcome (``env.step``'s info, as numpy).
+batch's privileged ``EnvParams`` first (the expert and the behaviours built on it), one with
+``observe(info)`` is told each decision's outcome (``env.step``'s info, as numpy), and one with
+``retire(over)`` is told which episodes are over ((B,) bool; their trajectories are not executed,
+so it need not compute them: ``policy.runtime.RuntimePolicy``).
 """
 from __future__ import annotations
 
@@ -120,6 +122,8 @@ def run(config: env_lib.EnvConfig, seeds: Sequence[int], policy, *, max_steps: i
         decision = rollout.step(policy(rollout.obs))
         if hasattr(policy, "observe"):
             policy.observe(decision.info)
+        if hasattr(policy, "retire"):
+            policy.retire(rollout.ended)
         if on_decision is not None:
             on_decision(rollout, decision)
     return rollout

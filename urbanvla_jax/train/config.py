@@ -22,6 +22,7 @@ from urbanvla_jax.data import collect
 from urbanvla_jax.evaluation import closed_loop
 from urbanvla_jax.models import presets
 from urbanvla_jax.policy import registry
+from urbanvla_jax.route import roadbook
 from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.text import chat
 
@@ -220,7 +221,7 @@ NUMBER_RANGES = (
 BOOLEANS = ("data.shuffle", "data.rft.render", "eval.at_end")
 # (key, allowed names): one of them.
 NAMES = (("data.route_noise", env_lib.ROUTE_NOISES), ("model.preset", tuple(presets.PRESETS)),
-         ("model.chat_format", ("", *chat.CHAT_FORMATS)))
+         ("model.chat_format", ("", *chat.CHAT_FORMATS)), ("data.instruction", roadbook.INSTRUCTIONS))
 # (key, allowed names, may be empty): a tuple of names from them.
 NAME_TUPLES = (("eval.tasks", env_lib.TASKS, False), ("eval.splits", env_lib.SPLITS, False),
                ("eval.route_noise", env_lib.ROUTE_NOISES, False),

@@ -137,9 +137,10 @@ def check_batch_split(config, shards: int, processes: int) -> None:
 
 def input_spec(config, model: UrbanVLAConfig, chat_format: str = "none") -> InputSpec:
     """How the run's policy builds its inputs: the model's frames, cameras, image size and
-    waypoints, ``data.frame_stride`` and ``data.max_tokens``, the paper's roadbook, and the
-    simulator's camera rig and decision rate (where its data and evaluation come from); a model
-    with the scene token (oracle perception) reads the scene features and grey cameras."""
+    waypoints, ``data.frame_stride``, ``data.instruction`` and ``data.max_tokens``, the paper's
+    roadbook geometry, and the simulator's camera rig and decision rate (where its data and
+    evaluation come from); a model with the scene token (oracle perception) reads the scene
+    features and grey cameras."""
     return InputSpec(
         num_frames=model.max_frames, frame_stride=config.data.frame_stride,
         decision_dt_s=1.0 / env_lib.EnvConfig().decision_hz, image_size=tuple(model.image_size),
@@ -147,6 +148,7 @@ def input_spec(config, model: UrbanVLAConfig, chat_format: str = "none") -> Inpu
         max_tokens=config.data.max_tokens, roadbook_horizon_m=ROADBOOK_HORIZON_M, roadbook_step_m=ROADBOOK_STEP_M,
         roadbook_token=bool(model.roadbook_waypoints), num_waypoints=model.num_waypoints,
         trajectory_scale=tuple(model.trajectory_scale), chat_format=chat_format,
+        instruction=config.data.get("instruction", "roadbook"),   # absent in older runs' configs
         scene_scale=tuple(scene_lib.SCALE.tolist()) if model.scene_features else (),
         grey_cameras=bool(model.scene_features),
     )
