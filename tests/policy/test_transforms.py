@@ -1,6 +1,7 @@
 """No train/serve skew: a training sample equals what a deployed policy builds from the same
 observations, replayed step by step from a recorded episode."""
 import dataclasses
+import functools
 
 import numpy as np
 import pytest
@@ -8,8 +9,9 @@ import pytest
 from urbanvla_jax.data import episodes as E
 from urbanvla_jax.data import pipeline as P
 from urbanvla_jax.keys import IMAGE_TIME_KEY
-from urbanvla_jax.models import heads
+from urbanvla_jax.models import heads, presets
 from urbanvla_jax.policy import transforms
+from urbanvla_jax.policy.checkpoint import PolicyRecord
 from urbanvla_jax.policy.runtime import RuntimePolicy
 from urbanvla_jax.policy.transforms import CameraHistory
 from urbanvla_jax.text.tokenizer import Tokenizer
@@ -221,3 +223,14 @@ def test_the_instruction_form_decides_the_instruction_tokens(input_spec):
         input_spec(instruction="waypoints")
     older = {k: v for k, v in input_spec().to_dict().items() if k != "instruction"}
     assert transforms.InputSpec.from_dict(older).instruction == "roadbook"    # records before the choice
+
+
+def test_a_turn_cue_that_could_be_cut_is_refused_before_training(input_spec):
+    tokenizer = Tokenizer.default()
+    longest = tokenizer.encode("Turn right in 40 meters. The destination is 40 meters ahead.")
+    assert transforms.longest_turn_cue_tokens(tokenizer) == len(longest) == 14
+    model = presets.get("small")
+    spec = functools.partial(input_spec, instruction="turn_cue", trajectory_scale=model.trajectory_scale)
+    PolicyRecord.create(model, spec(max_tokens=14), tokenizer)
+    with pytest.raises(ValueError, match="longest turn-cue instruction takes 14 tokens.*max_tokens is 13"):
+        PolicyRecord.create(model, spec(max_tokens=13), tokenizer)

@@ -19,6 +19,7 @@ import numpy as np
 from urbanvla_jax.models import heads
 from urbanvla_jax.models.urbanvla import UrbanVLA, UrbanVLAConfig, init_params
 from urbanvla_jax.parallel import mesh as mesh_lib
+from urbanvla_jax.policy import transforms
 from urbanvla_jax.policy.runtime import RuntimePolicy
 from urbanvla_jax.policy.transforms import InputSpec
 from urbanvla_jax.runs.checkpointer import Checkpointer
@@ -54,6 +55,12 @@ class PolicyRecord:
         if tokenizer.vocab_size > model.llm.vocab_size:
             raise ValueError(f"policy record: the tokenizer has {tokenizer.vocab_size} ids (special tokens "
                              f"included), the model's embedding table only {model.llm.vocab_size} rows")
+        if inputs.instruction == "turn_cue":
+            longest = transforms.longest_turn_cue_tokens(tokenizer, inputs.chat_format, inputs.roadbook_horizon_m)
+            if longest > inputs.max_tokens:
+                raise ValueError(f"data.max_tokens: the longest turn-cue instruction takes {longest} tokens with "
+                                 f"this tokenizer and chat format, max_tokens is {inputs.max_tokens}; expected "
+                                 f"max_tokens >= {longest} (a cue is never cut)")
         return cls(model, inputs, tokenizer.to_json())
 
     def tokenizer(self) -> Tokenizer:

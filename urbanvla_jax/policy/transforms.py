@@ -37,7 +37,7 @@ from urbanvla_jax.keys import (
     TRAJECTORY_KIND,
     TURNS_KEY,
 )
-from urbanvla_jax.route.roadbook import Turn, instruction_template, make_roadbook
+from urbanvla_jax.route.roadbook import DIRECTIONS, NextTurn, Turn, instruction_template, make_roadbook
 from urbanvla_jax.text import chat
 from urbanvla_jax.text.tokenizer import Tokenizer
 
@@ -236,6 +236,18 @@ def pad_tokens(ids: Sequence[int], length: int, pad_id: int) -> tuple[np.ndarray
     tokens = np.full((length,), pad_id, np.int32)
     tokens[:len(ids)] = ids
     return tokens, np.arange(length) < len(ids)
+
+
+def longest_turn_cue_tokens(tokenizer: Tokenizer, chat_format: str = "none", horizon_m: float = 40.0) -> int:
+    """Tokens of the longest "turn_cue" instruction with its chat suffix: a turn within the
+    horizon with the destination (both cues are written only when the destination lies within
+    ``horizon_m``, so neither distance has more digits than the horizon's), or a turn alone as
+    far as 99,999 m."""
+    template, suffix = instruction_template("turn_cue"), chat.get(chat_format).suffix
+    near = int(horizon_m)
+    texts = [template.render(np.zeros((0, 2)), NextTurn(direction, distance), destination)
+             for direction in DIRECTIONS for distance, destination in ((near, float(near)), (99_999, None))]
+    return max(len(tokenizer.encode(text + suffix)) for text in texts)
 
 
 def roadbook_inputs(route_xy: np.ndarray, pose: np.ndarray, tokenizer: Tokenizer, *, max_tokens: int,
