@@ -78,11 +78,12 @@ def _data(size: str) -> ml_collections.ConfigDict:
             # The instruction (route.roadbook.INSTRUCTIONS): "roadbook", the paper's text of the 20
             # waypoints and the next-turn cue (~120, up to ~210 tokens with the bundled tokenizer;
             # Qwen2's splits numbers into digits: up to ~240 with the chat format's suffix), or
-            # "turn_cue", the cue alone (up to 14 tokens), the waypoints read only by the numeric
-            # roadbook token: the decoders trained from scratch use the token, not the digits
-            # (BENCHMARKS "The instruction as a config choice").
-            "instruction": "roadbook" if size == "navfom7b" else "turn_cue",
-            "max_tokens": {"tiny": 24, "small": 24, "navfom7b": 256}[size],
+            # "turn_cue", the cue alone (up to 14 tokens with the bundled tokenizer: set
+            # max_tokens=16), the waypoints then read only by the numeric roadbook token. The
+            # cue alone trains 1.44x the samples a second but drove worse on development episodes
+            # (BENCHMARKS "The instruction as a config choice"), so the paper's text stays.
+            "instruction": "roadbook",
+            "max_tokens": 256 if size == "navfom7b" else 160,
             "videoqa_max_tokens": 48,
             "htl_probability": 0.5,             # HTL-lifted route vs the nav-app route
             # Random world-frame translation (metres, uniform in a disc) of each sample's

@@ -140,24 +140,34 @@ class ActionHead(nn.Module):
 
 
 class WalkwayHead(nn.Module):
-    """Auxiliary perception head (TransFuser-style): the mean of the visual tokens -> the walkway
-    fields (``sim.walkway.GEOMETRY_FIELDS``, normalised), trained beside the trajectory so that
-    the encoders learn where the walkway is from the frames themselves.
+    """Auxiliary perception head (TransFuser-style): the visual tokens -> the walkway fields
+    (``sim.walkway.GEOMETRY_FIELDS``, normalised), trained beside the trajectory so that the
+    encoders learn where the walkway is from the frames themselves.
+
+    The tokens are pooled by attention (``num_queries`` learned queries, each a softmax over the
+    tokens that exist), so that the fields can be read off the tokens that show the walkway's
+    edges rather than off the mean of every camera and frame.
 
     Attributes:
       num_fields: F walkway fields predicted.
       hidden: width of the hidden layers.
+      num_queries: attention-pooling queries.
     """
 
     num_fields: int
     hidden: int
+    num_queries: int = 4
 
     @nn.compact
     def __call__(self, visual: jax.Array, mask: jax.Array) -> jax.Array:
         """(B, S, D) visual tokens and their (B, S) bool mask -> (B, F) normalised fields."""
-        weights = mask.astype(jnp.float32)[..., None]
-        pooled = jnp.sum(visual.astype(jnp.float32) * weights, 1) / jnp.maximum(jnp.sum(weights, 1), 1.0)
-        h = _dense(self.hidden, ("embed", "mlp"), "dense_0")(pooled)
+        visual = visual.astype(jnp.float32)
+        logits = _dense(self.num_queries, ("embed", None), "query")(visual)              # (B, S, Q)
+        logits = jnp.where(mask[..., None], logits, -1e9)     # finite: a sample with no token stays finite
+        weights = jnp.where(mask[..., None], jax.nn.softmax(logits, axis=1), 0.0)
+        values = _dense(self.hidden // self.num_queries, ("embed", None), "value")(visual)  # (B, S, V)
+        pooled = jnp.einsum("bsq,bsv->bqv", weights, values).reshape(visual.shape[0], -1)
+        h = _dense(self.hidden, (None, "mlp"), "dense_0")(pooled)
         return _MLPTail(self.hidden, self.num_fields, None, name="tail")(h)
 
 
