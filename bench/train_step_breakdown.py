@@ -5,7 +5,8 @@
 Each part is jitted alone on the preset's shapes (synthetic batch as in ``train_step.py``):
 one decoder MLP projection as a plain matmul, the SFT loss forward and forward + backward,
 the decoder alone (with the preset's layer layout, and with the layers as a loop:
-``unroll_layers=False``), and the vision encoders on the navigation images. FLOPs come from
+``unroll_layers=False``), the vision encoders on the navigation images, and one decoder
+layer's causal attention (the part a kernel that skips the masked half would shrink). FLOPs come from
 XLA's cost analysis with scans unrolled (``train_step.step_flops``); the baseline is
 ``train_step.matmul_peak``. ``--trace`` also writes a ``jax.profiler`` trace of two full train
 steps (view it with xprof / TensorBoard; set ``XLA_FLAGS=--xla_cpu_enable_xprof_traceme=true``
@@ -22,7 +23,7 @@ import jax
 import jax.numpy as jnp
 from train_step import matmul_peak, step_flops, synthetic_batch
 
-from urbanvla_jax.models import presets, qwen2
+from urbanvla_jax.models import ops, presets, qwen2
 from urbanvla_jax.models.urbanvla import UrbanVLA, init_params
 from urbanvla_jax.parallel import mesh as mesh_lib
 from urbanvla_jax.train import config as config_lib
@@ -83,6 +84,16 @@ def main() -> None:
     def decoder_looped(p, x):
         return jnp.sum(looped.apply({"params": p}, x, mask).last_hidden_state ** 2)
 
+    heads, kv_heads = model_cfg.llm.num_heads, model_cfg.llm.num_kv_heads
+    head_dim = width // heads
+    causal = jnp.tril(jnp.ones((length, length), bool))[None, None, None]
+
+    def attention(q, k, v):
+        """One layer's scores, causal softmax and values: what skipping the masked half could save."""
+        return jnp.sum(ops.attention(q, k, v, causal) ** 2)
+
+    qkv = (jnp.full((config.batch_size, length, heads, head_dim), 0.1),
+           *(jnp.full((config.batch_size, length, kv_heads, head_dim), 0.1),) * 2)
     decoder_grad = jax.grad(decoder, argnums=(0, 1))
     ones = (jnp.ones((tokens, width)), jnp.ones((width, mlp)))
     parts = [
@@ -94,6 +105,8 @@ def main() -> None:
         ("decoder, forward + backward, layers as a loop", jax.grad(decoder_looped, argnums=(0, 1)),
          (llm_params, embeds)),
         (f"vision encoders ({navigation} navigation samples), forward + backward", jax.grad(vision), (params, batch)),
+        (f"attention of one decoder layer ({length} tokens, causal), forward + backward",
+         jax.grad(attention, argnums=(0, 1, 2)), qkv),
     ]
     peak = matmul_peak()
     print(f"matmul peak (2048^2, same process): {peak / 1e9:.1f} GFLOP/s")
