@@ -9,6 +9,7 @@ import socket
 import time
 
 import cv2
+import jax
 import numpy as np
 import pymap3d
 import pynmea2
@@ -20,6 +21,7 @@ from urbanvla_jax.evaluation import closed_loop
 from urbanvla_jax.keys import OBSERVATION_KEYS
 from urbanvla_jax.policy import checkpoint as policy_checkpoint
 from urbanvla_jax.policy import registry
+from urbanvla_jax.pytree import content_sha256
 from urbanvla_jax.route import geo
 from urbanvla_jax.serving import actuators, replay, robot, server
 from urbanvla_jax.serving.client import PolicyClient
@@ -30,8 +32,9 @@ from urbanvla_jax.sim import rollout as rollout_lib
 ORIGIN = (48.1372, 11.5756, 520.0)          # a pavement in Munich
 # The tiny run's params are random: its waypoints lie anywhere, behind the robot too. Where it
 # must drive, the range checks are lifted (they have their own tests).
-ANYWHERE = ["--max-backward-m", "1000", "--max-reach-m", "1000"]
+ANYWHERE = ["--max-backward-m", "1000", "--max-reach-m", "1000", "--max-reverse-m", "1000"]
 UNCHECKED = robot.safety.TrajectoryLimits(max_backward_m=1000.0, max_reach_m=1000.0)
+ANY_MOTION = {"limits": UNCHECKED, "max_reverse_m": 1000.0}
 
 
 @pytest.fixture(scope="module")
@@ -96,7 +99,7 @@ def test_a_server_killed_mid_drive_stops_the_robot_within_a_decision_and_it_resu
         port = probe.getsockname()[1]
     client = _Spy(f"ws://127.0.0.1:{port}", timeout_s=0.5, backoff_s=(0.05, 0.1))
     actuator = _Recording()
-    driver = robot.Driver(client, actuator, period_s=0.5, limits=UNCHECKED)
+    driver = robot.Driver(client, actuator, period_s=0.5, **ANY_MOTION)
     native = np.zeros((4, 128, 128, 3), np.uint8)
     assert driver.step(_reading(0.0, images=native), 0.0).stop.startswith("server:")
     thread = server.PolicyServer(policy_checkpoint.load_policy(sft_run[0]), port=port, max_batch=1).start_in_thread()
@@ -224,10 +227,10 @@ def test_nmea_fixes_give_enu_poses_with_heading_from_the_course(tmp_path):
     _nmea_walk(tmp_path / "walk.nmea", ORIGIN)
     assert geo.parse_sentence("$GPGGA,garbage*00") == (None, None)
     gnss = robot.NmeaGnss(str(tmp_path / "walk.nmea"), geo.Origin(*ORIGIN), lambda: 0.0, replay=True)
-    pose, stamp = gnss.latest(2.0)
+    pose, stamp, heading_stamp = gnss.latest(2.0)
     assert stamp == pytest.approx(2.0)
     np.testing.assert_allclose(pose, [0.0, 2.4, math.pi / 2], atol=0.02)      # 2 s north at 1.2 m/s
-    assert gnss.latest(-1.0) == (None, -math.inf)
+    assert gnss.latest(-1.0) == (None, -math.inf, -math.inf)
 
 
 def test_gpx_route_and_nmea_log_drive_the_sim_robot_dry_run(served, tmp_path, capsys):
@@ -476,7 +479,10 @@ def test_an_unknown_heading_does_not_drive_until_the_user_gives_one(served, tmp_
     steps = list(dataset.iter_episode(0))
     assert len(steps) == 3 and all(s.gnss_pose is None for s in steps)
     robot.main(common + ["--heading", "0"])                    # facing north, as the route starts
-    assert [kind for _, kind, _ in robots.built[1].events] == ["command"] * 3 + ["stop"]
+    # The heading given at the start is as old as the drive: at 0.1 Hz it drives two decisions
+    # (0 and 10 s old), then the log's standing fixes give none newer.
+    assert [(kind, why.split(" (")[0]) for _, kind, why in robots.built[1].events] == [
+        ("command", ""), ("command", ""), ("stop", "gnss: heading 20.00 s old"), ("stop", "exit: max_decisions")]
 
 
 def test_a_plugged_in_actuator_drives_the_camera_robot_and_is_stopped_at_the_end(served, tmp_path,
@@ -549,7 +555,7 @@ def test_a_server_killed_mid_drive_of_the_sim_robot_stops_it_until_the_end(sft_r
 def test_the_loop_skips_the_ticks_a_stall_missed():
     class Stalling:
         """A driver whose third decision takes 1.3 decisions (0.65 s) of the clock."""
-        period_s, decisions, halted = 0.5, [], []
+        period_s, decisions, halted, operator = 0.5, [], [], robot.Operator()
 
         def step(self, reading, now, *, missed_ticks=0):
             self.decisions.append((now, missed_ticks))
@@ -580,29 +586,56 @@ def test_a_refused_token_exits_with_the_reason_before_driving(sft_run, tmp_path,
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == []          # refused before driving
 
 
-def test_a_server_that_comes_back_with_another_model_is_not_driven_on(sft_run):
+def test_a_server_restarted_on_other_weights_of_the_same_run_and_step_is_not_driven_on_until_the_model_is_back(
+        sft_run):
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
+    ours = policy_checkpoint.load_policy(sft_run[0])
+    params = jax.tree.map(lambda x: x + 0.01, ours.params)
+    # The same run folder and step, the same name: only the weights differ.
+    theirs = policy_checkpoint.CheckpointPolicy(ours.record, params,
+                                                source={**ours.source, "sha256": content_sha256(params)})
 
-    def start(name):
-        return server.PolicyServer(policy_checkpoint.load_policy(sft_run[0]), name=name, port=port,
-                                   max_batch=1).start_in_thread()
-    thread = start("checkpoint:tiny")
+    def serving(policy):
+        return server.PolicyServer(policy, name="checkpoint:tiny", port=port, max_batch=1).start_in_thread()
+
+    def until_driven(driver, start):
+        decisions = []
+        for tick in range(start, start + 40):
+            decisions.append(driver.step(_reading(2.0 * tick), 2.0 * tick))
+            if decisions[-1].stop is None:
+                break
+            time.sleep(0.05)
+        return decisions
+
     client = PolicyClient(f"ws://127.0.0.1:{port}", timeout_s=2.0, backoff_s=(0.05, 0.1))
     actuator = _Recording()
-    driver = robot.Driver(client, actuator, period_s=2.0, limits=UNCHECKED)
-    assert driver.step(_reading(0.0), 0.0).stop is None
-    thread.stop()
-    assert driver.step(_reading(2.0), 2.0).stop.startswith("server:")
-    thread = start("checkpoint:another")
-    time.sleep(0.2)
+    driver = robot.Driver(client, actuator, period_s=2.0, **ANY_MOTION)
+    thread = serving(ours)
     try:
-        decision = driver.step(_reading(4.0), 4.0)
+        first = driver.step(_reading(0.0), 0.0)
+        thread.stop()
+        thread = serving(theirs)
+        refused = []
+        for t in range(1, 5):
+            refused.append(driver.step(_reading(2.0 * t), 2.0 * t))
+            time.sleep(0.15)                                        # past the client's back-off
+        thread.stop()
+        thread = serving(ours)
+        resumed = until_driven(driver, 5)
     finally:
         thread.stop()
         client.close()
-    assert decision.stop.startswith("server: serves 'checkpoint:another'") and actuator.events[-1][0] == "stop"
+    digest = ours.source["sha256"]
+    assert first.stop is None and first.model_sha256 == digest and first.connection == 1
+    assert all(d.stop is not None and d.trajectory is None for d in refused)
+    # The first decision may find the dropped connection; every later one names the other weights.
+    assert all(d.stop is not None for d in refused), [d.stop for d in refused]
+    assert all(d.stop.startswith(f"server: serves 'checkpoint:tiny' (sha256 {content_sha256(params)[:12]}), "
+                                 f"another params than the drive's model") for d in refused[1:])
+    assert resumed[-1].stop is None and resumed[-1].model_sha256 == digest
+    assert [e[0] for e in actuator.events].count("command") == 2
 
 
 def test_sigterm_mid_drive_of_the_camera_robot_stops_its_actuator_and_commits_the_recording(served, tmp_path,

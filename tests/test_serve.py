@@ -13,6 +13,7 @@ from websockets.sync.client import connect
 
 from urbanvla_jax.policy import checkpoint as policy_checkpoint
 from urbanvla_jax.policy.runtime import RuntimePolicy
+from urbanvla_jax.pytree import content_sha256
 from urbanvla_jax.serving import client as client_lib
 from urbanvla_jax.serving import server as server_lib
 from urbanvla_jax.serving import wire
@@ -51,7 +52,8 @@ def test_served_trajectories_equal_the_in_process_policy(server, sft_run, observ
     assert robot.metadata["cameras"] == 4 and robot.metadata["image_size"] == [64, 64]
     assert robot.metadata["decision_hz"] == 2.0 and robot.metadata["policy"] == "checkpoint:tiny"
     assert robot.metadata["protocol"] == 2
-    assert robot.metadata["model"] == {"kind": "checkpoint", "run": str(sft_run[0]), "step": 2}   # conftest's step
+    assert robot.metadata["model"] == {"kind": "checkpoint", "run": str(sft_run[0]), "step": 2,    # conftest's step
+                                       "sha256": content_sha256(reference.params)}
     assert robot.metadata["input_spec"] == json.loads(json.dumps(reference.spec.to_dict()))
     for seed in range(3):                              # the history carries over decisions
         obs = observation(1, seed=seed)

@@ -1,4 +1,6 @@
 """The server's wire format: openpi's msgpack-numpy layout, nothing executed, malformed input named."""
+import functools
+
 import msgpack
 import numpy as np
 import pytest
@@ -81,6 +83,42 @@ def test_malformed_messages_and_scalars_are_errors():
     for value in (np.array(["a"], object), np.array([1j]), np.complex64(1j), np.datetime64("2026-01-01")):
         with pytest.raises(TypeError, match="do not travel"):
             wire.pack({"x": value})
+
+
+def _nested_in_gnss_pose(depth):
+    """msgpack bytes of ``{"observation": {"gnss_pose": [[...[0]...]]}}``, ``depth`` lists deep (by
+    hand: msgpack's packer stops at 512)."""
+    field = msgpack.packb("observation") + b"\x81" + msgpack.packb("gnss_pose")
+    return b"\x81" + field + b"\x91" * depth + b"\x00"
+
+
+def test_nesting_deeper_than_max_depth_is_refused_naming_the_field():
+    allowed = wire.MAX_DEPTH - 2                                       # below the two maps
+    assert wire.unpack(_nested_in_gnss_pose(allowed))["observation"]["gnss_pose"] == functools.reduce(
+        lambda inner, _: [inner], range(allowed), 0)
+    for depth in (allowed + 1, 900, 100_000):                          # 100,000: past msgpack's own stack
+        with pytest.raises(wire.WireError, match=r"^observation\.gnss_pose: maps and lists nested more than 16 deep "
+                                                 r"\(a message may nest at most 16") as err:
+            wire.unpack(_nested_in_gnss_pose(depth))
+        assert err.value.field == "observation.gnss_pose"
+    with pytest.raises(wire.WireError, match="^message: maps and lists nested more than 16 deep") as err:
+        wire.unpack(b"\x91" * 900 + b"\x00")
+    assert err.value.field == ""
+    images = wire.unpack(msgpack.packb({"observation": {"images": np.zeros((1, 2, 3, 4, 3), np.uint8).tolist()}}))
+    assert np.asarray(images["observation"]["images"]).shape == (1, 2, 3, 4, 3)     # arrays as nested lists
+
+
+def test_map_keys_must_be_strings_and_nothing_may_follow_the_message():
+    with pytest.raises(wire.WireError, match="^observation: map keys must be strings, got a key of type int") as err:
+        wire.unpack(msgpack.packb({"observation": {1: 2.0}}))
+    assert err.value.field == "observation"
+    with pytest.raises(wire.WireError, match="^message: map keys must be strings, got a key of type list"):
+        wire.unpack(msgpack.packb({(1, 2): 0}))
+    with pytest.raises(wire.WireError, match=r"not a msgpack message \(1 bytes after its end\)"):
+        wire.unpack(msgpack.packb({"a": 1}) + b"\x00")
+    message = {"a": [], "b": {}, "c": [None, {"d": [[], {}]}], "e": None, b"raw": "x"}
+    assert wire.unpack(msgpack.packb(message, use_bin_type=True)) == message
+    assert wire.unpack(msgpack.packb(None)) is None and wire.unpack(msgpack.packb([])) == []
 
 
 def test_openpis_msgpack_numpy_reads_ours_and_we_read_its():

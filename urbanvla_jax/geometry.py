@@ -67,15 +67,38 @@ def check_pose(pose, name: str = "pose") -> np.ndarray:
     return pose
 
 
+def distinct_points(xy) -> np.ndarray:
+    """A polyline without its points that coincide with the point kept before them.
+
+    A point coincides with the one before when the segment between them does not
+    move the arc position on (``arc_length``: equal points, or points closer than
+    the float64 resolution of the arc position there) or its length squared is 0
+    in float64 (``project`` divides by it).
+
+    Args:
+      xy: (M, 2) finite metres, M >= 1.
+    Returns:
+      (M', 2) float64, 1 <= M' <= M, the first point kept: every segment's
+      length and its square are positive and arc positions strictly increase.
+    """
+    xy = np.asarray(xy, dtype=np.float64)
+    while True:
+        step = np.diff(arc_length(xy))
+        moved = step * step > 0
+        if moved.all():
+            return xy
+        xy = xy[np.concatenate([[True], moved])]
+
+
 def check_polyline(xy, name: str = "route_xy") -> np.ndarray:
-    """Validates a polyline and drops duplicate consecutive points.
+    """Validates a polyline and drops consecutive points that coincide (``distinct_points``).
 
     Args:
       xy: (M, 2) metres.
       name: argument name used in error messages.
     Returns:
-      (M', 2) float64 with no two equal consecutive points, M' >= 2, so every
-      segment has positive length and arc positions strictly increase.
+      (M', 2) float64 with no two coinciding consecutive points, M' >= 2, so
+      every segment has positive length and arc positions strictly increase.
     Raises:
       ValueError: wrong shape, empty, NaN/inf coordinates, or fewer than two
         distinct points.
@@ -88,9 +111,7 @@ def check_polyline(xy, name: str = "route_xy") -> np.ndarray:
     if not np.isfinite(xy).all():
         bad = np.flatnonzero(~np.isfinite(xy).all(axis=1))
         raise ValueError(f"{name} has non-finite (NaN/inf) coordinates at rows {bad[:10].tolist()}")
-    moved = (xy[1:] != xy[:-1]).any(axis=1)
-    if not moved.all():
-        xy = xy[np.concatenate([[True], moved])]
+    xy = distinct_points(xy)
     if len(xy) < 2:
         raise ValueError(
             f"{name} must have at least 2 distinct points, got {len(xy)} after dropping duplicates"

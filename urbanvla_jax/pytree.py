@@ -1,7 +1,10 @@
 """Pytree key paths as '/'-joined names: the keys of checkpoints, bundles and optimizer masks."""
 from __future__ import annotations
 
+import hashlib
+
 import jax
+import numpy as np
 
 
 def path_to_str(path) -> str:
@@ -38,3 +41,15 @@ def unflatten_dict(flat: dict) -> dict:
             raise ValueError(f"path {path!r}: given twice, or a subtree and a leaf")
         node[name] = leaf
     return tree
+
+
+def content_sha256(tree) -> str:
+    """Hex sha256 of a pytree's content: each leaf's '/'-joined path, dtype, shape and bytes
+    (C order), in path order. Two trees have the same digest exactly when they hold the same
+    arrays under the same names, however they were loaded or sharded."""
+    digest = hashlib.sha256()
+    for name, leaf in sorted(flatten_dict(tree).items()):
+        array = np.ascontiguousarray(np.asarray(leaf))
+        digest.update(f"{name}\0{array.dtype.str}\0{array.shape}\0".encode())
+        digest.update(array.tobytes())
+    return digest.hexdigest()

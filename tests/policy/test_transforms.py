@@ -164,12 +164,12 @@ def test_a_rejected_observation_leaves_the_camera_history_as_it_was(input_spec):
     before, times = history.images.copy(), history.times.copy()
     for bad, problem in [({"nav_route": np.zeros((1, 16, 2))}, "at least 2 distinct points"),
                          ({"gnss_pose": np.array([["0", "0", "0"]])}, "observation.gnss_pose: expected numbers"),
-                         ({"nav_route_len": np.array([np.nan])}, "observation.nav_route_len: expected finite"),
+                         ({"nav_route_len": np.array([np.nan])}, "observation.nav_route_len: expected a whole number"),
                          ({"image_time": np.array([1.0, 1.5])}, r"observation.image_time: expected \(1,\) float"),
                          ({"image_time": np.array([3])}, r"observation.image_time: expected \(1,\) float"),
                          ({"image_time": 2.5}, r"observation.image_time: expected \(1,\) float"),
                          ({"image_time": [[1.0], [2.0, 3.0]]}, "observation.image_time: expected .* ragged"),
-                         ({"image_time": np.array([np.inf])}, "observation.image_time: expected finite")]:
+                         ({"image_time": np.array([np.inf])}, "observation.image_time: capture times must be finite")]:
         with pytest.raises(ValueError, match=problem):
             transforms.decision_inputs(spec, tokenizer, history, obs(frames[1], **bad))
         np.testing.assert_array_equal(history.images, before)
@@ -178,6 +178,80 @@ def test_a_rejected_observation_leaves_the_camera_history_as_it_was(input_spec):
     inputs = transforms.decision_inputs(spec, tokenizer, history, obs(frames[2]))
     np.testing.assert_array_equal(inputs["images"][0, :, :4], np.stack([frames[0][0], frames[2][0]]))
     assert inputs["frame_mask"].tolist() == [[True, True]]
+
+
+# A straight 30 m route of 16 points along +x, metres.
+STRAIGHT = np.stack([np.linspace(0.0, 30.0, 16), np.zeros(16)], -1)
+_WORLD = r"must be finite world metres, \|x\| and \|y\| at most 1,000,000 m from the frame's origin, got "
+_LENGTH = (r"observation.nav_route_len: expected a whole number of route points from 2 to 16 "
+           r"\(the points nav_route holds\)")
+# Each observation out of its physical range (fields of one robot's batch of 1), and the start of
+# the error naming its field.
+OUT_OF_RANGE = {
+    "far pose": ({"gnss_pose": [[1e300, 0.0, 0.0]]},
+                 rf"observation.gnss_pose: x, y {_WORLD}\[1e\+300, 0.0\] at gnss_pose\[0\]"),
+    "pose past the bound": ({"gnss_pose": [[0.0, -1.5e6, 0.0]]}, r"observation.gnss_pose: x, y .*\[0.0, -1500000.0\]"),
+    "infinite pose": ({"gnss_pose": [[np.inf, 0.0, 0.0]]}, r"observation.gnss_pose: x, y .*got \[inf, 0.0\]"),
+    "NaN yaw": ({"gnss_pose": [[0.0, 0.0, np.nan]]},
+                r"observation.gnss_pose: yaw must be finite radians, got nan at gnss_pose\[0, 2\]"),
+    "far route point": ({"nav_route": [np.where(np.arange(16)[:, None] == 1, 2e6, STRAIGHT)]},
+                        rf"observation.nav_route: points {_WORLD}\[2000000.0, 2000000.0\] at nav_route\[0, 1\]"),
+    "NaN route point": ({"nav_route": [np.where(np.arange(16)[:, None] == 3, np.nan, STRAIGHT)]},
+                        r"observation.nav_route: points .*got \[nan, nan\] at nav_route\[0, 3\]"),
+    "length past the points": ({"nav_route_len": [17]}, rf"{_LENGTH}, got 17 at nav_route_len\[0\]"),
+    "negative length": ({"nav_route_len": [-3]}, rf"{_LENGTH}, got -3 "),
+    "one point": ({"nav_route_len": [1]}, rf"{_LENGTH}, got 1 "),
+    "fractional length": ({"nav_route_len": [2.5]}, rf"{_LENGTH}, got 2.5 "),
+    "identical points": ({"nav_route": np.full((1, 16, 2), 7.0)},
+                         r"observation.nav_route: expected at least 2 distinct points among its first 16 "
+                         r"\(nav_route_len\), got 16 that coincide at \[7.0, 7.0\] in nav_route\[0\]"),
+    "identical points in the length": ({"nav_route": [np.where(np.arange(16)[:, None] < 2, 0.0, STRAIGHT + 1.0)],
+                                        "nav_route_len": [2]}, r"observation.nav_route: .* among its first 2 "),
+    "points closer than a float64 step": ({"nav_route": [[[0.0, 0.0], [1e-300, 0.0]]], "nav_route_len": [2]},
+                                          r"observation.nav_route: expected at least 2 distinct points"),
+    "infinite turn": ({"turns": [[[np.inf, 2.0, 1.0]]]},
+                      rf"observation.turns: x, y of a turn .*{_WORLD}\[inf, 2.0\] at turns\[0, 0\]"),
+    "far turn after padding": ({"turns": [[[np.nan, np.nan, np.nan], [5.0, 1e7, -1.0]]]},
+                               r"observation.turns: x, y of a turn .*got \[5.0, 10000000.0\] at turns\[0, 1\]"),
+    "turn of no direction": ({"turns": [[[10.0, 0.0, np.nan]]]},
+                             r"observation.turns: direction must be finite \(\+1 left, -1 right, 0 none\), got nan "
+                             r"at turns\[0, 0, 2\]"),
+    "infinite capture time": ({"image_time": [np.inf]},
+                              r"observation.image_time: capture times must be finite seconds, got inf "
+                              r"at image_time\[0\]"),
+}
+
+
+def _straight_observation(**fields):
+    """One robot's observation at the start of the ``STRAIGHT`` route, heading +x, ``fields`` replaced."""
+    return {"images": np.zeros((1, 4, 64, 64, 3), np.uint8), "gnss_pose": np.zeros((1, 3)), "nav_route": STRAIGHT[None],
+            "nav_route_len": np.array([16]), **{k: np.asarray(v) for k, v in fields.items()}}
+
+
+@pytest.mark.parametrize("fields, problem", OUT_OF_RANGE.values(), ids=OUT_OF_RANGE.keys())
+def test_an_observation_out_of_its_physical_range_is_refused_naming_the_field(input_spec, fields, problem):
+    spec = input_spec(num_frames=2)
+    history = CameraHistory(spec)
+    history.reset(1)
+    with pytest.raises(ValueError, match=f"^{problem}"):
+        transforms.next_inputs(spec, Tokenizer.default(), history, _straight_observation(**fields), batch_size=1)
+
+
+def test_observations_at_the_edges_of_their_range_give_finite_inputs(input_spec):
+    spec = input_spec(num_frames=2)
+    history = CameraHistory(spec)
+    history.reset(1)
+    edge = transforms.WORLD_EXTENT_M
+    cases = [{"gnss_pose": [[edge, -edge, 1e300]]},                              # any finite yaw
+             {"nav_route": [[[-edge, -edge], [edge, edge]]], "nav_route_len": [2], "gnss_pose": [[edge, -edge, 0.0]]},
+             # A point closer to the one before than float64 resolves at 100 m is dropped, not divided by.
+             {"nav_route": [[[0.0, 0.0], [100.0, 0.0], [100.0, 1e-15], [100.0, 50.0]]], "nav_route_len": [4]},
+             {"nav_route_len": [2]},                                              # the padding ignored
+             {"turns": [[[np.nan, np.nan, 0.0], [12.0, 0.0, -1.0], [0.0, 0.0, 0.0]]]}]
+    for fields in cases:
+        inputs, _ = transforms.next_inputs(spec, Tokenizer.default(), history, _straight_observation(**fields),
+                                           batch_size=1)
+        assert np.all(np.isfinite(inputs["roadbook"])), fields
 
 
 def test_waypoint_scales_grow_with_time_as_the_models_do():

@@ -151,7 +151,7 @@ def test_an_unknown_heading_is_nan_until_motion_a_compass_or_the_user_gives_one(
     standing = [(t, 0.0, 0.0, 271.0) for t in range(4)]          # standing, course 271 deg: says nothing
     _nmea(tmp_path / "standing.nmea", standing)
     gnss = NmeaGnss(str(tmp_path / "standing.nmea"), origin, lambda: 0.0, replay=True)
-    pose, _ = gnss.latest(2.0)
+    pose, _, _ = gnss.latest(2.0)
     assert np.isnan(pose[2]) and np.allclose(pose[:2], 0.0, atol=0.05)
     flagged = NmeaGnss(str(tmp_path / "standing.nmea"), origin, lambda: 0.0, replay=True, initial_heading_deg=90.0)
     assert flagged.latest(2.0)[0][2] == pytest.approx(0.0)                      # 90 deg CW from north: east

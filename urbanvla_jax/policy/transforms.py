@@ -22,12 +22,14 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import cv2
 import numpy as np
 
+from urbanvla_jax import geometry
 from urbanvla_jax.keys import (
     IMAGE_TIME_KEY,
     INPUT_KEYS,
@@ -46,6 +48,11 @@ GREY = 128
 # The paper's roadbook: R = 20 egocentric waypoints every 2 m over the next 40 m of the route.
 ROADBOOK_HORIZON_M = 40.0
 ROADBOOK_STEP_M = 2.0
+# Largest |x| and |y|, metres, of a world position in an observation (gnss_pose, nav_route,
+# turns). The world frame is a drive's east-north tangent plane at an origin on or near its route
+# (``route.geo``: by default the route's first point), so 1000 km either way holds any drive; it
+# keeps the roadbook's squared distances far from float64 overflow (1e300 m gives NaN waypoints).
+WORLD_EXTENT_M = 1e6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -273,7 +280,12 @@ def roadbook_inputs(route_xy: np.ndarray, pose: np.ndarray, tokenizer: Tokenizer
 
 def observation_arrays(observation, num_cameras: int) -> dict[str, np.ndarray]:
     """The numpy arrays of an observation batch (attributes or mapping keys, see the module doc),
-    checked: a missing or wrong-shaped field is a ``ValueError`` naming it and what was expected."""
+    checked: a field that is missing, of the wrong shape or out of its physical range is a
+    ``ValueError`` starting ``observation.<field>:`` and saying what was expected. World x, y
+    (gnss_pose, nav_route, turns other than their NaN padding) are finite metres within
+    ``WORLD_EXTENT_M`` of the frame's origin on each axis; yaw, image_time and the turns'
+    directions finite; nav_route_len a whole number of points from 2 to the M nav_route holds, of
+    which at least 2 are distinct (``geometry.distinct_points``)."""
     get = observation.get if isinstance(observation, Mapping) else lambda k: getattr(observation, k, None)
     arrays = {}
     for key in OBSERVATION_KEYS:
@@ -301,9 +313,10 @@ def observation_arrays(observation, num_cameras: int) -> dict[str, np.ndarray]:
     route = arrays["nav_route"]
     if route.ndim != 3 or route.shape[0] != b or route.shape[2] != 2 or route.shape[1] < 2:
         raise ValueError(f"observation.nav_route: expected ({b}, M >= 2, 2) metres, got {route.shape}")
-    for key in ("gnss_pose", "nav_route", "nav_route_len"):
-        if not np.all(np.isfinite(arrays[key])):
-            raise ValueError(f"observation.{key}: expected finite values")
+    _check_world_points("gnss_pose", "x, y", arrays["gnss_pose"][:, :2])
+    _check_finite("gnss_pose", "yaw", "radians", arrays["gnss_pose"][:, 2], "gnss_pose[{}, 2]")
+    _check_world_points("nav_route", "points", route)
+    _check_route_lengths(route, arrays["nav_route_len"])
     turns = get(TURNS_KEY)
     if turns is not None:
         try:
@@ -313,6 +326,11 @@ def observation_arrays(observation, num_cameras: int) -> dict[str, np.ndarray]:
                              "that does not convert to them") from None
         if turns.ndim != 3 or turns.shape[0] != b or turns.shape[2] != 3:
             raise ValueError(f"observation.turns: expected ({b}, K, 3) x, y metres and +1 / -1, got {turns.shape}")
+        padding = np.isnan(turns[..., 0]) & np.isnan(turns[..., 1])
+        _check_world_points(TURNS_KEY, "x, y of a turn (rows with NaN x, y are padding)",
+                            np.where(padding[..., None], 0.0, turns[..., :2]))
+        _check_finite(TURNS_KEY, "direction", "(+1 left, -1 right, 0 none)", np.where(padding, 0.0, turns[..., 2]),
+                      "turns[{}, {}, 2]")
         arrays[TURNS_KEY] = turns
     image_time = get(IMAGE_TIME_KEY)
     if image_time is not None:
@@ -327,6 +345,42 @@ def observation_arrays(observation, num_cameras: int) -> dict[str, np.ndarray]:
     return arrays
 
 
+def _check_world_points(key: str, what: str, points: np.ndarray) -> None:
+    """A ``ValueError`` naming ``observation.<key>`` unless every world position of ``points``
+    (..., 2) x, y metres is finite with |x|, |y| <= ``WORLD_EXTENT_M``."""
+    outside = ~np.all(np.abs(points.astype(np.float64)) <= WORLD_EXTENT_M, axis=-1)
+    if np.any(outside):
+        index = tuple(int(i) for i in np.argwhere(outside)[0])
+        raise ValueError(f"observation.{key}: {what} must be finite world metres, |x| and |y| at most "
+                         f"{WORLD_EXTENT_M:,.0f} m from the frame's origin, got {points[index].tolist()} at "
+                         f"{key}{list(index)}")
+
+
+def _check_finite(key: str, what: str, unit: str, values: np.ndarray, where: str) -> None:
+    """A ``ValueError`` naming ``observation.<key>`` unless every one of ``values`` is finite;
+    ``where``: the format of the first bad value's place, given its index."""
+    bad = np.argwhere(~np.isfinite(values.astype(np.float64)))
+    if len(bad):
+        index = tuple(int(i) for i in bad[0])
+        raise ValueError(f"observation.{key}: {what} must be finite {unit}, got {float(values[index])!r} at "
+                         f"{where.format(*index)}")
+
+
+def _check_route_lengths(route: np.ndarray, lengths: np.ndarray) -> None:
+    """A ``ValueError`` naming the field unless each route of ``route`` (B, M, 2) metres has a
+    length ``lengths`` (B,) that is a whole number of points from 2 to M, at least 2 of them
+    distinct."""
+    points = route.shape[1]
+    for b, n in enumerate(lengths.tolist()):
+        if not (math.isfinite(n) and n == int(n) and 2 <= n <= points):
+            raise ValueError(f"observation.nav_route_len: expected a whole number of route points from 2 to "
+                             f"{points} (the points nav_route holds), got {n!r} at nav_route_len[{b}]")
+        if len(geometry.distinct_points(route[b, :int(n)])) < 2:
+            raise ValueError(f"observation.nav_route: expected at least 2 distinct points among its first {int(n)} "
+                             f"(nav_route_len), got {int(n)} that coincide at {route[b, 0].tolist()} in "
+                             f"nav_route[{b}]")
+
+
 def _checked_image_time(value, batch: int) -> np.ndarray:
     """``image_time`` of an observation as (B,) float64 seconds; anything but ``batch`` finite
     floats is a ``ValueError`` naming the field."""
@@ -338,8 +392,7 @@ def _checked_image_time(value, batch: int) -> np.ndarray:
     if times.dtype.kind != "f" or times.shape != (batch,):
         raise ValueError(f"observation.{IMAGE_TIME_KEY}: expected ({batch},) float seconds, "
                          f"got {times.shape} {times.dtype}")
-    if not np.all(np.isfinite(times)):
-        raise ValueError(f"observation.{IMAGE_TIME_KEY}: expected finite values")
+    _check_finite(IMAGE_TIME_KEY, "capture times", "seconds", times, IMAGE_TIME_KEY + "[{}]")
     return times.astype(np.float64)
 
 
@@ -492,7 +545,7 @@ def policy_inputs(spec: InputSpec, tokenizer: Tokenizer, history: CameraHistory,
     routes, lengths, poses = arrays["nav_route"], arrays["nav_route_len"], arrays["gnss_pose"]
     built = [model_inputs(spec, tokenizer, images=images[b], frame_mask=frame_mask[b],
                           frame_time=frame_times(nominal, capture_times[b], frame_mask[b]),
-                          azimuths=spec.azimuths, pose=poses[b], route_xy=routes[b][: max(int(lengths[b]), 2)],
+                          azimuths=spec.azimuths, pose=poses[b], route_xy=routes[b][: int(lengths[b])],
                           turns=None if turns is None else app_turns(turns[b]),
                           scene=None if scene is None else scene[b])
              for b in (range(len(routes)) if rows is None else rows)]

@@ -23,6 +23,7 @@ from __future__ import annotations
 import importlib.metadata
 import json
 import logging
+import math
 import sys
 import threading
 import time
@@ -61,7 +62,10 @@ class Watchdog:
         self._thread.start()
 
     def arm(self, valid_for_s: float) -> None:
-        """A command arrived: stop unless another comes within ``valid_for_s`` seconds."""
+        """A command arrived: stop unless another comes within ``valid_for_s`` seconds (finite,
+        >= 0; anything else is a ValueError, so that no command runs without an expiry)."""
+        if not (math.isfinite(valid_for_s) and valid_for_s >= 0):
+            raise ValueError(f"valid_for_s: expected a finite number of seconds >= 0, got {valid_for_s}")
         with self._changed:
             self._deadline, self._valid_for_s = self._clock() + valid_for_s, valid_for_s
             self._changed.notify()
@@ -126,7 +130,11 @@ class Supervised:
             if not self.watchdog.alive:
                 self.actuator.stop("actuator watchdog is not running")
                 raise RuntimeError("actuator watchdog is not running: refusing to command without an expiry")
-            self.watchdog.arm(valid_for_s)
+            try:
+                self.watchdog.arm(valid_for_s)
+            except ValueError:
+                self.actuator.stop("a command without a finite expiry")
+                raise
             self.actuator.command(trajectory, valid_for_s)
 
     def stop(self, reason: str) -> None:

@@ -8,7 +8,11 @@
 ``turns`` and ``image_time`` too when present) and returns its (N, 3) trajectory (egocentric x,
 y metres, yaw radians). Each call, connecting and reading the server's metadata included, is
 bounded by one deadline of ``timeout_s`` from its start; a reply that comes later is
-recognised by its id and dropped. A lost connection is re-opened on the next call, no sooner
+recognised by its id and dropped; sending is bounded by it too (a server that stops reading
+fails the call at its deadline, and the connection is dropped). Each request names the last
+reply received on its connection (``after``), so the server's camera history holds only frames
+this client got answers for; ``connections`` counts the connections opened (a new one starts an
+empty history on the server). A lost connection is re-opened on the next call, no sooner
 than an exponentially growing back-off after the last failed attempt, so a robot loop never
 blocks on a dead server: it gets a ``ConnectionError`` and stops. A server of another protocol
 version is a ``ProtocolError``. ``RemotePolicy`` puts one client per episode behind the
@@ -20,6 +24,7 @@ import concurrent.futures
 import contextlib
 import itertools
 import os
+import socket
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -138,7 +143,11 @@ class PolicyClient:
         self.metadata: dict | None = None
         self.last_timings: dict | None = None      # the server's stages of the last reply, ms
         self.last_batch: int | None = None         # requests stacked with the last one
+        self.last_history_restarted = False        # the server's history restarted at the last reply
+        self.connections = 0                       # connections opened so far
+        self._after: int | None = None             # the id of the last reply on this connection
         self._connection: ClientConnection | None = None
+        self._sender = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="send")
         self._open = contextlib.ExitStack()
         self._ids = itertools.count()
         self._failures = 0
@@ -167,7 +176,7 @@ class PolicyClient:
         try:
             connection = self._open.enter_context(connect(
                 self.url, additional_headers=headers, open_timeout=max(deadline - now, 1e-3),
-                max_size=self.max_message_bytes, compression=None, proxy=None))
+                max_size=self.max_message_bytes, compression=None, proxy=None, close_timeout=self.timeout_s))
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 raise TimeoutError(f"no metadata within {self.timeout_s} s")
@@ -195,6 +204,7 @@ class PolicyClient:
                                f"(input_spec.trajectory_kind), this client executes {TRAJECTORY_KIND!r} ones "
                                "(waypoint i the pose i decisions ahead)")
         self._connection, self.metadata, self._failures = connection, metadata, 0
+        self.connections, self._after = self.connections + 1, None
         return connection
 
     def _failed(self) -> None:
@@ -208,10 +218,25 @@ class PolicyClient:
             self._open.close()
         except (OSError, WebSocketException):
             pass
-        self._connection = None
+        self._connection, self.metadata = None, None
 
     def close(self) -> None:
+        """Closes the connection (the next call opens a new one)."""
         self._drop()
+
+    def _send(self, connection: ClientConnection, data: bytes, deadline: float) -> None:
+        """Sends ``data`` by ``deadline``; a send still blocked then (the server stopped reading
+        and the socket's buffers are full) shuts the socket, which ends it, and is a timeout."""
+        sending = self._sender.submit(connection.send, data)
+        try:
+            sending.result(timeout=max(deadline - time.monotonic(), 0.0))
+        except concurrent.futures.TimeoutError:
+            with contextlib.suppress(OSError):
+                connection.socket.shutdown(socket.SHUT_RDWR)
+            sending.exception()                    # returns once the shut socket ended the send
+            self._failed()
+            raise TimeoutError(f"{self.url}: the server took no request within the deadline (it stopped "
+                               "reading)") from None
 
     # ------------------------------------------------------------------ calls
 
@@ -227,23 +252,27 @@ class PolicyClient:
         if left <= 0:
             raise TimeoutError(f"{self.url}: connecting took all the time there was")
         if message["type"] == "infer":
-            request["timeout_ms"] = 1e3 * left
+            request["timeout_ms"], request["after"] = 1e3 * left, self._after
         try:
-            connection.send(wire.pack(request))
+            self._send(connection, wire.pack(request), deadline)
             while True:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     raise TimeoutError(f"{self.url}: no reply in time")
-                reply = wire.unpack(connection.recv(timeout=remaining))
+                try:
+                    reply = wire.unpack(connection.recv(timeout=remaining))
+                except TimeoutError:
+                    raise TimeoutError(f"{self.url}: no reply in time") from None
                 if isinstance(reply, dict) and reply.get("id") == request_id:
                     break                          # an older id: a late reply to a timed-out call
         except TimeoutError:
-            raise TimeoutError(f"{self.url}: no reply in time") from None
+            raise
         except (OSError, WebSocketException, wire.WireError) as e:
             self._failed()
             raise ConnectionError(f"{self.url}: connection lost ({type(e).__name__}: {e})") from None
         if reply.get("type") == "error":
             raise ServerError(reply.get("message", "error"), reply.get("field", ""))
+        self._after = request_id if reply.get("type") == "trajectory" else None
         return reply
 
     def infer(self, observation, deadline: float | None = None) -> np.ndarray:
@@ -255,6 +284,7 @@ class PolicyClient:
         batched = with_batch_axis(observation_fields(observation))
         reply = self._call({"type": "infer", "observation": batched}, deadline)
         self.last_timings, self.last_batch = reply.get("timings_ms"), reply.get("batch")
+        self.last_history_restarted = bool(reply.get("history_restarted", False))
         trajectory = reply.get("trajectory")
         if not isinstance(trajectory, np.ndarray) or trajectory.dtype.kind not in "iuf":
             raise ServerError(f"trajectory: expected an array of numbers in the reply, got "

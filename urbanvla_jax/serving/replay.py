@@ -10,8 +10,9 @@ trajectory (blue) and the policy's (magenta), captioned with the decision's stop
 round trip. ``--policy`` plays the episode's observations (frames at their capture times, GNSS
 poses, the route and the app's turns) through the policy with a fresh camera history and
 reports, per decision the robot executed, how far the policy's waypoints lie from the executed
-ones (metres); the policy is given only the decisions the server answered, as its camera
-history held only those. Frames recorded as JPEG (the default for real cameras) differ from
+ones (metres); the policy is given only the decisions whose reply the robot received, as the
+server's camera history held only those, and its history starts again where the server's did
+(a reconnect, a restarted history). Frames recorded as JPEG (the default for real cameras) differ from
 what was served by the codec's loss. The summary goes to stdout as JSON.
 """
 from __future__ import annotations
@@ -20,6 +21,7 @@ import argparse
 import json
 import math
 import os
+import sys
 from collections.abc import Sequence
 
 import cv2
@@ -53,17 +55,33 @@ def observation(step: E.StepRecord, route: np.ndarray, turns: list | None) -> di
 def served(extras: Sequence[dict], num_steps: int) -> list[bool]:
     """Which steps the server answered with a trajectory (``round_trip_ms`` recorded): only their
     frames are in the server's camera history, so only they are played back."""
-    return [t < len(extras) and extras[t].get("round_trip_ms") is not None for t in range(num_steps)]
+    return [t < len(extras) and isinstance(extras[t], dict) and extras[t].get("round_trip_ms") is not None
+            for t in range(num_steps)]
 
 
-def replay_policy(policy, steps, route, turns, sent: Sequence[bool], max_step_m: float | None = None
-                  ) -> list[np.ndarray | None]:
+def history_restarts(extras: Sequence[dict], sent: Sequence[bool]) -> list[bool]:
+    """Which ``sent`` steps the server answered from an empty camera history: the first on a new
+    connection (``connection`` recorded: a reconnect starts a new history) and those whose reply
+    said ``history_restarted``."""
+    restarts, connection = [], None
+    for t, was_sent in enumerate(sent):
+        extra = extras[t] if was_sent else {}
+        restarts.append(was_sent and (extra.get("connection") != connection or bool(extra.get("history_restarted"))))
+        connection = extra.get("connection") if was_sent else connection
+    return restarts
+
+
+def replay_policy(policy, steps, route, turns, sent: Sequence[bool], max_step_m: float | None = None,
+                  restarts: Sequence[bool] | None = None) -> list[np.ndarray | None]:
     """The policy's (N, 3) trajectory at every ``sent`` step (None at the others), from a fresh
-    camera history holding what the server's held, cut at ``max_step_m`` as the robot cut what it
-    executed (``safety.clip_trajectory``)."""
+    camera history holding what the server's held (emptied again at the ``restarts`` steps), cut
+    at ``max_step_m`` as the robot cut what it executed (``safety.clip_trajectory``)."""
     policy.reset(1)
+    restarts = restarts or [False] * len(steps)
     out: list[np.ndarray | None] = []
-    for step, was_sent in zip(steps, sent):
+    for step, was_sent, restart in zip(steps, sent, restarts):
+        if restart:
+            policy.reset(1)
         trajectory = np.asarray(policy(observation(step, route, turns)))[0] if was_sent else None
         if trajectory is not None and max_step_m is not None:
             trajectory = safety.clip_trajectory(trajectory, max_step_m)
@@ -157,11 +175,16 @@ def main(argv: Sequence[str] | None = None) -> dict:
                "stops": sum(1 for e in extras if e.get("stop")),
                "late_replies": sum(1 for e in extras if e.get("late")),
                "driven_m": float(geometry.arc_length(np.stack([s.pose[:2] for s in steps]).astype(np.float64))[-1])}
+    if len(extras) < len(steps):
+        summary["warning"] = (f"{len(steps) - len(extras)} of {len(steps)} steps have no per-step record "
+                              f"({E.STEP_EXTRAS}); they count as not served and are not compared")
+        print(f"replay: {args.drive} episode {args.episode}: {summary['warning']}", file=sys.stderr)
     replayed = None
     if args.policy:
         policy = registry.make_policy(args.policy, num_waypoints=dataset.info.num_waypoints)
         sent = served(extras, len(steps))
-        replayed = replay_policy(policy, steps, route, meta.get("turns"), sent, meta.get("max_step_m"))
+        replayed = replay_policy(policy, steps, route, meta.get("turns"), sent, meta.get("max_step_m"),
+                                 history_restarts(extras, sent))
         executed = [t for t, s in enumerate(steps) if sent[t] and not extras[t].get("stop") and np.any(s.action)]
         gaps = [waypoint_gaps(steps[t].action, replayed[t]) for t in executed]
         summary["policy"] = {"name": args.policy, "compared_decisions": len(gaps),

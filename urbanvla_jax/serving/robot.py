@@ -36,6 +36,7 @@ import contextlib
 import dataclasses
 import json
 import math
+import os
 import signal
 import sys
 import threading
@@ -128,6 +129,51 @@ class SimRobot:
         return self.rollout.outcome(0)
 
 
+class Operator:
+    """The operator's signals over a whole ``deploy``: a takeover (``SIGUSR2`` toggles it) lasts,
+    across episodes too, until handed back; a contact mark (``SIGUSR1``) goes to the decision of
+    the drive under way (``driver``), and outside a drive it is reported and ignored."""
+
+    def __init__(self):
+        self.takeover = False
+        self.driver: Driver | None = None
+
+    def toggle_takeover(self) -> None:
+        """The operator takes over (the robot is stopped at once and the loop commands nothing
+        until handed back) or hands back."""
+        self.takeover = not self.takeover
+        if self.takeover and self.driver is not None:
+            self.driver.halt("operator: took over")
+
+    def mark_contact(self) -> None:
+        """The operator's flag: a contact at the current decision (recorded as a collision)."""
+        if self.driver is not None:
+            self.driver.contact_marks.add(len(self.driver.decisions))
+        else:
+            os.write(sys.stderr.fileno(), b"deploy: SIGUSR1 (a contact) came outside a drive: nothing to mark\n")
+
+
+def served_model(metadata: dict) -> dict:
+    """What a server's metadata says it serves: ``policy`` (its name), ``model`` (what the act is,
+    its content digest ``sha256`` included) and ``input_spec``; the recording keeps it."""
+    return {k: metadata.get(k) for k in ("policy", "model", "input_spec")}
+
+
+def model_identity(model: dict) -> dict:
+    """What a drive checks it is driven by, of a ``served_model`` (or the metadata): the content
+    digest of the model's params (``model.sha256``) and the input spec it reads. A name, a folder
+    or a step says nothing of the weights behind it."""
+    return {"sha256": (model.get("model") or {}).get("sha256"), "input_spec": model.get("input_spec")}
+
+
+@dataclasses.dataclass
+class Deployment:
+    """What lasts over a whole ``deploy``, across its drives: the operator's signals and the
+    ``model_identity`` every drive must be driven by (the first the server names)."""
+    operator: Operator = dataclasses.field(default_factory=Operator)
+    model: dict | None = None
+
+
 class Driver:
     """The robot loop of one drive: sensors -> safety checks -> server -> checks -> actuator.
 
@@ -139,30 +185,37 @@ class Driver:
         arc length (``safety.clip_trajectory``).
       command_margin_s: a command stays valid for ``period_s`` plus this.
       limits: what a trajectory may hold (``safety.TrajectoryLimits``).
+      max_reverse_m: most metres the commands of this drive may back the robot up, in all.
+      max_heading_age_s: oldest heading driven on (default ``period_s``).
       dry_run: print the commands (``log``) and execute none.
+      deployment: what the drive shares with the deployment's others: the operator's signals and
+        the model (``served_model``) they are driven by (default: a deployment of this drive alone).
     """
 
     def __init__(self, client: PolicyClient, actuator, *, period_s: float = 0.5, max_step_m: float = 1.5,
                  command_margin_s: float = 0.25, limits: safety.TrajectoryLimits = safety.TrajectoryLimits(),
-                 dry_run: bool = False, log=None):
+                 max_reverse_m: float = safety.MAX_REVERSE_M, max_heading_age_s: float | None = None,
+                 dry_run: bool = False, log=None, deployment: Deployment | None = None):
         self.client, self.actuator, self.period_s, self.max_step_m = client, actuator, period_s, max_step_m
         self.command_margin_s, self.limits, self.dry_run = command_margin_s, limits, dry_run
+        self.max_reverse_m = max_reverse_m
+        self.max_heading_age_s = period_s if max_heading_age_s is None else max_heading_age_s
         self.log = log or (actuators_lib.LoggingActuator() if dry_run else None)
         self.decisions: list[Decision] = []
         self.contact_marks: set[int] = set()
-        self.takeover = False
-        self.model: dict | None = None           # what the server said it serves, at the first connection
+        self.deployment = deployment or Deployment()
+        self.operator = self.deployment.operator
+        self.reversed_m = 0.0                     # metres the drive's commands backed the robot up
 
-    def mark_contact(self) -> None:
-        """The operator's flag: a contact at the current decision (recorded as a collision)."""
-        self.contact_marks.add(len(self.decisions))
+    @property
+    def model(self) -> dict | None:
+        """The ``served_model`` the drive is driven by (None before the server named one)."""
+        return self.deployment.model
 
-    def toggle_takeover(self) -> None:
-        """The operator takes over (the robot is stopped at once and the loop commands nothing
-        until handed back) or hands back."""
-        self.takeover = not self.takeover
-        if self.takeover:
-            self.halt("operator: took over")
+    @property
+    def takeover(self) -> bool:
+        """The operator has taken over (``Operator``)."""
+        return self.operator.takeover
 
     def halt(self, reason: str) -> None:
         """Stops the robot (only logs it on a dry run)."""
@@ -200,21 +253,37 @@ class Driver:
             return f"camera {recording.camera_name(worst)}: frame {ages[worst]:.2f} s old"
         if reading.gnss_pose is None:
             return "gnss: no fix"
-        if now - reading.gnss_stamp > self.period_s:
-            return f"gnss: fix {now - reading.gnss_stamp:.2f} s old"
+        fix_age = now - reading.gnss_stamp
+        if not math.isfinite(fix_age):
+            return "gnss: fix of unknown age (no time stamp)"
+        if fix_age > self.period_s:
+            return f"gnss: fix {fix_age:.2f} s old"
         if not np.isfinite(reading.gnss_pose[2]):
             return "gnss: heading unknown (no motion, no HDT sentence, no --heading yet)"
+        heading_age = fix_age if reading.heading_stamp is None else now - reading.heading_stamp
+        if not heading_age <= self.max_heading_age_s:
+            return (f"gnss: heading {heading_age:.2f} s old (over {self.max_heading_age_s:.2f} s: no HDT sentence, "
+                    f"no fix moving since)")
         return None
 
     def _model_problem(self, metadata: dict) -> str | None:
-        """Why the server's metadata may not be driven on: another model than at the start."""
-        model = {k: metadata.get(k) for k in ("policy", "model", "input_spec")}
-        if self.model is None:
-            self.model = model
-        if model != self.model:
-            return (f"server: serves {model['policy']!r} ({model['model']}), not the model of the drive's start "
-                    f"({self.model['policy']!r}, {self.model['model']})")
-        return None
+        """Why the server's metadata may not be driven on: no content digest, or another model
+        (``model_identity``) than the drive's. The connection is then dropped, so that the next
+        decision reads the metadata of whatever serves by then."""
+        identity = model_identity(metadata)
+        problem = None
+        if not isinstance(identity["sha256"], str):
+            problem = "server: names no content digest of its model (model.sha256); cannot tell what would drive"
+        elif self.model is None:
+            self.deployment.model = served_model(metadata)
+        elif identity != model_identity(self.model):
+            ours = model_identity(self.model)["sha256"]
+            what = "input spec" if identity["sha256"] == ours else "params"
+            problem = (f"server: serves {metadata.get('policy')!r} (sha256 {identity['sha256'][:12]}), another "
+                       f"{what} than the drive's model ({self.model['policy']!r}, sha256 {ours[:12]})")
+        if problem is not None:
+            self.client.close()
+        return problem
 
     def _observation(self, reading: Reading, metadata: dict) -> dict:
         """What the server is sent: the frames at the metadata's image size, with their capture time."""
@@ -238,6 +307,8 @@ class Driver:
             observation = self._observation(reading, metadata)
             asked = time.perf_counter()
             trajectory = self.client.infer(observation, deadline)
+            served = {"model_sha256": model_identity(self.model)["sha256"], "connection": self.client.connections,
+                      "history_restarted": self.client.last_history_restarted}
         except RefusedError as e:
             self.halt(f"server: {e}")
             raise
@@ -253,19 +324,26 @@ class Driver:
         if age > self.period_s:
             return self._stopped(index, now, f"server: reply {age:.2f} s after capture, over one decision "
                                  f"({self.period_s:.2f} s): discarded", round_trip_ms=round_trip,
-                                 server_timings_ms=timings, late=True)
+                                 server_timings_ms=timings, late=True, **served)
         problem = safety.trajectory_problem(trajectory, int(metadata["num_waypoints"]), self.limits)
         if problem is not None:
-            return self._stopped(index, now, problem, round_trip_ms=round_trip, server_timings_ms=timings)
+            return self._stopped(index, now, problem, round_trip_ms=round_trip, server_timings_ms=timings, **served)
         if self.takeover:                        # the operator took over while the server was asked
-            return Decision(index, now, None, None, round_trip, timings, takeover=True)
+            return Decision(index, now, None, None, round_trip, timings, takeover=True, **served)
         trajectory = safety.clip_trajectory(trajectory, self.max_step_m)
+        backwards = safety.reverse_m(trajectory)
+        if self.reversed_m + backwards > self.max_reverse_m:
+            return self._stopped(index, now, f"trajectory: backs up {backwards:.2f} m, over what is left of the "
+                                 f"drive's {self.max_reverse_m:.2f} m of reversing (--max-reverse-m; "
+                                 f"{self.reversed_m:.2f} m used)", round_trip_ms=round_trip,
+                                 server_timings_ms=timings, **served)
         valid_for = self.period_s + self.command_margin_s
         if self.log is not None:
             self.log.command(trajectory, valid_for)
         if not self.dry_run:
             self.actuator.command(trajectory, valid_for)
-        return Decision(index, now, trajectory, None, round_trip, timings)
+        self.reversed_m += backwards
+        return Decision(index, now, trajectory, None, round_trip, timings, **served)
 
 
 # ----------------------------------------------------------------------------- signals and the loop
@@ -298,10 +376,11 @@ def interruptible():
     return _handled({signal.SIGINT: interrupt, signal.SIGTERM: interrupt, signal.SIGHUP: interrupt})
 
 
-def operator_signals(driver: Driver):
-    """While driving: SIGUSR1 marks a contact, SIGUSR2 toggles the operator's takeover."""
-    return _handled({signal.SIGUSR1: lambda *_: driver.mark_contact(),
-                     signal.SIGUSR2: lambda *_: driver.toggle_takeover()})
+def operator_signals(operator: Operator):
+    """While deploying: SIGUSR1 marks a contact, SIGUSR2 toggles the operator's takeover
+    (``Operator``), between drives too (where their default would kill the process)."""
+    return _handled({signal.SIGUSR1: lambda *_: operator.mark_contact(),
+                     signal.SIGUSR2: lambda *_: operator.toggle_takeover()})
 
 
 @dataclasses.dataclass
@@ -332,8 +411,9 @@ def drive(driver: Driver, read: Callable[[float], Reading], clock, *, max_decisi
     limit), skipping missed ticks; ``after(reading, decision)`` follows each. Whatever ends it
     (the end, an exception, ``Interrupted``), the robot is stopped first. Returns how it ended."""
     tick, missed, reason = clock.now(), 0, "interrupted"
+    driver.operator.driver = driver
     try:
-        with operator_signals(driver):
+        with operator_signals(driver.operator):
             while not finished():
                 if max_decisions and len(driver.decisions) >= max_decisions:
                     reason = "max_decisions"
@@ -349,6 +429,7 @@ def drive(driver: Driver, read: Callable[[float], Reading], clock, *, max_decisi
         reason = end_reason(e)
         raise
     finally:
+        driver.operator.driver = None
         driver.halt(f"exit: {reason}")
     return reason
 
@@ -368,7 +449,7 @@ def recorded_episode(recorder: Recorder | None, driver: Driver, route: np.ndarra
     end, raised = ["interrupted"], False
     try:
         if recorder is not None:
-            recorder.begin(route, meta)
+            recorder.begin(route, {**meta, "model": driver.model})
         yield end
     except BaseException as e:
         end[0], raised = end_reason(e), True
@@ -386,7 +467,7 @@ def recorded_episode(recorder: Recorder | None, driver: Driver, route: np.ndarra
 
 # ----------------------------------------------------------------------------- command line
 
-def drive_sim(args, client: PolicyClient, records: list[dict]) -> None:
+def drive_sim(args, client: PolicyClient, records: list[dict], deployment: Deployment) -> None:
     """``--robot sim``: ``--episodes`` episodes from ``--seed``, each one robot; appends each
     episode's outcome to ``records`` as it ends (an interrupted one too)."""
     camera = render_lib.CameraConfig(height=args.image_size, width=args.image_size)
@@ -412,23 +493,23 @@ def drive_sim(args, client: PolicyClient, records: list[dict]) -> None:
     try:
         for seed in range(args.seed, args.seed + args.episodes):
             _sim_episode(args, client, SimRobot(config, seed, num_waypoints=num_waypoints), period, route, gnss,
-                         recorder, records)
+                         recorder, records, deployment)
     finally:
         if recorder is not None:
             recorder.close()
 
 
-def _sim_episode(args, client, robot: SimRobot, period, route, gnss, recorder, records) -> None:
+def _sim_episode(args, client, robot: SimRobot, period, route, gnss, recorder, records, deployment) -> None:
     """One simulated episode through the server; its outcome appended to ``records`` and its
     recording ended however the episode ends."""
-    driver = _driver(args, client, robot, period)
+    driver = _driver(args, client, robot, period, deployment)
 
     def read(now):
         reading = robot.read(now)
         if route is not None:
             reading.route, reading.turns = route
         if gnss is not None:
-            reading.gnss_pose, reading.gnss_stamp = gnss.latest(now)
+            reading.gnss_pose, reading.gnss_stamp, reading.heading_stamp = gnss.latest(now)
         return reading
 
     def after(reading, decision):
@@ -448,7 +529,7 @@ def _sim_episode(args, client, robot: SimRobot, period, route, gnss, recorder, r
                        after=after)
 
 
-def drive_cameras(args, client: PolicyClient, records: list[dict]) -> None:
+def drive_cameras(args, client: PolicyClient, records: list[dict], deployment: Deployment) -> None:
     """``--robot cameras``: real sensors at ``--rate-hz`` on the wall clock, ``--actuator`` executing;
     appends the drive's counts to ``records`` however it ends. Whatever was opened is closed and
     the actuator stopped on every path, a failure before the loop's start included."""
@@ -476,7 +557,7 @@ def drive_cameras(args, client: PolicyClient, records: list[dict]) -> None:
         recorder = _camera_recorder(args, client, cameras, fov, period)
         if recorder is not None:
             opened.callback(recorder.close)
-        _camera_loop(args, client, actuator, cameras, gnss, (route, turns), clock, recorder, records)
+        _camera_loop(args, client, actuator, cameras, gnss, (route, turns), clock, recorder, records, deployment)
 
 
 def _camera_recorder(args, client, cameras, fov, period) -> Recorder | None:
@@ -498,15 +579,16 @@ def _camera_recorder(args, client, cameras, fov, period) -> Recorder | None:
         period_s=period, num_waypoints=metadata["num_waypoints"], image_codec=args.record_codec or "jpeg"))
 
 
-def _camera_loop(args, client, actuator, cameras, gnss, route_turns, clock, recorder, records) -> None:
+def _camera_loop(args, client, actuator, cameras, gnss, route_turns, clock, recorder, records, deployment) -> None:
     route, turns = route_turns
-    driver = _driver(args, client, actuator, 1.0 / args.rate_hz)
+    driver = _driver(args, client, actuator, 1.0 / args.rate_hz, deployment)
 
     def read(now: float) -> Reading:
         frames = [c.latest() for c in cameras]
         images = stack_frames([f for f, _ in frames]) if all(f is not None for f, _ in frames) else None
-        pose, stamp = gnss.latest(now)
-        return Reading(images, np.array([s for _, s in frames]), pose, stamp, route, turns)
+        pose, stamp, heading_stamp = gnss.latest(now)
+        return Reading(images, np.array([s for _, s in frames]), pose, stamp, route, turns,
+                       heading_stamp=heading_stamp)
 
     def after(reading, decision):
         if recorder is not None:
@@ -518,14 +600,24 @@ def _camera_loop(args, client, actuator, cameras, gnss, route_turns, clock, reco
         end[0] = drive(driver, read, clock, max_decisions=args.max_decisions, after=after)
 
 
-def _driver(args, client, actuator, period) -> Driver:
+def _driver(args, client, actuator, period, deployment: Deployment) -> Driver:
+    """A drive's ``Driver``, bound to the deployment's model: the first drive's, or that of the
+    server's metadata when the deployment knows none yet."""
+    if deployment.model is None:
+        metadata = _metadata(client)
+        if metadata is not None and isinstance(model_identity(metadata)["sha256"], str):
+            deployment.model = served_model(metadata)
     return Driver(client, actuator, period_s=period, max_step_m=args.max_step_m,
                   command_margin_s=args.command_margin_s, dry_run=args.dry_run,
-                  limits=safety.TrajectoryLimits(max_backward_m=args.max_backward_m, max_reach_m=args.max_reach_m))
+                  limits=safety.TrajectoryLimits(max_backward_m=args.max_backward_m, max_reach_m=args.max_reach_m),
+                  max_reverse_m=args.max_reverse_m, max_heading_age_s=args.max_heading_age_s, deployment=deployment)
 
 
 def _camera_fov(text: str, cameras: int) -> list[float]:
-    values = [float(v) for v in text.split(",")]
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
     if len(values) == 1:
         values *= cameras
     if len(values) != cameras or not all(0 < v < 360 for v in values):
@@ -537,8 +629,11 @@ def _camera_fov(text: str, cameras: int) -> list[float]:
 def _origin(args, route: geo.GeoRoute) -> geo.Origin:
     if not args.origin:
         return route.origin()
-    parts = [float(v) for v in args.origin.split(",")]
-    if len(parts) not in (2, 3):
+    try:
+        parts = [float(v) for v in args.origin.split(",")]
+    except ValueError:
+        parts = []
+    if len(parts) not in (2, 3) or not all(math.isfinite(v) for v in parts):
         raise SystemExit(f"--origin: expected LAT,LON[,ALT], got {args.origin!r}")
     return geo.Origin(*parts)
 
@@ -592,6 +687,12 @@ def parser() -> argparse.ArgumentParser:
                    help="refuse a trajectory with a waypoint further behind the robot than this, metres")
     p.add_argument("--max-reach-m", type=float, default=safety.TrajectoryLimits.max_reach_m,
                    help="refuse a trajectory with a waypoint further away (|x| or |y|) than this, metres")
+    p.add_argument("--max-reverse-m", type=float, default=safety.MAX_REVERSE_M,
+                   help="most metres the commands of one drive may back the robot up, in all; past it a command "
+                        "that backs up is refused (a stop)")
+    p.add_argument("--max-heading-age-s", type=float, default=None,
+                   help="oldest heading driven on, seconds (default: one decision): an HDT sentence, the course of "
+                        "a fix moving at 0.3 m/s or more, or --heading from the drive's start")
     p.add_argument("--max-decisions", type=int, default=0, help="stop after this many decisions (0: none)")
     p.add_argument("--dry-run", action="store_true", help="print the commands, execute none")
     p.add_argument("--record", default="", help="write the drive as a teleop episode dataset here")
@@ -609,20 +710,38 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+POSITIVE = ("rate_hz", "max_step_m", "max_reach_m", "image_size", "episodes")
+NON_NEGATIVE = ("command_margin_s", "max_backward_m", "max_reverse_m", "max_decisions")
+
+
+def argument_problem(args) -> str | None:
+    """What is wrong with ``deploy``'s numbers (each finite, of its sign) and their
+    combinations, naming the option; None when nothing is."""
+    def option(name):
+        return "--" + name.replace("_", "-")
+    for name in POSITIVE + NON_NEGATIVE:
+        value = getattr(args, name)
+        if not math.isfinite(value) or not (value > 0 if name in POSITIVE else value >= 0):
+            return f"{option(name)}: expected a finite number {'> 0' if name in POSITIVE else '>= 0'}, got {value}"
+    if args.max_heading_age_s is not None and not (math.isfinite(args.max_heading_age_s)
+                                                   and args.max_heading_age_s > 0):
+        return f"--max-heading-age-s: expected a finite number of seconds > 0, got {args.max_heading_age_s}"
+    if args.heading is not None and not math.isfinite(args.heading):
+        return f"--heading: expected finite degrees clockwise from north, got {args.heading}"
+    if args.dry_run and not args.max_decisions:
+        return "--dry-run: needs --max-decisions (nothing moves, so no episode ends by itself)"
+    return None
+
+
 def main(argv: Sequence[str] | None = None) -> list[dict]:
     """Drives; prints the per-episode summary (and writes ``--json``) however the drive ends.
     Raises ``SystemExit`` 130 / 143 after SIGINT / SIGTERM, once the robot is stopped and the
     recording committed."""
     p = parser()
     args = p.parse_args(argv)
-    if (args.rate_hz <= 0 or args.episodes < 1 or args.max_step_m <= 0 or args.command_margin_s < 0
-            or not args.max_backward_m >= 0 or not args.max_reach_m > 0):
-        p.error("--rate-hz, --max-step-m, --max-reach-m: expected > 0; --command-margin-s, --max-backward-m: "
-                "expected >= 0; --episodes: expected >= 1")
-    if args.dry_run and not args.max_decisions:
-        p.error("--dry-run: needs --max-decisions (nothing moves, so no episode ends by itself)")
-    if args.heading is not None and not math.isfinite(args.heading):
-        p.error(f"--heading: expected degrees clockwise from north, got {args.heading}")
+    problem = argument_problem(args)
+    if problem is not None:
+        p.error(problem)
     if args.robot == "cameras":
         try:
             actuators_lib.parse_options(args.actuator_option)
@@ -636,9 +755,10 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         p.error(str(e))
     client = PolicyClient(args.server, token=token, timeout_s=1.0 / args.rate_hz)
     records: list[dict] = []
+    deployment = Deployment()
     try:
-        with interruptible():
-            (drive_sim if args.robot == "sim" else drive_cameras)(args, client, records)
+        with interruptible(), operator_signals(deployment.operator):
+            (drive_sim if args.robot == "sim" else drive_cameras)(args, client, records, deployment)
     except Interrupted as e:
         raise SystemExit(SIGNAL_EXIT[e.signum]) from None
     except RefusedError as e:

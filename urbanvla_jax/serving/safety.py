@@ -27,6 +27,10 @@ class TrajectoryLimits:
     max_yaw_rad: float = math.pi
 
 
+MAX_REVERSE_M = 1.0      # most metres a drive's commands may back the robot up, in all
+STAND_STILL_M = 0.05     # waypoint 1 nearer than this: the controller turns in place or stands still
+
+
 def trajectory_problem(trajectory, num_waypoints: int, limits: TrajectoryLimits = TrajectoryLimits()) -> str | None:
     """Why ``trajectory`` must not be executed (its shape, a non-finite value, a waypoint out of
     ``limits``, naming the first offending waypoint), or None when it may."""
@@ -46,19 +50,35 @@ def trajectory_problem(trajectory, num_waypoints: int, limits: TrajectoryLimits 
     return None
 
 
+def _arc_to_waypoint_1(trajectory: np.ndarray) -> tuple[float, float] | None:
+    """(curvature 1/m, signed arc length m, negative backwards) of the tracking controller's arc
+    to waypoint 1 (``sim.env.track_motion``), or None within ``STAND_STILL_M`` of the robot."""
+    x, y = float(trajectory[0, 0]), float(trajectory[0, 1])
+    d_sq = x * x + y * y
+    if d_sq < STAND_STILL_M**2:
+        return None
+    k = float(np.clip(2.0 * y / d_sq, -geometry.MAX_CURVATURE, geometry.MAX_CURVATURE))
+    k = k if abs(k) >= 1e-6 else 1e-6
+    return k, float(np.arctan2(k * x, 1.0 - k * y) / k)
+
+
+def reverse_m(trajectory: np.ndarray) -> float:
+    """Metres the tracking controller backs the robot up to reach waypoint 1 of an (N, 3)
+    egocentric trajectory (0 when it drives forwards, turns in place or stands still)."""
+    arc = _arc_to_waypoint_1(np.asarray(trajectory, np.float64))
+    return 0.0 if arc is None else max(-arc[1], 0.0)
+
+
 def clip_trajectory(trajectory: np.ndarray, max_step_m: float) -> np.ndarray:
     """(N, 3) egocentric timed trajectory whose next decision's motion is at most ``max_step_m``
     metres: waypoint 1 (where the robot is to be one decision from now, the part the tracking
     controller executes, ``sim.env.track_motion``) moves back along the controller's arc to that
     arc length, facing along it; later waypoints (where it is to be afterwards) are as they were."""
     out = np.array(trajectory, np.float64)
-    x, y = out[0, 0], out[0, 1]
-    d_sq = x * x + y * y
-    if d_sq < 0.05**2:
+    arc = _arc_to_waypoint_1(out)
+    if arc is None:
         return out.astype(np.float32)
-    k = float(np.clip(2.0 * y / d_sq, -geometry.MAX_CURVATURE, geometry.MAX_CURVATURE))
-    k = k if abs(k) >= 1e-6 else 1e-6
-    arc_m = np.arctan2(k * x, 1.0 - k * y) / k
+    k, arc_m = arc
     if abs(arc_m) > max_step_m:
         theta = k * np.copysign(max_step_m, arc_m)
         out[0] = [np.sin(theta) / k, (1.0 - np.cos(theta)) / k, theta]

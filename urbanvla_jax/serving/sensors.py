@@ -25,7 +25,8 @@ class Reading:
     images: (C, H, W, 3) uint8 at the cameras' native resolution, or None when a camera gave
       nothing yet; image_stamps (C,) seconds on the loop's clock at which each frame arrived.
     gnss_pose: (3,) world x, y metres and yaw radians (yaw NaN while the heading is unknown), or
-      None without a fix; gnss_stamp its arrival time.
+      None without a fix; gnss_stamp the fix's arrival time, heading_stamp the heading's (loop
+      clock; None: as old as the fix).
     route: (M, 2) world metres; turns: the app's turns (``roadbook.Turn``), or None.
     image_time: when the frames were captured on the robot's own clock, where that is not the
       loop's (a simulator's time); None: ``capture_s``.
@@ -37,6 +38,7 @@ class Reading:
     route: np.ndarray
     turns: list | None = None
     image_time: float | None = None
+    heading_stamp: float | None = None
 
     @property
     def capture_s(self) -> float:
@@ -103,31 +105,45 @@ class NmeaGnss:
     over ground of an RMC fix moving at ``min_speed_mps`` or faster; before either, the user's
     ``initial_heading_deg`` (degrees clockwise from north) if given. Otherwise the heading is
     unknown and the pose's yaw is NaN: a robot standing still reports a course (271 degrees,
-    say) that says nothing of where it faces, and the loop must not drive on it.
+    say) that says nothing of where it faces, and the loop must not drive on it. Each heading is
+    as old as what gave it (the HDT sentence's arrival, the moving fix's, the start of the drive
+    for ``initial_heading_deg``): the loop refuses one that is too old.
+
+    A replayed log places each fix by its UTC time of day (a log crossing midnight goes on into
+    the next day); a fix without a time cannot be placed and is skipped, and a log without any
+    timed fix is refused.
     """
 
     def __init__(self, path: str, origin: geo.Origin, clock, *, replay: bool, min_speed_mps: float = 0.3,
                  initial_heading_deg: float | None = None):
         self.origin, self.clock, self.min_speed_mps = origin, clock, min_speed_mps
-        self.initial_heading_deg = initial_heading_deg
+        self.initial_heading = None if initial_heading_deg is None else (clock(), initial_heading_deg)
         self.fixes: list[tuple[float, geo.Fix]] = []
         self.headings: list[tuple[float, float]] = []       # (stamp, degrees CW from north)
+        self.untimed_fixes = 0
         self._lock = threading.Lock()
         if replay:
             lines = Path(path).read_text(errors="replace").splitlines()
             self._replay(lines, clock())
             if not self.fixes:
-                raise ValueError(f"gnss: no valid GGA / RMC fix in {path}")
+                why = (f"its {self.untimed_fixes} fixes carry no UTC time, which a replay needs to place them"
+                       if self.untimed_fixes else "expected GGA or RMC sentences with a fix")
+                raise ValueError(f"gnss: no usable fix in {path}: {why}")
         else:
             threading.Thread(target=self._read, args=(path,), daemon=True, name="gnss").start()
 
     def _replay(self, lines: list[str], start: float) -> None:
-        t0, last = None, None
+        t0, last, day, previous = None, None, 0.0, None
         for line in lines:
             fix, heading = geo.parse_sentence(line)
-            if fix is not None:
-                t0 = fix.time_s if t0 is None else t0
-                last = start + (fix.time_s - t0)
+            if fix is not None and not math.isfinite(fix.time_s):
+                self.untimed_fixes += 1
+            elif fix is not None:
+                if previous is not None and fix.time_s < previous - 43_200.0:     # past midnight
+                    day += 86_400.0
+                previous = fix.time_s
+                t0 = fix.time_s + day if t0 is None else t0
+                last = start + (fix.time_s + day - t0)
                 self.fixes.append((last, fix))
             elif heading is not None and last is not None:     # a heading is as old as the fix before it
                 self.headings.append((last, heading))
@@ -142,8 +158,9 @@ class NmeaGnss:
                     elif heading is not None:
                         self.headings.append((self.clock(), heading))
 
-    def _heading_deg(self, now: float, fixes: int) -> float | None:
-        """The newest heading at ``now`` among the first ``fixes`` fixes and the compass's."""
+    def _heading(self, now: float, fixes: int) -> tuple[float, float] | None:
+        """(stamp, degrees CW from north) of the newest heading at ``now`` among the first
+        ``fixes`` fixes, the compass's and the initial one; None without any."""
         compass = bisect.bisect_right(self.headings, now + 1e-9, key=lambda th: th[0])
         newest = [self.headings[compass - 1]] if compass else []
         for i in range(fixes - 1, -1, -1):
@@ -151,17 +168,19 @@ class NmeaGnss:
             if f.course_deg is not None and (f.speed_mps or 0.0) >= self.min_speed_mps:
                 newest.append((t, f.course_deg))
                 break
-        return max(newest, key=lambda th: th[0])[1] if newest else self.initial_heading_deg
+        if self.initial_heading is not None:
+            newest.append(self.initial_heading)
+        return max(newest, key=lambda th: th[0]) if newest else None
 
-    def latest(self, now: float) -> tuple[np.ndarray | None, float]:
-        """(pose (3,) ENU, yaw NaN while the heading is unknown; its stamp) of the newest fix at
-        ``now``; (None, -inf) before any."""
+    def latest(self, now: float) -> tuple[np.ndarray | None, float, float]:
+        """(pose (3,) ENU, yaw NaN while the heading is unknown; the fix's stamp; the heading's
+        stamp, -inf when unknown) of the newest fix at ``now``; (None, -inf, -inf) before any."""
         with self._lock:
             seen = bisect.bisect_right(self.fixes, now + 1e-9, key=lambda tf: tf[0])
             if not seen:
-                return None, -math.inf
-            heading = self._heading_deg(now, seen)
+                return None, -math.inf, -math.inf
+            heading = self._heading(now, seen)
             stamp, fix = self.fixes[seen - 1]
-        yaw = math.nan if heading is None else geo.course_to_yaw(heading)
+        yaw, heading_stamp = (math.nan, -math.inf) if heading is None else (geo.course_to_yaw(heading[1]), heading[0])
         xy = geo.to_enu(fix.lat_deg, fix.lon_deg, fix.alt_m, self.origin)
-        return np.array([xy[0], xy[1], yaw]), stamp
+        return np.array([xy[0], xy[1], yaw]), stamp, heading_stamp

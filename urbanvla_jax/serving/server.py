@@ -7,15 +7,18 @@
 Protocol 2 (messages in ``serving.wire``: msgpack with raw numpy arrays, openpi's layout). A
 connection is one robot, with its own camera history. On connect the server sends
 ``{"type": "metadata", "protocol": 2, ...}``: the policy's name, the model it runs (``model``:
-``{"kind": "bundle", "path", "bundle_sha256", "step", "run"}`` or ``{"kind": "checkpoint",
-"run", "step"}``), the input spec (``input_spec``), camera azimuths, image size, frames, stride,
+``{"kind": "bundle", "path", "bundle_sha256", "step", "run", "sha256"}`` or ``{"kind":
+"checkpoint", "run", "step", "sha256"}``; ``sha256`` is its content digest, what a robot checks
+it drives on), the input spec (``input_spec``), camera azimuths, image size, frames, stride,
 decision rate, waypoints. Then each request gets one reply:
 
     {"type": "infer", "id": ID, "protocol": 2, "timeout_ms": T (optional: drop the request if
-     not computed by then), "observation": {images (1, C, H, W, 3) uint8, gnss_pose (1, 3),
-     nav_route (1, M, 2), nav_route_len (1,), turns (1, K, 3) and image_time (1,) optional}}
+     not computed by then), "after": ID of the last reply received, nil before any (optional),
+     "observation": {images (1, C, H, W, 3) uint8, gnss_pose (1, 3), nav_route (1, M, 2),
+     nav_route_len (1,), turns (1, K, 3) and image_time (1,) optional}}
      ->  {"type": "trajectory", "id": ID, "trajectory": (N, 3) float32 (egocentric x, y metres,
-     yaw radians), "batch": k, "timings_ms": {decode, inputs, queue, compute, encode}}
+     yaw radians), "batch": k, "history_restarted": bool, "timings_ms": {decode, inputs, queue,
+     compute, encode}}
     {"type": "reset", "id": ID, "protocol": 2}  ->  {"type": "reset", "id": ID}     (a new episode)
 
 A request of another ``protocol`` (or none) gets an error naming both versions. openpi's
@@ -27,7 +30,11 @@ the observation itself (the fields above, with or without the batch axis of 1), 
 A request that is malformed or of the wrong shape gets ``{"type": "error", "id", "field", "message"}``
 (a text frame for an openpi-style one) and the connection goes on; other robots never notice. A
 request answered with an error (or dropped) leaves the connection's camera history as it was:
-only frames of requests answered with a trajectory are in it. A message over
+only frames of requests answered with a trajectory are in it, and with ``after`` only those of
+replies the robot received (``Histories``; ``history_restarted``: ``after`` named a reply too
+old to be kept, so the history starts again from this request's frames). A request with another
+message of its robot waiting behind it is dropped (the robot gave up on it; ``timeout_ms`` counts
+from when the server reads a request, so after a stall of the server it cannot tell). A message over
 ``--max-message-mb`` closes that connection only (websocket code 1009). Requests from several
 robots that arrive together are stacked into one call of the compiled act (up to
 ``--max-batch``, waiting at most ``--batch-wait-ms`` for company), padded to the next power of
@@ -41,6 +48,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import collections
 import concurrent.futures
 import dataclasses
 import hmac
@@ -48,10 +56,11 @@ import http
 import logging
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from websockets.asyncio.server import ServerConnection, serve
+from websockets.exceptions import ConnectionClosed
 
 from urbanvla_jax.policy import registry, transforms
 from urbanvla_jax.policy.runtime import RuntimePolicy
@@ -63,6 +72,9 @@ from urbanvla_jax.serving.wire import PROTOCOL
 log = logging.getLogger(__name__)
 HEALTH_PATH = "/healthz"                 # answered 200 "OK" without a token, as openpi's server does
 AUTH_SCHEMES = ("bearer", "api-key")     # ours, and openpi's clients' ``Api-Key <key>``
+INBOX_SIZE = 4                           # messages read ahead per connection (to see superseded requests)
+KEPT_HISTORIES = 8                       # camera histories kept per robot, by the id of the reply they follow
+LATEST = object()                        # a request without ``after``: its frames follow the last answered one
 
 
 @dataclasses.dataclass
@@ -71,6 +83,59 @@ class _Request:
     future: asyncio.Future
     queued: float
     deadline: float          # perf_counter time after which the robot no longer waits
+    superseded: Callable[[], bool]    # the robot sent a newer request: it gave up on this one
+
+
+class Histories:
+    """One robot's camera histories: the one after each of its last ``keep`` answered requests, by
+    request id, and the latest. A request of this server's own client names the reply it follows
+    (``after``: the id of the last reply the robot received; None: none since the episode's start)
+    and its frames go onto that history, so a reply the robot gave up on leaves none of its frames
+    in what follows. A request without ``after`` (openpi's clients) follows the latest answered."""
+
+    def __init__(self, spec, keep: int = KEPT_HISTORIES):
+        self.spec, self.keep = spec, keep
+        self.reset()
+
+    def reset(self) -> None:
+        """A new episode: every history forgotten."""
+        self.empty = CameraHistory(self.spec)
+        self.empty.reset(1)
+        self.latest, self.by_id = self.empty, collections.OrderedDict()
+
+    def base(self, after) -> tuple[CameraHistory, bool]:
+        """(the history a request's frames go onto, whether it restarts empty because ``after``
+        names a reply no longer kept)."""
+        if after is LATEST:
+            return self.latest, False
+        if after is None:
+            return self.empty, False
+        if isinstance(after, bool) or not isinstance(after, int):
+            raise wire.WireError(f"after: expected the id (an integer) of the last reply the robot received, or "
+                                 f"nil before any, got {after!r}", "after")
+        if after in self.by_id:
+            return self.by_id[after], False
+        return self.empty, True
+
+    def answered(self, request_id, history: CameraHistory) -> None:
+        """The request ``request_id`` was answered: ``history`` (with its frames) is the latest."""
+        self.latest = history
+        if isinstance(request_id, int) and not isinstance(request_id, bool):
+            self.by_id[request_id] = history
+            while len(self.by_id) > self.keep:
+                self.by_id.popitem(last=False)
+
+
+async def _read_into(connection: ServerConnection, inbox: asyncio.Queue) -> None:
+    """Puts each message of ``connection`` into ``inbox`` (waiting while it is full, so that the
+    websocket's own flow control holds), then None when the connection closes."""
+    try:
+        async for message in connection:
+            await inbox.put(message)
+    except ConnectionClosed:
+        pass
+    finally:
+        await inbox.put(None)
 
 
 class PolicyServer:
@@ -136,16 +201,24 @@ class PolicyServer:
                                   "a valid 'Authorization: Bearer <token>' (or 'Api-Key <token>') is required\n")
 
     async def _handle(self, connection: ServerConnection) -> None:
-        history = CameraHistory(self.policy.spec)
-        history.reset(1)
-        await connection.send(wire.pack(self.metadata()))
-        async for message in connection:
-            reply = await self._reply(message, history)
-            await connection.send(reply)
+        histories = Histories(self.policy.spec)
+        inbox: asyncio.Queue = asyncio.Queue(INBOX_SIZE)
+        reader = asyncio.create_task(_read_into(connection, inbox))
+        try:
+            await connection.send(wire.pack(self.metadata()))
+            while (message := await inbox.get()) is not None:
+                await asyncio.sleep(0)               # let the reader queue what already arrived
+                reply = await self._reply(message, histories, superseded=lambda: not inbox.empty())
+                await connection.send(reply)
+        except ConnectionClosed:
+            log.info("a robot left mid-request (%s)", connection.remote_address)
+        finally:
+            reader.cancel()
 
-    async def _reply(self, message, history: CameraHistory) -> bytes | str:
+    async def _reply(self, message, histories: Histories, superseded=lambda: False) -> bytes | str:
         """The reply frame to one message: msgpack bytes, or the text of an openpi-style
-        request's error (module doc)."""
+        request's error (module doc). ``superseded()``: another message of the robot is waiting
+        behind this one (a robot sends its next request only once it got or gave up on a reply)."""
         start = time.perf_counter()
         request_id, bare = None, False
         try:
@@ -158,17 +231,21 @@ class PolicyServer:
                 request_id = request.get("id")
                 check_envelope(request)
                 if request["type"] == "reset":
-                    history.reset(1)
+                    histories.reset()
                     return wire.pack({"type": "reset", "id": request_id})
             observation = request if bare else request.get("observation")
             if not isinstance(observation, dict):
                 raise wire.WireError("expected a map of arrays", "observation")
             deadline = float("inf") if bare else _deadline(start, request.get("timeout_ms"))
+            base, restarted = histories.base(request.get("after", LATEST) if not bare else LATEST)
             decoded = time.perf_counter()
-            trajectory, batch, stages = await self._infer(history, with_batch_axis(observation), deadline)
+            trajectory, batch, stages, after = await self._infer(base, with_batch_axis(observation), deadline,
+                                                                 superseded)
+            histories.answered(request_id, after)  # only a request answered with a trajectory is history
             body = ({"actions": trajectory, "trajectory": trajectory, "batch": batch,
                      "server_timing": {"infer_ms": round(1e3 * sum(stages.values()), 3)}} if bare
-                    else {"type": "trajectory", "id": request_id, "trajectory": trajectory, "batch": batch})
+                    else {"type": "trajectory", "id": request_id, "trajectory": trajectory, "batch": batch,
+                          "history_restarted": restarted})
             encode_start = time.perf_counter()
             wire.pack(body)
             timings = {"decode": decoded - start, **stages, "encode": time.perf_counter() - encode_start}
@@ -179,20 +256,20 @@ class PolicyServer:
             field = getattr(e, "field", "") or _field_of(str(e))
             return wire.pack({"type": "error", "id": request_id, "field": field, "message": str(e)})
 
-    async def _infer(self, history: CameraHistory, observation: dict,
-                     deadline: float) -> tuple[np.ndarray, int, dict[str, float]]:
+    async def _infer(self, history: CameraHistory, observation: dict, deadline: float, superseded
+                     ) -> tuple[np.ndarray, int, dict[str, float], CameraHistory]:
         """(trajectory (N, 3), requests in its batch, seconds of its stages inputs / queue /
-        compute) of one robot's observation, computed unless ``deadline`` (``perf_counter``)
-        passes in the queue; ``history`` takes the observation's frames only then."""
+        compute, ``history`` with the observation's frames) of one robot's observation, computed
+        unless ``deadline`` (``perf_counter``) passes or the request is ``superseded()`` before
+        its batch is computed; ``history`` is not touched."""
         loop = asyncio.get_running_loop()
         started = time.perf_counter()
         inputs, after = await loop.run_in_executor(self._inputs, self._build_inputs, history, observation)
         built = time.perf_counter()
         future = loop.create_future()
-        await self._queue.put(_Request(inputs, future, built, deadline))
+        await self._queue.put(_Request(inputs, future, built, deadline, superseded))
         trajectory, batch, queue_s, compute_s = await future
-        history.assign(after)                # only a request answered with a trajectory is history
-        return trajectory, batch, {"inputs": built - started, "queue": queue_s, "compute": compute_s}
+        return trajectory, batch, {"inputs": built - started, "queue": queue_s, "compute": compute_s}, after
 
     def _build_inputs(self, history: CameraHistory, observation: dict) -> tuple[dict, CameraHistory]:
         """One robot's inputs (one robot per connection: a batch of 1) and its history with the
@@ -219,6 +296,9 @@ class PolicyServer:
                 if r.deadline < started:
                     r.future.set_exception(
                         ValueError("timeout_ms: the request's deadline passed in the queue; dropped"))
+                elif r.superseded():
+                    r.future.set_exception(ValueError("id: the robot sent a newer request (it gave up on this "
+                                                      "one); dropped"))
             batch = [r for r in batch if not r.future.done()]
             if not batch:
                 continue
