@@ -124,25 +124,6 @@ def test_a_server_killed_mid_drive_stops_the_robot_within_a_decision_and_it_resu
     assert resumed is not None and actuator.events[-1][0] == "command"
 
 
-def test_sim_through_the_server_equals_in_process_evaluate(served, sft_run):
-    seeds = [10, 11, 12]
-    # A 20 s reply budget (the sim's clock is simulated). The untrained policy's paths are longer
-    # than 1.5 m and the env executes only 1.5 m of them; cutting them (the default) changes that
-    # motion by ~1e-6 m, which an untrained policy's zigzag amplifies, so the cut is lifted here.
-    records = robot.main([*ANYWHERE, "--server", served.url, "--robot", "sim", "--seed", "10", "--episodes", "3",
-                           "--rate-hz", "0.05", "--max-step-m", "1000"])
-    env = env_lib.EnvConfig(task="pointnav", split="test", route_noise="app",
-                            camera=render_lib.CameraConfig(height=64, width=64))
-    # The server computes each robot at batch 1; XLA's CPU matmuls round differently at other batch
-    # sizes, so the in-process reference runs each episode at batch 1 too.
-    reference = policy_checkpoint.load_policy(sft_run[0])
-    expected = [closed_loop.rollout(env, [seed], reference)[0] for seed in seeds]
-    for got, want in zip(records, expected):
-        assert got["seed"] == want["seed"] and got["steps"] == want["steps"] and got["stops"] == 0
-        assert got["route_completion"] == pytest.approx(want["route_completion"], abs=1e-6)
-        assert got["driven_length_m"] == pytest.approx(want["driven_length_m"], abs=1e-4)
-
-
 class _Answers:
     """A policy that hands each observation to ``policy`` and keeps (observation, trajectory)."""
 

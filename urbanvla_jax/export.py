@@ -18,19 +18,22 @@ import json
 import sys
 from collections.abc import Sequence
 
+from urbanvla_jax import cli
 from urbanvla_jax.policy import checkpoint, export
 from urbanvla_jax.train import config as config_lib
 from urbanvla_jax.train import recipe
 
+PROG = "python -m urbanvla_jax.export"
+
 
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m urbanvla_jax.export", description=__doc__,
+    parser = argparse.ArgumentParser(prog=PROG, description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--workdir", help="training run whose newest checkpoint is exported")
     source.add_argument("--config", help="with --dry-run: a training config (path[:arg]) instead of a run")
     parser.add_argument("--out", help="bundle directory to create (must not exist, or be empty)")
-    parser.add_argument("--batch", type=int, default=1, help="decisions per call of the exported act")
+    parser.add_argument("--batch", type=cli.positive_int, default=1, help="decisions per call of the exported act")
     parser.add_argument("--dtype", default="float32", choices=export.DTYPES, help="compute and params dtype")
     parser.add_argument("--platforms", default="cpu", help=f"comma-separated, of {export.PLATFORMS}")
     parser.add_argument("--dry-run", action="store_true", help="lower from shapes only; write nothing")
@@ -38,6 +41,12 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Exit status 0; 2 for a bad argument; 1 for a run (or its checkpoint) that cannot be exported,
+    one line naming it (``cli.run``)."""
+    return cli.run(_export, argv, prog=PROG)
+
+
+def _export(argv: Sequence[str] | None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
     platforms = tuple(p.strip() for p in args.platforms.split(",") if p.strip())
@@ -49,10 +58,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error("--config: only with --dry-run (a bundle is exported from a trained --workdir)")
     if not args.dry_run and not args.out:
         parser.error("--out: required to write a bundle")
+    if args.out and not args.dry_run:
+        try:
+            export.check_bundle_path(args.out, field="--out")
+        except ValueError as e:
+            parser.error(str(e))
     if args.dry_run:
         if args.config:
-            config = config_lib.load_config(args.config)
-            record = recipe.run_record(config)
+            try:
+                config = config_lib.load_config(args.config)
+                record = recipe.run_record(config)
+            except ValueError as e:
+                parser.error(str(e))
         else:
             record, _ = checkpoint.read_record(args.workdir)
         report = export.dry_run(record, batch=args.batch, dtype=args.dtype, platforms=platforms)

@@ -174,3 +174,67 @@ def test_dataset_files_take_the_mode_the_umask_gives(tmp_path):
     mode = lambda name: stat.S_IMODE((tmp_path / name).stat().st_mode)  # noqa: E731
     assert mode("shared.json") == 0o644 and mode("shared.array_record") == 0o644
     assert mode("private.json") == 0o600
+
+
+def _flip_in_record(ds, episode, step):
+    """Flips a byte inside a record's payload (found by content: random pixels stay verbatim)."""
+    path = ds.shard_file(episode)
+    blob = bytearray(open(path, "rb").read())
+    at = bytes(blob).find(ds.read_raw(episode, [step])[0][100:140])
+    assert at > 0
+    blob[at + 5] ^= 0xFF
+    open(path, "wb").write(bytes(blob))
+    return path, bytes(blob)
+
+
+def test_finalize_sets_aside_an_episode_that_fails_to_read_and_rebuilds_over_the_rest(tmp_path):
+    written = _write(tmp_path)
+    path, flipped = _flip_in_record(E.open_dataset(tmp_path), 1, 2)
+    side = open(os.path.join(tmp_path, "shards", "episode_000001.json"), "rb").read()
+    writer = E.DatasetWriter(str(tmp_path), _info())
+    with pytest.raises(E.DatasetError) as err:                     # by default a damaged episode is raised
+        writer.finalize()
+    assert err.value.path == path and err.value.index == 2
+    with pytest.warns(UserWarning, match=r"shards/episode_000001.array_record, shards/episode_000001.json set aside"):
+        manifest = writer.finalize(set_aside_damaged=True)
+    assert [e["index"] for e in manifest["episodes"]] == [0] and manifest["num_steps"] == 3
+    assert manifest["statistics"]["episode_length_mean"] == 3.0 and writer.committed_episodes() == [0]
+    aside = tmp_path / E.DAMAGED / "episode_000001"
+    assert (aside / "episode_000001.array_record").read_bytes() == flipped
+    assert (aside / "episode_000001.json").read_bytes() == side
+    problem = json.loads((aside / E.PROBLEM).read_text())
+    assert problem["moved_from"] == ["shards/episode_000001.array_record", "shards/episode_000001.json"]
+    assert problem["problem"].startswith(f"{path}[2]: ") and manifest["damaged"] == [
+        {"folder": "damaged/episode_000001", **problem}]
+    assert E.validate(tmp_path).ok
+    ds = E.open_dataset(tmp_path)
+    assert set(ds.route_ids) == {E.route_id(0, "reference"), E.route_id(0, "nav"), E.route_id(0, E.DRIVEN)}
+    np.testing.assert_array_equal(ds.read_steps(0, [2])[0].images, written[0][2].images)
+    # Episode 1 again: its name in damaged/ is taken, the next one set aside goes beside it.
+    writer.write_episode(1, _steps(1, 4, np.random.default_rng(1)), _routes(1))
+    writer.finalize()
+    _flip_in_record(E.open_dataset(tmp_path), 1, 1)
+    with pytest.warns(UserWarning, match="set aside into .*episode_000001-2: "):
+        manifest = writer.finalize(set_aside_damaged=True)
+    assert [d["folder"] for d in manifest["damaged"]] == ["damaged/episode_000001", "damaged/episode_000001-2"]
+    assert (aside / "episode_000001.array_record").read_bytes() == flipped
+
+
+def test_a_partial_whose_extras_lines_do_not_name_their_step_is_recovered_in_line_order(tmp_path):
+    writer = E.DatasetWriter(str(tmp_path), _info())
+    stream = writer.stream(0, _routes(0), {"seed": 3})
+    written = _steps(0, 3, np.random.default_rng(0))
+    for t, step in enumerate(written):
+        stream.append(step, {"t": t})
+    assert [json.loads(line)["step"] for line in open(os.path.join(stream.folder, stream.EXTRAS))] == [0, 1, 2]
+    with open(os.path.join(stream.folder, stream.EXTRAS), "w") as f:       # as an older writer wrote them
+        f.write('{"t": 0}\n{"t": 1}\n{"t": 2}\n')
+    assert writer.recover_partial() == [0] and not os.path.exists(stream.folder)
+    writer.finalize()
+    ds = E.open_dataset(tmp_path)
+    meta = ds.episodes[0]["meta"]
+    assert meta[E.STEP_EXTRAS] == [{"t": 0}, {"t": 1}, {"t": 2}] and meta["seed"] == 3 and meta["recovered"]
+    assert meta["recovery"] == {"dropped_steps": [], "why": {}, "extras_missing": [], "cut_extras_lines": []}
+    for got, want in zip(ds.iter_episode(0), written):
+        np.testing.assert_array_equal(got.images, want.images)
+        assert got.time_s == want.time_s and got.done == want.done

@@ -1,5 +1,6 @@
 """Exported bundles: the checkpoint policy's trajectories from jax + numpy + tokenizers alone."""
 import json
+import re
 import shutil
 import struct
 import subprocess
@@ -111,8 +112,7 @@ def test_bad_bundles_are_one_clear_error(bundle_dir, tmp_path):
         bundle_lib.load_bundle(altered)
 
     other_jax = _copy(bundle_dir, tmp_path / "j")
-    manifest = json.loads((other_jax / bundle_lib.MANIFEST).read_text())
-    (other_jax / bundle_lib.MANIFEST).write_text(json.dumps({**manifest, "jax_version": "0.4.1"}))
+    _rewrite_manifest(other_jax, jax_version="0.4.1")
     with pytest.raises(bundle_lib.BundleError, match="exported with jax 0.4.1"):
         bundle_lib.load_bundle(other_jax)
 
@@ -122,17 +122,82 @@ def test_bad_bundles_are_one_clear_error(bundle_dir, tmp_path):
         bundle_lib.load_bundle(garbled)
 
 
-def _reseal(bundle, name):
-    """Writes the sha256 of the (tampered) file ``name`` into bundle.json, as a forger would."""
-    manifest = json.loads((bundle / bundle_lib.MANIFEST).read_text())
-    manifest["files"][name] = bundle_lib.sha256(bundle / name)
+def _write_sealed(bundle, manifest):
+    """Writes ``manifest`` as bundle.json with the digest of its fields, as a forger who knows the
+    format would (so that the checks behind the seal are reached)."""
+    manifest = {k: v for k, v in manifest.items() if k != bundle_lib.MANIFEST_DIGEST}
+    manifest[bundle_lib.MANIFEST_DIGEST] = bundle_lib.manifest_sha256(manifest)
     (bundle / bundle_lib.MANIFEST).write_text(json.dumps(manifest))
 
 
+def _reseal(bundle, name):
+    """Writes the sha256 of the (tampered) file ``name`` into bundle.json, and seals it."""
+    manifest = json.loads((bundle / bundle_lib.MANIFEST).read_text())
+    manifest["files"][name] = bundle_lib.sha256(bundle / name)
+    _write_sealed(bundle, manifest)
+
+
 def _rewrite_manifest(bundle, **fields):
+    """bundle.json with ``fields`` replaced (None: removed), sealed."""
     manifest = json.loads((bundle / bundle_lib.MANIFEST).read_text())
     manifest.update(fields)
-    (bundle / bundle_lib.MANIFEST).write_text(json.dumps({k: v for k, v in manifest.items() if v is not None}))
+    _write_sealed(bundle, {k: v for k, v in manifest.items() if v is not None})
+
+
+def _edit_inputs(bundle, edit):
+    """bundle.json with its input spec passed through ``edit``, written as a hand edit would be:
+    the digest left as it was."""
+    manifest = json.loads((bundle / bundle_lib.MANIFEST).read_text())
+    edit(manifest["inputs"])
+    (bundle / bundle_lib.MANIFEST).write_text(json.dumps(manifest, indent=1))
+
+
+def _swap_first_cameras(inputs):
+    inputs["azimuths"][:2] = inputs["azimuths"][1::-1]
+
+
+def _faster_decisions(inputs):
+    inputs["decision_dt_s"] = 0.1
+
+
+def _scaled_trajectories(inputs):
+    inputs["trajectory_scale"] = [10 * x for x in inputs["trajectory_scale"]]
+
+
+@pytest.mark.parametrize("edit", [_swap_first_cameras, _faster_decisions, _scaled_trajectories])
+def test_a_hand_edited_manifest_is_refused_at_load(bundle_dir, tmp_path, edit):
+    edited = _copy(bundle_dir, tmp_path)
+    _edit_inputs(edited, edit)
+    problem = rf"bundle {re.escape(str(edited.resolve()))}: bundle.json does not match its bundle_sha256: " \
+              r"the manifest was changed after export"
+    with pytest.raises(bundle_lib.BundleError, match=problem):
+        bundle_lib.load_bundle(edited)
+
+
+def test_an_untouched_or_reformatted_manifest_loads_and_names_its_digest(bundle_dir, tmp_path):
+    intact = bundle_lib.load_bundle(bundle_dir)
+    manifest = json.loads((bundle_dir / bundle_lib.MANIFEST).read_text())
+    assert manifest[bundle_lib.MANIFEST_DIGEST] == bundle_lib.manifest_sha256(manifest)
+    assert intact.source["sha256"] == intact.source["bundle_sha256"] == manifest[bundle_lib.MANIFEST_DIGEST]
+    reformatted = _copy(bundle_dir, tmp_path)                 # other whitespace and key order: the same fields
+    (reformatted / bundle_lib.MANIFEST).write_text(json.dumps(dict(reversed(manifest.items()))))
+    assert bundle_lib.load_bundle(reformatted, check_example=False).source["sha256"] == intact.source["sha256"]
+
+
+def test_an_unsealed_manifest_is_refused_with_what_to_do(bundle_dir, tmp_path):
+    manifest = json.loads((bundle_dir / bundle_lib.MANIFEST).read_text())
+    del manifest[bundle_lib.MANIFEST_DIGEST]
+    stripped = _copy(bundle_dir, tmp_path / "s")
+    (stripped / bundle_lib.MANIFEST).write_text(json.dumps(manifest))
+    with pytest.raises(bundle_lib.BundleError, match="bundle.json has no bundle_sha256: the manifest was changed"):
+        bundle_lib.load_bundle(stripped)
+    old = _copy(bundle_dir, tmp_path / "o")                   # a bundle exported before manifests were sealed
+    (old / bundle_lib.MANIFEST).write_text(json.dumps({**manifest, "format": "urbanvla_jax.bundle/1"}))
+    with pytest.raises(bundle_lib.BundleError, match=rf"format 'urbanvla_jax.bundle/1' \(exported before bundle "
+                                                     rf"manifests were sealed\); expected 'urbanvla_jax.bundle/2': "
+                                                     rf"export it again, python -m urbanvla_jax.export --workdir "
+                                                     rf"{re.escape(manifest['source']['workdir'])} --out NEW_DIR"):
+        bundle_lib.load_bundle(old)
 
 
 def test_params_of_another_shape_and_a_lying_header_are_errors_at_load(bundle_dir, tmp_path):

@@ -38,13 +38,15 @@ import json
 import multiprocessing
 import os
 import shutil
+import sys
 import time
+from collections.abc import Sequence
 
 import jax
 import numpy as np
 from tqdm import tqdm
 
-from urbanvla_jax import geometry
+from urbanvla_jax import cli, geometry
 from urbanvla_jax.data import episodes as E
 from urbanvla_jax.policy import registry
 from urbanvla_jax.sim import env as env_lib
@@ -393,23 +395,46 @@ def cached(config: CollectConfig, cache_dir: str, *, progress: bool = True, iden
     return root
 
 
-def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--task", choices=("pointnav", "socialnav"), default="pointnav")
-    parser.add_argument("--split", default="train")
-    parser.add_argument("--episodes", type=int, required=True)
+PROG = "python -m urbanvla_jax.data.collect"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Exit status 0; 2 for a bad argument; 1 for an ``--out`` that cannot take this collection or
+    a policy that cannot be loaded, one line naming it (``cli.run``)."""
+    return cli.run(_collect, argv, prog=PROG)
+
+
+def _collect(argv: Sequence[str] | None) -> int:
+    parser = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
+    parser.add_argument("--task", choices=env_lib.TASKS, default="pointnav")
+    parser.add_argument("--split", choices=env_lib.SPLITS, default="train")
+    parser.add_argument("--episodes", type=cli.positive_int, required=True)
     parser.add_argument("--out", required=True)
     parser.add_argument("--policy", default="expert", help=" | ".join(POLICIES))
-    parser.add_argument("--workers", type=int, default=1)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--batch", type=int, default=8, help="episodes simulated at once")
-    parser.add_argument("--image-size", type=int, default=64)
-    parser.add_argument("--route-noise", choices=("sim", "app"), default="app")
-    parser.add_argument("--max-steps", type=int, default=0, help="decisions per episode cap (0: horizon)")
-    parser.add_argument("--gnss-noise", type=float, default=0.0, help="std of GNSS position noise, metres")
+    parser.add_argument("--workers", type=cli.positive_int, default=1)
+    parser.add_argument("--seed", type=cli.non_negative_int, default=0)
+    parser.add_argument("--batch", type=cli.positive_int, default=8, help="episodes simulated at once")
+    parser.add_argument("--image-size", type=cli.positive_int, default=64, help="camera height = width, px")
+    parser.add_argument("--route-noise", choices=env_lib.ROUTE_NOISES, default="app")
+    parser.add_argument("--max-steps", type=cli.non_negative_int, default=0,
+                        help="decisions per episode cap (0: horizon)")
+    parser.add_argument("--gnss-noise", type=cli.non_negative_float, default=0.0,
+                        help="std of GNSS position noise, metres")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an --out holding anything but this collection (its contents are removed)")
     args = parser.parse_args(argv)
+    if not args.out:
+        parser.error("--out: expected an output directory, got ''")
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        parser.error(f"--out: {args.out} is a file; expected a directory (new, or holding this collection)")
+    try:
+        registry.check_spec(args.policy, field="--policy", extra=("drifting_expert",))
+    except ValueError as e:
+        parser.error(str(e))
+    try:
+        render_lib.CameraConfig(height=args.image_size, width=args.image_size)
+    except ValueError as e:
+        parser.error(f"--image-size: {e}")
     manifest = collect(CollectConfig(task=args.task, split=args.split, episodes=args.episodes, out=args.out,
                                      policy=args.policy, workers=args.workers, seed=args.seed,
                                      batch_size=args.batch, image_size=args.image_size,
@@ -419,7 +444,8 @@ def main(argv=None) -> None:
     print(f"{manifest['num_episodes']} episodes, {manifest['num_steps']} steps in {args.out}: "
           f"success {st['success_rate']:.2f}, collision rate {st['collision_rate']:.3f}, "
           f"deviation rate {st['deviation_rate']:.3f}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

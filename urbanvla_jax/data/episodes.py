@@ -7,8 +7,11 @@ Layout of a dataset directory::
                                      episode: its reference and nav-app routes and its driven path
     shards/episode_000012.array_record   the steps of episode 12, in order
     shards/episode_000012.json           per-episode side file (routes, length, episode info)
-    shards/.partial-episode_000013/      an episode being written step by step (``EpisodeStream``),
-                                         not part of the dataset until committed
+    shards/.partial-episode_000013/      an episode being written step by step (``EpisodeStream``):
+                                         meta.json, step_000000.record, ..., extras.jsonl; not part
+                                         of the dataset until committed
+    damaged/episode_000004/              an episode whose files failed their checks, moved out whole
+                                         with a problem.json (``DatasetWriter.set_aside``)
 
 A shard and its side file are each written to a temporary name and renamed; the shard is the
 commit marker, so an interrupted writer leaves either a whole episode or nothing. The manifest
@@ -29,11 +32,14 @@ import dataclasses
 import json
 import math
 import os
+import re
 import shutil
 import struct
 import tempfile
+import time
+import warnings
 import zlib
-from typing import Any, Iterator, Mapping, Sequence
+from typing import Any, Iterable, Iterator, Mapping, Sequence
 
 import cv2
 import msgpack
@@ -51,13 +57,21 @@ SHARDS = "shards"
 IMAGE_CODECS = ("png", "jpeg", "raw")
 SOURCES = ("sim", "web", "teleop")
 STEP_EXTRAS = "step_extras"  # an EpisodeStream episode's per-step JSON, in its side file's meta
+MISSING_EXTRAS = "extras_missing"  # the only key of a step's STEP_EXTRAS whose line was lost: why
 PARTIAL_PREFIX = ".partial-"  # an EpisodeStream's folder of written, not yet committed steps
+RECOVERED_END = "recovered: the recording process stopped before the episode ended"  # a recovered episode's end
+DAMAGED = "damaged"  # what failed its checks, moved out of the dataset whole (DatasetWriter.set_aside)
+PROBLEM = "problem.json"  # in each folder of DAMAGED: what was wrong, where it was, when it was moved
 DRIVEN = "driven"  # route kind of an episode's driven path, added by DatasetWriter.finalize
 DEFAULT_REWARD_WEIGHTS = {"completion": 0.5, "collision": 1.0, "deviation": 1.0}
 
 _ND_EXT = 1
+_SHARD_NAME = re.compile(r"episode_(\d+)\.array_record")
+_PARTIAL_NAME = re.compile(re.escape(PARTIAL_PREFIX) + r"episode_(\d+)")
+_STEP_NAME = re.compile(r"step_(\d+)\.record")
 _NUMERIC_KINDS = "biuf"
 _CRC = struct.Struct("<I")
+_READ_CHUNK = 64  # records read at once when a writer reads an episode whole (their images' bytes are in memory)
 
 
 class DatasetError(ValueError):
@@ -405,13 +419,13 @@ class DatasetWriter:
         for t, step in enumerate(steps):
             self.check_step(t, step, routes_json)
         self.commit_records(index, [encode_step(step, episode=index, index=t, codec=self.info.image_codec)
-                                    for t, step in enumerate(steps)], routes_json, meta)
+                                    for t, step in enumerate(steps)], len(steps), routes_json, meta)
 
-    def commit_records(self, index: int, records: Sequence[bytes], routes_json: dict,
+    def commit_records(self, index: int, records: Iterable[bytes], num_steps: int, routes_json: dict,
                        meta: Mapping[str, Any] | None) -> None:
-        """Commits episode ``index`` of encoded, checked step ``records`` (``write_episode`` checks
-        and encodes them): the side file, then the shard, each atomically."""
-        side = {"index": int(index), "num_steps": len(records), "routes": routes_json, "meta": dict(meta or {})}
+        """Commits episode ``index`` of ``num_steps`` encoded, checked step ``records`` (``write_episode``
+        checks and encodes them; they may be read lazily): the side file, then the shard, each atomically."""
+        side = {"index": int(index), "num_steps": int(num_steps), "routes": routes_json, "meta": dict(meta or {})}
         atomic_write_json(self.side_path(index), side)
         atomic_write_records(self.shard_path(index), iter(records))
 
@@ -427,82 +441,284 @@ class DatasetWriter:
         return EpisodeStream(self, index, routes, meta)
 
     def recover_partial(self) -> list[int]:
-        """Commits every episode a killed ``EpisodeStream`` left behind, up to its last whole step,
-        as a truncated episode (its meta, ``truncated``, ``recovered``); returns their indices. A
-        folder of an episode committed already (killed before the folder was removed), or one
-        with no step or no routes, is removed."""
+        """Commits every episode a killed ``EpisodeStream`` left behind as a truncated episode of
+        each of its steps that validates (``EpisodeStream.commit``, ``recovered``); returns their
+        indices. A folder of an episode committed already (killed before the folder was removed),
+        or one holding no step file, is removed; one whose ``EpisodeStream.META`` cannot be read
+        but that holds step files is set aside (``set_aside``)."""
         recovered = []
         for name in sorted(os.listdir(os.path.join(self.root, SHARDS))):
-            if not name.startswith(PARTIAL_PREFIX + "episode_"):
+            match = _PARTIAL_NAME.fullmatch(name)
+            if match is None:
                 continue
-            index = int(name[len(PARTIAL_PREFIX + "episode_"):])
+            index = int(match.group(1))
             folder = self.partial_path(index)
-            if self.has_episode(index) or not os.path.exists(os.path.join(folder, EpisodeStream.META)):
+            if self.has_episode(index):
                 shutil.rmtree(folder)
-            elif EpisodeStream.reopen(self, index).commit({"truncated": True, "recovered": True}):
+                continue
+            try:
+                stream = EpisodeStream.reopen(self, index)
+            except DatasetError as err:
+                if _step_files(folder):
+                    self.set_aside(f"{episode_stem(index)}-partial", [folder], err.problem)
+                else:
+                    shutil.rmtree(folder)
+                continue
+            if stream.commit(recovered=True):
                 recovered.append(index)
         return recovered
 
     def committed_episodes(self) -> list[int]:
         indices = []
         for name in os.listdir(os.path.join(self.root, SHARDS)):
-            if name.startswith("episode_") and name.endswith(".array_record"):
-                index = int(name[len("episode_"):-len(".array_record")])
-                if self.has_episode(index):
-                    indices.append(index)
+            match = _SHARD_NAME.fullmatch(name)
+            if match is not None and self.has_episode(int(match.group(1))):
+                indices.append(int(match.group(1)))
         return sorted(indices)
 
-    def finalize(self, *, expected_episodes: int | None = None, statistics_fn=None) -> dict:
-        """Rebuild routes.json and manifest.json from the committed shards (atomic; manifest last).
+    def set_aside(self, name: str, paths: Sequence[str], problem: str) -> str:
+        """Moves ``paths`` (files or folders of the dataset) whole into a new folder ``DAMAGED/name``
+        (``name-2``, ... when that is taken), a hidden name made visible, beside a ``PROBLEM`` file
+        saying what was wrong and where they were; warns naming the folder; returns it."""
+        folder = _new_folder(os.path.join(self.root, DAMAGED), name)
+        moved_from = [os.path.relpath(p, self.root) for p in paths]
+        atomic_write_json(os.path.join(folder, PROBLEM), {
+            "problem": problem, "moved_from": moved_from, "moved": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+        for path in paths:
+            os.replace(path, os.path.join(folder, os.path.basename(path).lstrip(".")))
+        warnings.warn(f"{self.root}: {', '.join(moved_from)} set aside into {folder}: {problem}", stacklevel=2)
+        return folder
+
+    def damaged(self) -> list[dict]:
+        """What ``set_aside`` moved into ``DAMAGED``: per folder its path (relative to the dataset)
+        and its ``PROBLEM`` (problem, moved_from, moved)."""
+        parent = os.path.join(self.root, DAMAGED)
+        if not os.path.isdir(parent):
+            return []
+        found = []
+        for name in sorted(os.listdir(parent)):
+            try:
+                problem = load_json(os.path.join(parent, name, PROBLEM), "problem file")
+            except DatasetError as err:
+                problem = {"problem": str(err)}
+            found.append({"folder": os.path.join(DAMAGED, name), **(problem if isinstance(problem, dict) else {})})
+        return found
+
+    def _side(self, index: int) -> dict:
+        path = self.side_path(index)
+        side = load_json(path, "side file")
+        if not (isinstance(side, dict) and isinstance(side.get("num_steps"), int) and side["num_steps"] > 0
+                and isinstance(side.get("routes"), dict) and isinstance(side.get("meta"), dict)):
+            raise DatasetError(path, None, "side file: expected {num_steps > 0, routes, meta}")
+        return side
+
+    def read_committed(self, index: int) -> tuple[dict, dict, dict[str, np.ndarray]]:
+        """Reads committed episode ``index`` whole (every record's checksum and header; not the
+        images' pixels): its manifest entry, its routes and its ``episode_numbers``. DatasetError
+        naming the file (and record) that fails."""
+        side = self._side(index)
+        entry = {"index": index, "file": os.path.relpath(self.shard_path(index), self.root), "start": 0,
+                 "stop": side["num_steps"], "meta": side["meta"]}
+        one = Dataset(self.root, manifest={**self.info.to_json(), "episodes": [entry]}, routes=side["routes"])
+        try:
+            num_records = one.num_records(0)
+            if num_records != side["num_steps"]:
+                raise DatasetError(self.shard_path(index), None,
+                                   f"holds {num_records} records, side file says {side['num_steps']}")
+            numbers = episode_numbers(step for start in range(0, num_records, _READ_CHUNK) for step in one.read_steps(
+                0, range(start, min(start + _READ_CHUNK, num_records)), decode_images=False))
+        finally:
+            one.close()
+        return entry, side["routes"], numbers
+
+    def finalize(self, *, expected_episodes: int | None = None, statistics_fn=None,
+                 set_aside_damaged: bool = False) -> dict:
+        """Rebuild routes.json and manifest.json from the committed shards (atomic; manifest last),
+        reading every record once (``read_committed``).
 
         expected_episodes: if given, episodes 0..n-1 must all be committed (else ValueError).
         statistics_fn: optional (Dataset) -> dict merged into the computed statistics.
+        set_aside_damaged: an episode that fails to read is moved whole out of the dataset
+          (``set_aside``) instead of raised; the manifest's ``damaged`` lists what is set aside.
         """
         indices = self.committed_episodes()
         if expected_episodes is not None and indices != list(range(expected_episodes)):
             missing = sorted(set(range(expected_episodes)) - set(indices))
             raise ValueError(f"expected_episodes: {expected_episodes} episodes expected, missing {missing[:10]}")
-        episodes, routes = [], {}
+        episodes, routes, numbers = [], {}, []
         for index in indices:
-            with open(self.side_path(index)) as f:
-                side = json.load(f)
-            shard = os.path.relpath(self.shard_path(index), self.root)
-            reader = ArrayRecordReader(self.shard_path(index), "readahead_buffer_size:0")
-            num_records = reader.num_records()
-            reader.close()
-            if num_records != side["num_steps"]:
-                raise DatasetError(self.shard_path(index), None,
-                                   f"holds {num_records} records, side file says {side['num_steps']}")
-            episodes.append({"index": index, "file": shard, "start": 0, "stop": num_records,
-                             "meta": side["meta"]})
-            routes.update(side["routes"])
+            try:
+                entry, episode_routes, episode = self.read_committed(index)
+            except DatasetError as err:
+                if not set_aside_damaged:
+                    raise
+                self.set_aside(episode_stem(index), [self.shard_path(index), self.side_path(index)], str(err))
+                continue
+            episodes.append(entry)
+            routes.update(episode_routes)
+            numbers.append(episode)
         manifest = {"schema_version": SCHEMA_VERSION, "complete": True, **self.info.to_json(),
                     "routes_file": ROUTES, "num_episodes": len(episodes),
                     "num_steps": int(sum(e["stop"] - e["start"] for e in episodes)),
-                    "episodes": episodes, "statistics": {}}
-        partial = Dataset(self.root, manifest=manifest, routes=routes)
-        manifest["statistics"] = compute_statistics(partial)
+                    "episodes": episodes, "statistics": dataset_statistics(numbers)}
         # The driven path (true poses of every step) is the "true future path" HTL lifts routes from.
-        for ep, e in enumerate(episodes):
-            poses = [step.pose[:2] for step in partial.iter_episode(ep, decode_images=False)]
-            routes[route_id(e["index"], DRIVEN)] = np.stack(poses).astype(np.float32).tolist()
+        for e, episode in zip(episodes, numbers):
+            routes[route_id(e["index"], DRIVEN)] = episode["xy"].tolist()
         atomic_write_json(os.path.join(self.root, ROUTES), routes)
         if statistics_fn is not None:
-            manifest["statistics"].update(statistics_fn(partial))
+            manifest["statistics"].update(statistics_fn(Dataset(self.root, manifest=manifest, routes=routes)))
+        damaged = self.damaged()
+        if damaged:
+            manifest["damaged"] = damaged
         atomic_write_json(os.path.join(self.root, MANIFEST), manifest)
         return manifest
 
 
+def _new_folder(parent: str, name: str) -> str:
+    """Makes ``parent/name``, or ``parent/name-2``, ... when it is taken; returns it."""
+    os.makedirs(parent, exist_ok=True)
+    path, n = os.path.join(parent, name), 1
+    while True:
+        try:
+            os.mkdir(path)
+            return path
+        except FileExistsError:
+            n += 1
+            path = os.path.join(parent, f"{name}-{n}")
+
+
+def _step_files(folder: str) -> dict[int, str]:
+    """{step index: path} of the whole step files of a partial folder (not the temporary ones)."""
+    if not os.path.isdir(folder):
+        return {}
+    found = {}
+    for name in os.listdir(folder):
+        match = _STEP_NAME.fullmatch(name)
+        if match is not None:
+            found[int(match.group(1))] = os.path.join(folder, name)
+    return found
+
+
+def _extras_lines(path: str) -> tuple[dict[int, dict], list[int]]:
+    """{step index: extras} of an ``EpisodeStream.EXTRAS`` file, and the numbers (from 1) of its
+    lines that are not whole (cut by a kill, or damaged)."""
+    by_step, cut = {}, []
+    if not os.path.exists(path):
+        return by_step, cut
+    with open(path, "rb") as f:
+        for number, line in enumerate(f, 1):
+            try:
+                obj = json.loads(line)
+            except (json.JSONDecodeError, UnicodeDecodeError):
+                cut.append(number)
+                continue
+            if isinstance(obj, dict) and set(obj) == {"step", "extras"} and isinstance(obj["extras"], dict) \
+                    and type(obj["step"]) is int:
+                by_step[obj["step"]] = obj["extras"]
+            elif isinstance(obj, dict):                  # a line that does not name its step: line n is step n - 1
+                by_step[number - 1] = obj
+            else:
+                cut.append(number)
+    return by_step, cut
+
+
+def _record_problem(path: str, episode: int, t: int) -> str | None:
+    """Why the step file of step ``t`` of ``episode`` is not a whole record of that step, or None."""
+    try:
+        with open(path, "rb") as f:
+            header, _ = decode_step(f.read(), decode_images=False)
+    except (OSError, ValueError) as err:
+        return f"its record is damaged: {err}"
+    if header != {"episode": episode, "step": t}:
+        return f"its record is of episode {header['episode']} step {header['step']}"
+    return None
+
+
+@dataclasses.dataclass(frozen=True)
+class PartialSteps:
+    """What reading a partial folder back keeps (``read_partial``).
+
+    files: {step index: path} of the step files found; kept: the step indices whose record
+    validates, ascending (they become steps 0..K-1, their ``time_s`` as recorded); extras: the
+    JSON extras of each kept step ({MISSING_EXTRAS: why} for one without a whole line);
+    dropped: {step index: why} of the steps up to the last one on disk that are not kept;
+    cut_lines: the numbers (from 1) of the extras lines that are not whole.
+    """
+    files: dict[int, str]
+    kept: list[int]
+    extras: list[dict]
+    dropped: dict[int, str]
+    cut_lines: list[int]
+
+    @property
+    def extras_missing(self) -> list[int]:
+        return [t for t, e in zip(self.kept, self.extras) if MISSING_EXTRAS in e]
+
+    @property
+    def damaged_files(self) -> list[str]:
+        """The step files that exist but were dropped (damaged records)."""
+        return [self.files[t] for t in sorted(self.dropped) if t in self.files]
+
+    @property
+    def lost(self) -> bool:
+        """Something was dropped, found without its extras, or an extras line was not whole."""
+        return bool(self.dropped or self.cut_lines or self.extras_missing)
+
+    def report(self) -> dict:
+        """JSON of what was dropped and why (step indices as written), kept steps without their
+        extras, and the extras lines that were not whole."""
+        return {"dropped_steps": sorted(self.dropped), "why": {str(t): why for t, why in sorted(self.dropped.items())},
+                "extras_missing": self.extras_missing, "cut_extras_lines": self.cut_lines}
+
+    def summary(self) -> str:
+        """One line of what was kept and what was lost, for a warning."""
+        parts = [f"kept {len(self.kept)} steps"]
+        if self.dropped:
+            parts.append("dropped " + "; ".join(f"step {t}: {why}" for t, why in sorted(self.dropped.items())))
+        if self.extras_missing:
+            parts.append(f"steps {self.extras_missing} kept without extras")
+        if self.cut_lines:
+            parts.append(f"extras lines {self.cut_lines} not whole")
+        return ", ".join(parts)
+
+    def records(self) -> Iterator[bytes]:
+        """The kept steps' records, read again one at a time, numbered 0..K-1."""
+        for position, t in enumerate(self.kept):
+            with open(self.files[t], "rb") as f:
+                yield pack({**unpack(f.read()), "step": position})
+
+
+def read_partial(folder: str, episode: int) -> PartialSteps:
+    """Reads back the steps of ``episode``'s partial folder: every step file whose record
+    validates is kept, with its line of extras (matched by step index, so a gap or a cut line
+    shifts nothing); the steps up to the last step file (and one after it whose extras were
+    written) that are not kept are dropped, each with why."""
+    files = _step_files(folder)
+    by_step, cut = _extras_lines(os.path.join(folder, EpisodeStream.EXTRAS))
+    end = max(files, default=-1) + 1
+    if end in by_step:                                 # the step being written when the writer stopped
+        end += 1
+    kept, dropped = [], {}
+    for t in range(end):
+        problem = "its record file is missing" if t not in files else _record_problem(files[t], episode, t)
+        if problem is None:
+            kept.append(t)
+        else:
+            dropped[t] = problem
+    extras = [by_step.get(t, {MISSING_EXTRAS: "no whole line of extras holds this step"}) for t in kept]
+    return PartialSteps(files, kept, extras, dropped, cut)
+
+
 class EpisodeStream:
     """One episode written step by step, so that an interrupted writer loses at most the step
-    it was writing: each ``append`` writes the step's record (and a JSON line of extras) into
-    the episode's partial folder, synced to disk; ``commit`` makes the episode's shard and side
-    file of them (as ``write_episode`` does, atomically) and removes the folder. Until then the
-    episode is not part of the dataset; ``DatasetWriter.recover_partial`` commits what a killed
-    writer left."""
+    it was writing: each ``append`` writes the step's record (its own file) and a JSON line of
+    extras naming the step into the episode's partial folder, synced to disk; ``commit`` makes
+    the episode's shard and side file of them (as ``write_episode`` does, atomically) and
+    removes the folder. Until then the episode is not part of the dataset;
+    ``DatasetWriter.recover_partial`` commits what a killed writer left."""
 
     STEP_SUFFIX = ".record"
-    EXTRAS = "extras.jsonl"
+    EXTRAS = "extras.jsonl"              # a line per step: {"step": index, "extras": {...}}
     META = "meta.json"                   # routes and meta, written first: a folder without it holds nothing
 
     def __init__(self, writer: DatasetWriter, index: int, routes: Mapping[str, Any],
@@ -510,11 +726,13 @@ class EpisodeStream:
         self.writer, self.index = writer, int(index)
         self.folder = writer.partial_path(index)
         if _reopen:
-            saved = load_json(os.path.join(self.folder, self.META), "partial episode")
+            path = os.path.join(self.folder, self.META)
+            saved = load_json(path, "partial episode")
+            if not (isinstance(saved, dict) and isinstance(saved.get("routes"), dict)
+                    and isinstance(saved.get("meta"), dict)):
+                raise DatasetError(path, None, "partial episode: expected {routes, meta}")
             self.routes, self.meta = saved["routes"], saved["meta"]
-            self.num_steps = 0
-            while os.path.exists(self._step_path(self.num_steps)):      # whole steps, in order
-                self.num_steps += 1
+            self.num_steps = max(_step_files(self.folder), default=-1) + 1
             return
         self.routes = {str(k): _finite_route(k, v) for k, v in routes.items()}
         self.meta, self.num_steps = dict(meta or {}), 0
@@ -523,7 +741,7 @@ class EpisodeStream:
 
     @classmethod
     def reopen(cls, writer: DatasetWriter, index: int) -> EpisodeStream:
-        """The stream of a partial folder left on disk."""
+        """The stream of a partial folder left on disk; DatasetError when its ``META`` cannot be read."""
         return cls(writer, index, {}, _reopen=True)
 
     def _step_path(self, t: int) -> str:
@@ -535,7 +753,7 @@ class EpisodeStream:
         t = self.num_steps
         self.writer.check_step(t, step, self.routes)
         record = encode_step(step, episode=self.index, index=t, codec=self.writer.info.image_codec)
-        line = json.dumps(dict(extras or {}), allow_nan=False)
+        line = json.dumps({"step": t, "extras": dict(extras or {})}, allow_nan=False)
         with open(os.path.join(self.folder, self.EXTRAS), "a") as f:
             f.write(line + "\n")
             f.flush()
@@ -543,34 +761,29 @@ class EpisodeStream:
         _atomic_write_bytes(self._step_path(t), record)
         self.num_steps += 1
 
-    def _extras(self) -> list[dict]:
-        path = os.path.join(self.folder, self.EXTRAS)
-        if not os.path.exists(path):
-            return []
-        lines = []
-        with open(path) as f:
-            for line in f:
-                try:
-                    lines.append(json.loads(line))
-                except json.JSONDecodeError:
-                    break                          # a line cut by a kill: the steps after it are lost too
-        return lines
-
-    def commit(self, meta: Mapping[str, Any] | None = None) -> bool:
-        """Commits the written steps as the episode (its meta, updated by ``meta``, beside the
-        per-step extras) and removes the partial folder; False (and nothing committed) when no
-        step was written."""
-        extras = self._extras()
-        steps = min(self.num_steps, len(extras))
-        records = []
-        for t in range(steps):
-            with open(self._step_path(t), "rb") as f:
-                records.append(f.read())
-        if records:
-            self.writer.commit_records(self.index, records, self.routes,
-                                       {**self.meta, **dict(meta or {}), STEP_EXTRAS: extras[:steps]})
-        shutil.rmtree(self.folder)
-        return bool(records)
+    def commit(self, meta: Mapping[str, Any] | None = None, *, recovered: bool = False) -> bool:
+        """Commits the steps on disk that validate (``read_partial``) as the episode: its meta,
+        updated by ``meta``, beside the per-step extras. A ``recovered`` episode (its writer
+        stopped before ending it) is ``truncated``, ``recovered``, and its ``end`` is
+        ``RECOVERED_END``. What reading back dropped or found without extras is warned of and
+        kept in the meta's ``recovery`` (``PartialSteps.report``; a recovered episode always has
+        one). Then the partial folder is removed, or set aside when it holds damaged records.
+        False (and nothing committed) when no step validates."""
+        steps = read_partial(self.folder, self.index)
+        ending = {"end": RECOVERED_END, "truncated": True, "recovered": True} if recovered else {}
+        if recovered or steps.lost:
+            ending["recovery"] = steps.report()
+        if steps.lost:
+            warnings.warn(f"{self.folder}: episode {self.index}: {steps.summary()}", stacklevel=2)
+        if steps.kept:
+            self.writer.commit_records(self.index, steps.records(), len(steps.kept), self.routes,
+                                       {**self.meta, **dict(meta or {}), **ending, STEP_EXTRAS: steps.extras})
+        if steps.damaged_files:
+            self.writer.set_aside(f"{episode_stem(self.index)}-partial", [self.folder],
+                                  f"damaged step records: {steps.summary()}")
+        else:
+            shutil.rmtree(self.folder)
+        return bool(steps.kept)
 
 
 # ----------------------------------------------------------------------------- reading
@@ -615,6 +828,20 @@ class Dataset:
 
     def shard_file(self, episode: int) -> str:
         return os.path.join(self.root, self.episodes[episode]["file"])
+
+    def num_records(self, episode: int) -> int:
+        """The records in an episode's shard file; DatasetError when it cannot be opened."""
+        return self._reader(self.shard_file(episode)).num_records()
+
+    def close(self) -> None:
+        """Closes the shard files opened so far (they reopen when read again). A corrupt file's
+        reader raises its corruption again on closing: that was raised by the read, not here."""
+        for reader in self._readers.values():
+            try:
+                reader.close()
+            except RuntimeError:
+                continue
+        self._readers = {}
 
     def _reader(self, path: str) -> ArrayRecordReader:
         reader = self._readers.get(path)
@@ -783,27 +1010,37 @@ def validate(root: str, *, skip_bad: bool = False) -> ValidationReport:
     return report
 
 
-def compute_statistics(ds: Dataset) -> dict:
-    """Dataset statistics: trajectory scales (per-dimension 99th percentile of |expert_trajectory| at
-    its last waypoint, the scale ``models.heads.waypoint_scales`` grows to),
-    episode lengths, reward-term rates. Reads every record's numeric fields (not the images)."""
-    trajectories, lengths = [], []
-    completion, collision, deviation = [], [], []
-    for ep in range(ds.num_episodes):
-        lengths.append(ds.episode_length(ep))
-        for step in ds.iter_episode(ep, decode_images=False):
-            trajectories.append(step.expert_trajectory)
-            completion.append(step.reward_terms.completion)
-            collision.append(step.reward_terms.collision)
-            deviation.append(step.reward_terms.deviation)
-    if not trajectories:
+def episode_numbers(steps: Iterable[StepRecord]) -> dict[str, np.ndarray]:
+    """What the statistics and the driven path need of an episode's T >= 1 steps: ``xy`` (T, 2)
+    float32 true positions (metres), ``last_waypoint`` (T, 3) |expert_trajectory| at its last
+    waypoint, ``completion`` (T,) float, ``collision`` and ``deviation`` (T,) bool."""
+    rows = [(s.pose[:2], np.abs(s.expert_trajectory[-1]), s.reward_terms.completion, s.reward_terms.collision,
+             s.reward_terms.deviation) for s in steps]
+    xy, last, completion, collision, deviation = zip(*rows)
+    return {"xy": np.stack(xy).astype(np.float32), "last_waypoint": np.stack(last),
+            "completion": np.array(completion, float), "collision": np.array(collision, bool),
+            "deviation": np.array(deviation, bool)}
+
+
+def dataset_statistics(episodes: Sequence[Mapping[str, np.ndarray]]) -> dict:
+    """Dataset statistics of its episodes' ``episode_numbers``: trajectory scales (per-dimension
+    99th percentile of |expert_trajectory| at its last waypoint, the scale
+    ``models.heads.waypoint_scales`` grows to), episode lengths, reward-term rates."""
+    if not episodes:
         return {"num_steps": 0}
-    traj = np.abs(np.stack(trajectories)[:, -1])
-    scale = np.maximum(np.percentile(traj, 99, axis=0), 1e-3)
-    return {"num_steps": len(completion), "trajectory_scale": [float(v) for v in scale],
+    lengths = [len(e["completion"]) for e in episodes]
+    every = {key: np.concatenate([e[key] for e in episodes]) for key in episodes[0]}
+    scale = np.maximum(np.percentile(every["last_waypoint"], 99, axis=0), 1e-3)
+    return {"num_steps": int(sum(lengths)), "trajectory_scale": [float(v) for v in scale],
             "episode_length_mean": float(np.mean(lengths)), "episode_length_max": int(np.max(lengths)),
-            "completion_per_step_mean": float(np.mean(completion)),
-            "collision_rate": float(np.mean(collision)), "deviation_rate": float(np.mean(deviation))}
+            "completion_per_step_mean": float(np.mean(every["completion"])),
+            "collision_rate": float(np.mean(every["collision"])), "deviation_rate": float(np.mean(every["deviation"]))}
+
+
+def compute_statistics(ds: Dataset) -> dict:
+    """``dataset_statistics`` of a dataset; reads every record's numeric fields (not the images)."""
+    return dataset_statistics([episode_numbers(ds.iter_episode(ep, decode_images=False))
+                               for ep in range(ds.num_episodes)])
 
 
 def main(argv=None) -> int:

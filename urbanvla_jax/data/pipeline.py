@@ -259,10 +259,13 @@ class NavigationSampler:
     def unlabelled(self, episode: int, step: int) -> bool:
         """A recorded drive's step (``serving.recording``: per-step ``step_extras`` in the episode's
         meta) without a label to learn from: the operator had taken over (what was driven is not
-        known), or, for SFT, the robot stood for a safety stop (not a trajectory to imitate)."""
+        known), or, for SFT, the robot stood for a safety stop (not a trajectory to imitate), or its
+        record was lost (a recovered step: either could have been)."""
         extras = self.ds.episodes[episode]["meta"].get(E.STEP_EXTRAS)
         if not isinstance(extras, list) or step >= len(extras):
             return False
+        if E.MISSING_EXTRAS in extras[step]:
+            return True                  # a recovered step whose record was lost: a stop or takeover, maybe
         taken_over, stopped = bool(extras[step].get("takeover")), extras[step].get("stop") is not None
         return taken_over or (stopped and self.config.mode != "iql")
 

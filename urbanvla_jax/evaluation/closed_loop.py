@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import tqdm
 
-from urbanvla_jax import viz
+from urbanvla_jax import cli, viz
 from urbanvla_jax.policy import registry
 from urbanvla_jax.policy.protocol import Policy, PrivilegedPolicy
 from urbanvla_jax.sim import env as env_lib
@@ -238,22 +238,32 @@ def main(argv: Sequence[str] | None = None) -> dict:
     parser.add_argument("--policy", required=True, help=" | ".join(registry.POLICIES))
     parser.add_argument("--task", default="pointnav", choices=env_lib.TASKS)
     parser.add_argument("--split", default="test", choices=env_lib.SPLITS)
-    parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--episodes", type=cli.positive_int, default=50)
     parser.add_argument("--route-noise", default="sim", choices=env_lib.ROUTE_NOISES)
     parser.add_argument("--ablate", default="none", choices=ABLATIONS,
                         help="take one input away: cameras (grey frames), history (newest frame "
                              f"only), route (shifted {ROUTE_SHIFT_M:g} m sideways)")
-    parser.add_argument("--gnss-noise", type=float, default=0.0, help="GNSS position noise std, m")
+    parser.add_argument("--gnss-noise", type=cli.non_negative_float, default=0.0, help="GNSS position noise std, m")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--batch", type=int, default=16)
-    parser.add_argument("--image-size", type=int, default=64, help="camera height = width, px")
+    parser.add_argument("--batch", type=cli.positive_int, default=16)
+    parser.add_argument("--image-size", type=cli.positive_int, default=64, help="camera height = width, px")
     parser.add_argument("--json", default=None, help="write the result JSON here")
     parser.add_argument("--video", default=None, help="write one mp4 per episode into this folder")
     args = parser.parse_args(argv)
-    config = env_lib.EnvConfig(
-        task=args.task, split=args.split, route_noise=args.route_noise,
-        gnss_noise_m=args.gnss_noise, gnss_yaw_noise_rad=0.0,
-        camera=render_lib.CameraConfig(height=args.image_size, width=args.image_size))
+    try:
+        registry.check_spec(args.policy, field="--policy")
+    except ValueError as e:
+        parser.error(str(e))
+    try:
+        camera = render_lib.CameraConfig(height=args.image_size, width=args.image_size)
+    except ValueError as e:
+        parser.error(f"--image-size: {e}")
+    if args.json and os.path.isdir(args.json):
+        parser.error(f"--json: {args.json} is a directory; expected the path of the result file")
+    if args.video and os.path.exists(args.video) and not os.path.isdir(args.video):
+        parser.error(f"--video: {args.video} is a file; expected a folder for the episodes' videos")
+    config = env_lib.EnvConfig(task=args.task, split=args.split, route_noise=args.route_noise,
+                               gnss_noise_m=args.gnss_noise, gnss_yaw_noise_rad=0.0, camera=camera)
     result = evaluate(config, args.policy, args.episodes, seed=args.seed, batch=args.batch,
                       video_dir=args.video, ablation=args.ablate)
     print(format_row(result))

@@ -5,8 +5,9 @@ A bundle (written by ``python -m urbanvla_jax.export``) describes itself:
 
     bundle.json          format, jax version, platforms, batch size, dtype, the InputSpec, the
                          act's input and output shapes, the source run and step, the example's
-                         tolerance and the platform it was computed on, and the sha256 of
-                         every other file
+                         tolerance and the platform it was computed on, the sha256 of every
+                         other file, and ``bundle_sha256``: the sha256 of all of that
+                         (``manifest_sha256``), the bundle's identity
     act.<platform>.jaxexport   the act ``(params, inputs) -> (B, N, 3)`` trajectory (egocentric
                          metres / radians), ``jax.export``-serialized for that platform
     params.safetensors   the act's params, keys '/'-joined paths
@@ -14,11 +15,12 @@ A bundle (written by ``python -m urbanvla_jax.export``) describes itself:
     example.npz          an example observation and the trajectory the act gave for it at export
 
 Loading needs neither ``flax`` nor the model code nor the training code: the model is in the
-serialized StableHLO. Every problem (missing or altered file, a manifest field missing or of
-another form, params of other names, shapes or dtypes than the act takes, a platform the bundle
-was not exported for, another jax version, inputs of other shapes) is one ``BundleError`` naming
-it, raised by ``load_bundle``; which also runs the example and compares the trajectory with the
-one recorded at export, so that params that do not belong to the act are refused there.
+serialized StableHLO. Every problem (a manifest changed after export, a missing or altered file,
+a manifest field missing or of another form, params of other names, shapes or dtypes than the act
+takes, a platform the bundle was not exported for, another jax version, inputs of other shapes) is
+one ``BundleError`` naming it, raised by ``load_bundle``; which also runs the example and compares
+the trajectory with the one recorded at export, so that params that do not belong to the act are
+refused there.
 """
 from __future__ import annotations
 
@@ -40,8 +42,12 @@ from urbanvla_jax.policy.transforms import OBSERVATION_KEYS, InputSpec
 from urbanvla_jax.pytree import flatten_dict, unflatten_dict
 from urbanvla_jax.text.tokenizer import Tokenizer
 
-BUNDLE_FORMAT = "urbanvla_jax.bundle/1"
+BUNDLE_FORMAT = "urbanvla_jax.bundle/2"
+# Bundles of this format carry no manifest digest (exported before manifests were sealed).
+UNSEALED_FORMATS = ("urbanvla_jax.bundle/1",)
 MANIFEST = "bundle.json"
+# The manifest's field holding the sha256 of its other fields (``manifest_sha256``).
+MANIFEST_DIGEST = "bundle_sha256"
 PARAMS = "params.safetensors"
 TOKENIZER = "tokenizer.json"
 EXAMPLE = "example.npz"
@@ -77,18 +83,44 @@ def current_platform() -> str:
     return device.platform
 
 
+def manifest_sha256(manifest: dict) -> str:
+    """Hex sha256 of every field of ``manifest`` but ``MANIFEST_DIGEST``, as canonical JSON (keys
+    sorted, no whitespace): what ``export`` writes as ``MANIFEST_DIGEST``. It covers the files too,
+    through their sha256 in ``files``."""
+    fields = {k: v for k, v in manifest.items() if k != MANIFEST_DIGEST}
+    return hashlib.sha256(json.dumps(fields, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
 def read_manifest(root: Path) -> dict:
+    """The manifest of the bundle at ``root``, after checking its format and that its fields are
+    those written at export (``MANIFEST_DIGEST``): before any of them is used.
+
+    A bundle of an ``UNSEALED_FORMATS`` format (exported before manifests were sealed) is refused
+    with the command that exports it again rather than loaded unverified: a bundle is rebuilt from
+    its run by that one command, while a loader that accepted a manifest without a digest would
+    accept any edited manifest whose digest was deleted, which is what the digest is there to
+    prevent."""
     path = root / MANIFEST
     if not path.is_file():
         raise BundleError(f"bundle {root}: no {MANIFEST} (not an exported policy bundle)")
     try:
         manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise BundleError(f"bundle {root}: {MANIFEST} is not valid JSON ({e})") from None
-    if not isinstance(manifest, dict) or manifest.get("format") != BUNDLE_FORMAT:
-        raise BundleError(f"bundle {root}: {MANIFEST} format is "
-                          f"{manifest.get('format') if isinstance(manifest, dict) else None!r}, "
-                          f"expected {BUNDLE_FORMAT!r}")
+    found = manifest.get("format") if isinstance(manifest, dict) else None
+    if found in UNSEALED_FORMATS:
+        source = manifest.get("source")
+        run = source.get("workdir") if isinstance(source, dict) and source.get("workdir") else "RUN"
+        raise BundleError(f"bundle {root}: format {found!r} (exported before bundle manifests were sealed); "
+                          f"expected {BUNDLE_FORMAT!r}: export it again, python -m urbanvla_jax.export "
+                          f"--workdir {run} --out NEW_DIR")
+    if found != BUNDLE_FORMAT:
+        raise BundleError(f"bundle {root}: {MANIFEST} format is {found!r}, expected {BUNDLE_FORMAT!r}")
+    sealed = manifest.get(MANIFEST_DIGEST)
+    if not isinstance(sealed, str) or sealed != manifest_sha256(manifest):
+        problem = f"has no {MANIFEST_DIGEST}" if sealed is None else f"does not match its {MANIFEST_DIGEST}"
+        raise BundleError(f"bundle {root}: {MANIFEST} {problem}: the manifest was changed after export "
+                          "(expected the fields python -m urbanvla_jax.export wrote); export the bundle again")
     return manifest
 
 
@@ -278,11 +310,13 @@ class BundlePolicy(RuntimePolicy):
 
 def describe(root: Path, manifest: dict) -> dict:
     """What the bundle at ``root`` is (``RuntimePolicy.source``): ``{"kind": "bundle", "path",
-    "bundle_sha256"`` (of its manifest, which lists the sha256 of every other file), ``"step",
-    "run"}`` (the source run and step its manifest records, else None)."""
+    "bundle_sha256"`` and ``"sha256"`` (both the manifest's verified digest, ``manifest_sha256``:
+    of its fields, which list the sha256 of every other file), ``"step", "run"}`` (the source run
+    and step its manifest records, else None)."""
     source = manifest.get("source")
     source = source if isinstance(source, dict) else {}
-    return {"kind": "bundle", "path": str(root), "bundle_sha256": sha256(root / MANIFEST),
+    digest = manifest[MANIFEST_DIGEST]
+    return {"kind": "bundle", "path": str(root), "bundle_sha256": digest, "sha256": digest,
             "step": source.get("step"), "run": source.get("workdir")}
 
 

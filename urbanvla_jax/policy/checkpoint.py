@@ -22,7 +22,8 @@ from urbanvla_jax.parallel import mesh as mesh_lib
 from urbanvla_jax.policy import transforms
 from urbanvla_jax.policy.runtime import RuntimePolicy
 from urbanvla_jax.policy.transforms import InputSpec
-from urbanvla_jax.runs.checkpointer import Checkpointer
+from urbanvla_jax.pytree import content_sha256
+from urbanvla_jax.runs.checkpointer import Checkpointer, DamagedCheckpoint
 from urbanvla_jax.text.tokenizer import Tokenizer
 
 RECORD_FORMAT = "urbanvla_jax.policy/1"
@@ -72,9 +73,25 @@ class PolicyRecord:
 
     @classmethod
     def from_json(cls, data: dict) -> PolicyRecord:
-        if data.get("format") != RECORD_FORMAT:
-            raise ValueError(f"policy record: expected format {RECORD_FORMAT!r}, got {data.get('format')!r}")
-        return cls(UrbanVLAConfig.from_dict(data["model"]), InputSpec.from_dict(data["inputs"]), data["tokenizer"])
+        """Inverse of ``to_json``; a ``ValueError`` naming the field that is missing or not of the
+        form ``to_json`` writes."""
+        if not isinstance(data, dict) or data.get("format") != RECORD_FORMAT:
+            found = data.get("format") if isinstance(data, dict) else type(data).__name__
+            raise ValueError(f"policy record: expected format {RECORD_FORMAT!r}, got {found!r}")
+        missing = [k for k in ("model", "inputs", "tokenizer") if k not in data]
+        if missing:
+            raise ValueError(f"policy record: missing {missing} (a record saved with a checkpoint has them)")
+        if not isinstance(data["tokenizer"], str):
+            raise ValueError(f"policy record: tokenizer: expected the tokenizer.json text, got "
+                             f"{type(data['tokenizer']).__name__}")
+        fields = {}
+        for name, kind in (("model", UrbanVLAConfig), ("inputs", InputSpec)):
+            try:
+                fields[name] = kind.from_dict(data[name])
+            except (KeyError, TypeError) as e:
+                raise ValueError(f"policy record: {name}: not of the form {kind.__name__}.to_dict writes "
+                                 f"({type(e).__name__}: {e})") from None
+        return cls(fields["model"], fields["inputs"], data["tokenizer"])
 
 
 def make_act(model: UrbanVLAConfig):
@@ -108,7 +125,10 @@ def _newest_record(checkpointer: Checkpointer, field: str) -> tuple[PolicyRecord
     except ValueError as e:
         raise ValueError(f"{field}: {e} (runs trained before policies were saved with their "
                          "checkpoints have none; retrain)") from None
-    return PolicyRecord.from_json(record_json), step
+    try:
+        return PolicyRecord.from_json(record_json), step
+    except ValueError as e:
+        raise ValueError(f"{field} {checkpointer.workdir}: checkpoint {step}: {e}") from None
 
 
 def read_record(workdir: str | Path, *, field: str = "workdir") -> tuple[PolicyRecord, int]:
@@ -127,7 +147,12 @@ def restore(workdir: str | Path, mesh=None, *, field: str = "workdir") -> tuple[
     try:
         record, step = _newest_record(checkpointer, field)
         mesh = mesh or mesh_lib.make_mesh({"data": 1}, jax.devices()[:1])
-        params = checkpointer.restore_item(step, "params", abstract_params(record.model, mesh))
+        try:
+            params = checkpointer.restore_item(step, "params", abstract_params(record.model, mesh))
+        except DamagedCheckpoint as e:
+            raise DamagedCheckpoint(f"{field} {checkpointer.workdir}: checkpoint {step} is damaged: {e}; a policy "
+                                    "loads from a checkpoint whose files match its digest only: restore the run's "
+                                    "files from a copy, or train again") from None
     finally:
         checkpointer.close()
     return record, params, step
@@ -145,7 +170,10 @@ class CheckpointPolicy(RuntimePolicy):
 
 def load_policy(workdir: str | Path) -> CheckpointPolicy:
     """The policy of the newest checkpoint of training run ``workdir`` (SFT or RFT); its
-    ``source`` is ``{"kind": "checkpoint", "run": workdir, "step": the restored step}``."""
+    ``source`` is ``{"kind": "checkpoint", "run": workdir, "step": the restored step, "sha256": the
+    params' content digest (``pytree.content_sha256``)}``: the model's identity, whatever folder
+    or step names it."""
     record, params, step = restore(workdir)
-    return CheckpointPolicy(record, params, source={"kind": "checkpoint", "run": str(workdir), "step": int(step)})
+    return CheckpointPolicy(record, params, source={"kind": "checkpoint", "run": str(workdir), "step": int(step),
+                                                    "sha256": content_sha256(params)})
 

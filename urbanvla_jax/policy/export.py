@@ -3,10 +3,10 @@
 ``export_bundle`` serializes the stateless act ``(params, inputs) -> trajectory`` of a
 ``PolicyRecord`` for a fixed batch and compute dtype, for each requested platform (lowering
 needs no device of that platform), and writes it with the params (safetensors), the tokenizer,
-an example observation with the act's trajectory for it, and a manifest of checksums. The
-bundle is assembled in a sibling directory and renamed into place, so ``out`` is either the
-whole bundle or untouched. ``lower`` does the same on abstract params only (shapes, no
-weights): the dry run of a 7B export.
+an example observation with the act's trajectory for it, and a manifest of checksums, sealed by
+the sha256 of its own fields (``bundle.manifest_sha256``). The bundle is assembled in a sibling
+directory and renamed into place, so ``out`` is either the whole bundle or untouched. ``lower``
+does the same on abstract params only (shapes, no weights): the dry run of a 7B export.
 """
 from __future__ import annotations
 
@@ -44,6 +44,15 @@ def check_options(batch: int, dtype: str, platforms: Sequence[str]) -> None:
     unknown = [p for p in platforms if p not in PLATFORMS]
     if unknown or not platforms:
         raise ValueError(f"platforms: expected a non-empty list of {PLATFORMS}, got {list(platforms)}")
+
+
+def check_bundle_path(out: str | Path, *, field: str = "out") -> Path:
+    """``out`` resolved, when a bundle can be written there (a new path, or an empty directory);
+    else a ValueError naming ``field``."""
+    path = Path(out).expanduser().resolve()
+    if path.exists() and (not path.is_dir() or any(path.iterdir())):
+        raise ValueError(f"{field}: {path} exists and is not an empty directory; choose a new one")
+    return path
 
 
 def cast_record(record: PolicyRecord, dtype: str) -> PolicyRecord:
@@ -95,9 +104,7 @@ def export_bundle(out: str | Path, record: PolicyRecord, params, *, batch: int =
     if record.inputs.scene_features:
         raise ValueError("record: an oracle-perception policy (it reads the simulator's privileged scene) is not "
                          "exported; evaluate it with checkpoint:RUN in the simulator")
-    out = Path(out).expanduser().resolve()
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise ValueError(f"out: {out} exists and is not an empty directory; choose a new one")
+    out = check_bundle_path(out)
     record = cast_record(record, dtype)
     params = cast_params(params, dtype)
     exported = lower(record, params, batch=batch, platforms=platforms)
@@ -129,6 +136,8 @@ def export_bundle(out: str | Path, record: PolicyRecord, params, *, batch: int =
             "source": source or {},
             "files": {f.name: bundle_lib.sha256(f) for f in sorted(staging.iterdir())},
         }
+        manifest = json.loads(json.dumps(manifest))                 # sealed as it will be read back
+        manifest[bundle_lib.MANIFEST_DIGEST] = bundle_lib.manifest_sha256(manifest)
         (staging / bundle_lib.MANIFEST).write_text(json.dumps(manifest, indent=1))
         os.chmod(staging, 0o777 & ~umask())
         if out.exists():

@@ -2,9 +2,9 @@
 
 * ``check_workdir``: a new run refuses a folder that holds anything but a run of this project
   (a ``run.json`` marker, or the ``checkpoints/`` of an older run), before anything is written.
-* ``RunLock``: ``<workdir>/run.lock`` holds the pid and host of the live trainer; a second
-  trainer on the same workdir is refused, naming the holder; a lock whose process is gone (same
-  host, pid not alive) is stale and taken over.
+* ``RunLock``: ``<workdir>/run.lock`` holds the pid, host and start time of the live trainer
+  (``folder_lock.FolderLock``); a second trainer on the same workdir is refused, naming the
+  holder; a lock whose process is gone (same host, pid not alive) is stale and taken over.
 * ``config_changes``: resuming compares the stored config with the new one; only the keys of
   ``RESUMABLE`` (how long to train, how often to log and checkpoint, the skipped steps tolerated,
   the evaluation, the input workers) may differ, anything else is refused with each difference named.
@@ -12,10 +12,10 @@
 from __future__ import annotations
 
 import json
-import os
-import socket
 import time
 from pathlib import Path
+
+from urbanvla_jax.folder_lock import FolderLock
 
 MARKER = "run.json"
 LOCK = "run.lock"
@@ -47,60 +47,11 @@ def mark(workdir: Path) -> None:
         path.write_text(json.dumps({"project": PROJECT, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")}))
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-class RunLock:
-    """Exclusive ownership of a workdir by this process (a context manager)."""
+class RunLock(FolderLock):
+    """Exclusive ownership of a workdir by this process (a context manager): ``<workdir>/run.lock``."""
 
     def __init__(self, workdir: Path):
-        self.path = Path(workdir) / LOCK
-        self.held = False
-
-    def acquire(self) -> None:
-        me = {"pid": os.getpid(), "host": socket.gethostname(), "since": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-        for _ in range(2):
-            try:
-                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-            except FileExistsError:
-                holder = self._holder()
-                if holder is not None and not (holder.get("host") == me["host"] and not _alive(int(holder.get("pid", -1)))):
-                    raise ValueError(
-                        f"workdir: {self.path.parent} is in use by pid {holder.get('pid')} on host "
-                        f"{holder.get('host')} since {holder.get('since')} (lock {self.path}); wait for it "
-                        "to finish or stop it; delete the lock only if that process is gone") from None
-                self.path.unlink(missing_ok=True)          # stale: its process is gone
-                continue
-            with os.fdopen(fd, "w") as f:
-                json.dump(me, f)
-            self.held = True
-            return
-        raise ValueError(f"workdir: could not take the lock {self.path}")
-
-    def _holder(self) -> dict | None:
-        try:
-            return json.loads(self.path.read_text())
-        except (OSError, json.JSONDecodeError):
-            return None                                    # half-written or vanished: stale
-
-    def release(self) -> None:
-        if self.held:
-            self.path.unlink(missing_ok=True)
-            self.held = False
-
-    def __enter__(self) -> "RunLock":
-        self.acquire()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.release()
+        super().__init__(workdir, LOCK, "workdir")
 
 
 def _flat(tree, prefix: str = "") -> dict:

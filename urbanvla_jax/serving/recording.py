@@ -15,6 +15,20 @@ interrupted, or, for a process that was killed, at the next recording into the s
 (what was still queued in memory is lost with the process). Takeover and stop steps hold zeros
 as their action and target (what the operator drove is not known to the loop); the training
 pipeline skips the takeovers, and in SFT the stops (``data.pipeline.NavigationSampler.unlabelled``).
+
+What the recorder does so that nothing destroys a recording:
+
+* one live recorder per folder: ``LOCK`` holds its pid, host and start time, taken before the
+  folder is touched (``folder_lock.FolderLock``); a second is refused naming the holder, and a
+  lock whose process is gone (same host) is taken over;
+* it writes only into a new or empty folder or one of earlier drives (``RIG``): an existing file,
+  another dataset, or a folder it cannot write is refused before anything is written;
+* a killed drive's episode is recovered with every step that validates, in order, at its
+  recorded times; what was dropped, and the steps kept without their extras, are warned of and
+  named in the episode's meta (``recovery``), which also keeps the meta its drive began with and
+  ends ``data.episodes.RECOVERED_END``;
+* an episode that fails its checks (a flipped bit) is moved whole to ``damaged/`` (warned of and
+  listed in the manifest's ``damaged``), and the manifest is rebuilt over the episodes that read.
 """
 from __future__ import annotations
 
@@ -29,6 +43,7 @@ import numpy as np
 
 from urbanvla_jax import geometry
 from urbanvla_jax.data import episodes as E
+from urbanvla_jax.folder_lock import FolderLock
 from urbanvla_jax.serving.sensors import Reading
 
 CAMERA_NAMES = ("front", "left", "right", "rear")
@@ -47,7 +62,10 @@ class Decision:
     command executed, or None; stop: why the robot was stopped instead, or None;
     round_trip_ms: the server's reply time, when asked;
     server_timings_ms: its stages; late: a reply discarded for coming after one decision from
-    capture; takeover: the operator had taken over; missed_ticks: ticks skipped before it.
+    capture; takeover: the operator had taken over; missed_ticks: ticks skipped before it;
+    model_sha256: the content digest of the model that answered; connection: the client's
+    connection it answered on (a new one starts an empty camera history on the server);
+    history_restarted: the server restarted the camera history at this request.
     """
     index: int
     time_s: float
@@ -58,12 +76,16 @@ class Decision:
     late: bool = False
     takeover: bool = False
     missed_ticks: int = 0
+    model_sha256: str | None = None
+    connection: int | None = None
+    history_restarted: bool = False
 
     def extras(self) -> dict:
         """The JSON the recording keeps of it beside the step."""
         return {"decision": self.index, "decided_s": self.time_s, "stop": self.stop,
                 "round_trip_ms": self.round_trip_ms, "server_timings_ms": self.server_timings_ms, "late": self.late,
-                "takeover": self.takeover, "missed_ticks": self.missed_ticks}
+                "takeover": self.takeover, "missed_ticks": self.missed_ticks, "model_sha256": self.model_sha256,
+                "connection": self.connection, "history_restarted": self.history_restarted}
 
 
 def dataset_info(*, image_shapes: Sequence[tuple[int, int]], azimuths: Sequence[float], hfov_deg: Sequence[float],
@@ -81,6 +103,21 @@ def dataset_info(*, image_shapes: Sequence[tuple[int, int]], azimuths: Sequence[
 
 RIG = "recording.json"            # the dataset info of the first drive into a folder, kept from its start
 RIG_FIELDS = ("source", "cameras", "decision_dt_s", "num_waypoints", "image_codec")
+LOCK = "record.lock"              # pid, host and start time of the recorder writing into a folder
+
+
+def check_folder(root: str) -> None:
+    """ValueError, before anything is written, when ``root`` is an existing file, or a folder that
+    is not empty and holds no drive recording (``RIG``, or the ``LOCK`` of a recorder that did not
+    get as far as writing it)."""
+    if os.path.exists(root) and not os.path.isdir(root):
+        raise ValueError(f"--record: {root} is a file; expected a folder for the recording (new, empty, or "
+                         "one of earlier drives)")
+    found = sorted(os.listdir(root)) if os.path.isdir(root) else []
+    if found and RIG not in found and LOCK not in found:
+        raise ValueError(f"--record: {root} is not empty and holds no drive recording (no {RIG}; found "
+                         f"{found[:5]}); expected a new or empty folder, or one of earlier drives: record "
+                         "into another folder")
 
 
 def _check_rig(root: str, info: E.DatasetInfo) -> None:
@@ -88,7 +125,6 @@ def _check_rig(root: str, info: E.DatasetInfo) -> None:
     (``RIG``, written when the first drive into it starts, so a killed one counts too)."""
     path = os.path.join(root, RIG)
     if not os.path.exists(path):
-        os.makedirs(root, exist_ok=True)
         E.atomic_write_json(path, info.to_json())
         return
     earlier = E.DatasetInfo.from_json(E.load_json(path, "recording info"))
@@ -112,15 +148,26 @@ class Recorder:
     than stall the loop. ``end`` and ``close`` return once everything before them is on disk; a
     write that fails is raised by the next call, and ``close`` rebuilds the manifest of what was
     committed first. A decision without frames, or without a usable pose (no fix, an unknown
-    heading, and no true pose), is not recorded (``unrecorded_steps``)."""
+    heading, and no true pose), is not recorded (``unrecorded_steps``).
+
+    The folder is checked (``check_folder``) and locked (``LOCK``) before anything in it is
+    touched, and stays locked until ``close``; then the rig is checked and the episodes of a
+    killed recorder are recovered (``recovered``: their indices)."""
 
     def __init__(self, root: str, info: E.DatasetInfo, *, corridor_m: float = 5.0, max_queued: int = 16):
-        _check_rig(root, info)
+        check_folder(root)
+        self.lock = FolderLock(root, LOCK, "--record")
+        self.lock.acquire()
+        try:
+            _check_rig(root, info)
+            self.writer = E.DatasetWriter(root, info)
+            self.recovered = self.writer.recover_partial()
+            if self.recovered:
+                self.writer.invalidate()
+        except BaseException:
+            self.lock.release()
+            raise
         self.info, self.corridor_m = info, corridor_m
-        self.writer = E.DatasetWriter(root, info)
-        self.recovered = self.writer.recover_partial()
-        if self.recovered:
-            self.writer.invalidate()
         self._stream: E.EpisodeStream | None = None
         self._pending: tuple | None = None
         self._counts = {"dropped_steps": 0, "unrecorded_steps": 0}
@@ -230,11 +277,16 @@ class Recorder:
         self._stream = None
 
     def close(self) -> dict | None:
-        """Waits for the writes, stops the writing thread and rebuilds the dataset's manifest over
-        every committed episode (None when there is none); then raises a write that failed."""
-        self._jobs.join()
-        self._jobs.put(None)
-        self._worker.join()
-        manifest = self.writer.finalize() if self.writer.committed_episodes() else None
+        """Waits for the writes, stops the writing thread, rebuilds the dataset's manifest over
+        every committed episode that reads whole (None when there is none; one that does not is
+        set aside, named in a warning and in the manifest's ``damaged``) and releases the
+        folder; then raises a write that failed."""
+        try:
+            self._jobs.join()
+            self._jobs.put(None)
+            self._worker.join()
+            manifest = self.writer.finalize(set_aside_damaged=True) if self.writer.committed_episodes() else None
+        finally:
+            self.lock.release()
         self._raise_failure()
         return manifest

@@ -36,7 +36,6 @@ import contextlib
 import dataclasses
 import json
 import math
-import os
 import signal
 import sys
 import threading
@@ -150,7 +149,8 @@ class Operator:
         if self.driver is not None:
             self.driver.contact_marks.add(len(self.driver.decisions))
         else:
-            os.write(sys.stderr.fileno(), b"deploy: SIGUSR1 (a contact) came outside a drive: nothing to mark\n")
+            with contextlib.suppress(OSError, RuntimeError, ValueError):     # a signal may interrupt a write
+                print("deploy: SIGUSR1 (a contact) came outside a drive: nothing to mark", file=sys.stderr)
 
 
 def served_model(metadata: dict) -> dict:

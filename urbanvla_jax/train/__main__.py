@@ -26,28 +26,31 @@ from pathlib import Path
 
 import jax
 
+from urbanvla_jax import cli
 from urbanvla_jax.parallel.distributed import maybe_initialize
 from urbanvla_jax.runs.checkpointer import RESTART_FLAG
 from urbanvla_jax.train import config as config_lib
 from urbanvla_jax.train import loop
 
 COMPILATION_CACHE = "~/.cache/urbanvla_jax/jax_compilation"
+PROG = "python -m urbanvla_jax.train"
 
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python -m urbanvla_jax.train",
+        prog=PROG,
         description="Train UrbanVLA (SFT / RFT) from an ml_collections config.",
         epilog="Override any config field with --config.<dotted.key>=<value>.",
     )
     parser.add_argument("--config", required=True, help="path/to/config.py[:arg]; a bare name resolves in configs/")
     parser.add_argument("--workdir", default=None, help="run directory (default runs/<config.name>)")
     parser.add_argument("--dry-run", action="store_true", help="abstract build only: sizes and per-device memory")
-    parser.add_argument("--devices", type=int, default=None,
+    parser.add_argument("--devices", type=cli.positive_int, default=None,
                         help="device count assumed by --dry-run (default: available)")
     parser.add_argument("--accelerator", default=None, help="with --dry-run: estimate the step on --devices chips of "
                         "this kind (v4, v5e, v5p, v6e, a100, h100, h200)")
-    parser.add_argument("--mfu", type=float, default=0.4, help="with --accelerator: model FLOP utilisation assumed")
+    parser.add_argument("--mfu", type=cli.positive_fraction, default=0.4,
+                        help="with --accelerator: model FLOP utilisation assumed, in (0, 1]")
     parser.add_argument("--no-progress", action="store_true",
                         help="no progress bars (training, dataset collection, evaluation)")
     parser.add_argument(RESTART_FLAG, action="store_true",
@@ -57,6 +60,12 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The exit status of the module's docstring; a workdir, dataset or pretrained weights that
+    cannot be used, or a run that failed, is one line naming it (``cli.run``)."""
+    return cli.run(_train, argv, prog=PROG, errors=(loop.SkippedStepsError,))
+
+
+def _train(argv: list[str] | None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser = _parser()
     try:
