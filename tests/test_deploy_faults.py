@@ -254,7 +254,7 @@ def test_non_finite_or_out_of_range_numbers_are_refused_before_connecting(option
         robot.main(["--server", "ws://127.0.0.1:9", "--robot", "sim", option, value])
     assert exited.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()[-1]
-    assert err.startswith(f"python -m urbanvla_jax.deploy: error: {option}: expected a finite number")
+    assert err.startswith(f"python -m urbanvla_jax.deploy: error: argument {option}: expected a finite number")
 
 
 def test_a_command_without_a_finite_expiry_stops_the_actuator_and_never_runs():

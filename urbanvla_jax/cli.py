@@ -13,7 +13,7 @@ pass as they are. With ``URBANVLA_TRACEBACK=1`` in the environment the error is 
 traceback and all (for developers).
 
 The ``type=`` helpers (``finite_float``, ``positive_float``, ``non_negative_float``,
-``positive_fraction``, ``positive_int``, ``non_negative_int``) refuse nan, inf and numbers out
+``positive_fraction``, ``positive_int``, ``non_negative_int``, ``port``) refuse nan, inf and numbers out
 of range while the arguments are parsed. This module imports the standard library alone, so any
 command's parser can use it before jax is imported.
 """
@@ -108,3 +108,8 @@ def positive_int(text: str) -> int:
 def non_negative_int(text: str) -> int:
     """An integer >= 0."""
     return _number(text, int, "an integer >= 0", lambda v: v >= 0)
+
+
+def port(text: str) -> int:
+    """A TCP port: an integer in [0, 65535] (0: any free one)."""
+    return _number(text, int, "a TCP port in [0, 65535]", lambda v: 0 <= v <= 65535)

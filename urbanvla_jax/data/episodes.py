@@ -283,6 +283,10 @@ class DatasetInfo:
             raise ValueError(f"image_codec: expected one of {IMAGE_CODECS}, got {self.image_codec!r}")
         if not self.cameras:
             raise ValueError("cameras: expected at least one camera, got none")
+        if not (math.isfinite(self.decision_dt_s) and self.decision_dt_s > 0):
+            raise ValueError(f"decision_dt_s: expected a finite number of seconds > 0, got {self.decision_dt_s}")
+        if self.num_waypoints < 1:
+            raise ValueError(f"num_waypoints: expected a whole number >= 1, got {self.num_waypoints}")
         if set(self.reward_weights) != set(DEFAULT_REWARD_WEIGHTS):
             raise ValueError(f"reward_weights: expected keys {sorted(DEFAULT_REWARD_WEIGHTS)}, "
                              f"got {sorted(self.reward_weights)}")
@@ -294,12 +298,27 @@ class DatasetInfo:
                 "reward_weights": dict(self.reward_weights), "attributes": dict(self.attributes)}
 
     @classmethod
-    def from_json(cls, d: Mapping) -> "DatasetInfo":
-        return cls(source=d["source"], split=d["split"], task=d.get("task", ""),
-                   cameras=tuple(CameraInfo.from_json(c) for c in d["cameras"]),
-                   decision_dt_s=float(d["decision_dt_s"]), num_waypoints=int(d["num_waypoints"]),
-                   image_codec=d["image_codec"], reward_weights=dict(d["reward_weights"]),
-                   attributes=dict(d.get("attributes", {})))
+    def from_json(cls, d: Mapping, where: str = "dataset info") -> "DatasetInfo":
+        """The info a manifest (or ``recording.json``) holds; a field that is missing or not of
+        its kind is a ``ValueError`` naming ``where`` and the field."""
+        def read(key, convert, *default):
+            if key not in d and not default:
+                raise ValueError(f"{where}: field {key!r} is missing")
+            try:
+                return convert(d.get(key, *default))
+            except (TypeError, ValueError) as e:
+                raise ValueError(f"{where}: {key}: {e}") from None
+
+        fields = dict(source=read("source", str), split=read("split", str), task=read("task", str, ""),
+                      cameras=read("cameras", lambda cs: tuple(CameraInfo.from_json(c) for c in cs)),
+                      decision_dt_s=read("decision_dt_s", float), num_waypoints=read("num_waypoints", int),
+                      image_codec=read("image_codec", str),
+                      reward_weights=read("reward_weights", lambda w: {str(k): float(v) for k, v in dict(w).items()}),
+                      attributes=read("attributes", dict, {}))
+        try:
+            return cls(**fields)
+        except ValueError as e:
+            raise ValueError(f"{where}: {e}") from None
 
 
 def _as_created(path: str) -> None:
@@ -796,7 +815,7 @@ class Dataset:
         if manifest is None:
             manifest = _load_manifest(self.root)
         self.manifest = manifest
-        self.info = DatasetInfo.from_json(manifest)
+        self.info = DatasetInfo.from_json(manifest, f"dataset {self.root}: manifest")
         self.episodes = manifest["episodes"]
         if routes is None:
             routes = load_json(os.path.join(self.root, manifest["routes_file"]), "routes file")

@@ -127,7 +127,7 @@ def _check_rig(root: str, info: E.DatasetInfo) -> None:
     if not os.path.exists(path):
         E.atomic_write_json(path, info.to_json())
         return
-    earlier = E.DatasetInfo.from_json(E.load_json(path, "recording info"))
+    earlier = E.DatasetInfo.from_json(E.load_json(path, "recording info"), path)
     for field in RIG_FIELDS:
         if getattr(earlier, field) != getattr(info, field):
             raise ValueError(f"--record {root}: holds a recording whose {field} is {getattr(earlier, field)}, "

@@ -41,8 +41,19 @@ def episode_of(dataset: E.Dataset, episode: int) -> tuple[list[E.StepRecord], np
     """(steps, the route (M, 2) world metres, the episode's meta) of a recorded episode."""
     if not 0 <= episode < dataset.num_episodes:
         raise ValueError(f"--episode: expected 0..{dataset.num_episodes - 1}, got {episode}")
+    meta = dataset.episodes[episode].get("meta")
+    if not isinstance(meta, dict):
+        raise ValueError(f"{dataset.root}: episode {episode} has no meta (expected the recording's map of what "
+                         f"the drive was)")
     steps = list(dataset.iter_episode(episode))
-    return steps, dataset.route(steps[0].nav_route_id), dataset.episodes[episode]["meta"]
+    return steps, dataset.route(steps[0].nav_route_id), meta
+
+
+def step_extras(meta: dict) -> list[dict]:
+    """The per-step records of a recorded episode's ``meta`` (``recording.Decision.extras``): a
+    record that is not a map (a damaged or edited recording) counts as none."""
+    extras = meta.get(E.STEP_EXTRAS)
+    return [e if isinstance(e, dict) else {} for e in extras] if isinstance(extras, list) else []
 
 
 def observation(step: E.StepRecord, route: np.ndarray, turns: list | None) -> dict:
@@ -164,12 +175,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
         parser.error(f"--policy: expected bundle:DIR, checkpoint:RUN or remote:URL, got {args.policy!r}")
     if not (args.video or args.policy):
         parser.error("nothing to do: give --video and / or --policy")
-    try:
-        dataset = E.open_dataset(args.drive)
-        steps, route, meta = episode_of(dataset, args.episode)
-    except (E.DatasetError, ValueError) as e:
-        parser.error(str(e))
-    extras = meta.get(E.STEP_EXTRAS, [])
+    dataset = E.open_dataset(args.drive)
+    steps, route, meta = episode_of(dataset, args.episode)
+    extras = step_extras(meta)
     summary = {"drive": os.path.abspath(args.drive), "episode": args.episode, "decisions": len(steps),
                "end": meta.get("end"), "truncated": meta.get("truncated"),
                "stops": sum(1 for e in extras if e.get("stop")),

@@ -46,6 +46,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from urbanvla_jax import cli
 from urbanvla_jax.data import episodes as E
 from urbanvla_jax.policy.transforms import resize_images, turn_rows
 from urbanvla_jax.route import geo
@@ -674,26 +675,27 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--actuator-option", action="append", default=[], metavar="KEY=VALUE",
                    help="keyword argument of the actuator (repeatable)")
     p.add_argument("--gnss", default="", help="NMEA serial device or log file")
-    p.add_argument("--heading", type=float, default=None,
+    p.add_argument("--heading", type=cli.finite_float, default=None,
                    help="the robot's heading at the start, degrees clockwise from north (until the GNSS gives one)")
     p.add_argument("--route", default="", help="GPX or GeoJSON route (WGS-84)")
     p.add_argument("--origin", default="", help="LAT,LON[,ALT] of the ENU frame (default: the route's start)")
-    p.add_argument("--rate-hz", type=float, default=2.0)
-    p.add_argument("--command-margin-s", type=float, default=0.25,
+    p.add_argument("--rate-hz", type=cli.positive_float, default=2.0)
+    p.add_argument("--command-margin-s", type=cli.non_negative_float, default=0.25,
                    help="a command expires one decision plus this many seconds after it is sent")
-    p.add_argument("--max-step-m", type=float, default=env_lib.EnvConfig().max_step_m,
+    p.add_argument("--max-step-m", type=cli.positive_float, default=env_lib.EnvConfig().max_step_m,
                    help="the next decision's motion (to waypoint 1) is cut to this arc length, metres")
-    p.add_argument("--max-backward-m", type=float, default=safety.TrajectoryLimits.max_backward_m,
+    p.add_argument("--max-backward-m", type=cli.non_negative_float, default=safety.TrajectoryLimits.max_backward_m,
                    help="refuse a trajectory with a waypoint further behind the robot than this, metres")
-    p.add_argument("--max-reach-m", type=float, default=safety.TrajectoryLimits.max_reach_m,
+    p.add_argument("--max-reach-m", type=cli.positive_float, default=safety.TrajectoryLimits.max_reach_m,
                    help="refuse a trajectory with a waypoint further away (|x| or |y|) than this, metres")
-    p.add_argument("--max-reverse-m", type=float, default=safety.MAX_REVERSE_M,
+    p.add_argument("--max-reverse-m", type=cli.non_negative_float, default=safety.MAX_REVERSE_M,
                    help="most metres the commands of one drive may back the robot up, in all; past it a command "
                         "that backs up is refused (a stop)")
-    p.add_argument("--max-heading-age-s", type=float, default=None,
+    p.add_argument("--max-heading-age-s", type=cli.positive_float, default=None,
                    help="oldest heading driven on, seconds (default: one decision): an HDT sentence, the course of "
                         "a fix moving at 0.3 m/s or more, or --heading from the drive's start")
-    p.add_argument("--max-decisions", type=int, default=0, help="stop after this many decisions (0: none)")
+    p.add_argument("--max-decisions", type=cli.non_negative_int, default=0,
+                   help="stop after this many decisions (0: none)")
     p.add_argument("--dry-run", action="store_true", help="print the commands, execute none")
     p.add_argument("--record", default="", help="write the drive as a teleop episode dataset here")
     p.add_argument("--record-codec", default=None, choices=E.IMAGE_CODECS,
@@ -704,33 +706,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--task", default="pointnav", choices=env_lib.TASKS)
     p.add_argument("--split", default="test", choices=env_lib.SPLITS)
     p.add_argument("--route-noise", default="app", choices=env_lib.ROUTE_NOISES)
-    p.add_argument("--seed", type=int, default=10_000)
-    p.add_argument("--episodes", type=int, default=1)
-    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--seed", type=cli.non_negative_int, default=10_000)
+    p.add_argument("--episodes", type=cli.positive_int, default=1)
+    p.add_argument("--image-size", type=cli.positive_int, default=64)
     return p
-
-
-POSITIVE = ("rate_hz", "max_step_m", "max_reach_m", "image_size", "episodes")
-NON_NEGATIVE = ("command_margin_s", "max_backward_m", "max_reverse_m", "max_decisions")
-
-
-def argument_problem(args) -> str | None:
-    """What is wrong with ``deploy``'s numbers (each finite, of its sign) and their
-    combinations, naming the option; None when nothing is."""
-    def option(name):
-        return "--" + name.replace("_", "-")
-    for name in POSITIVE + NON_NEGATIVE:
-        value = getattr(args, name)
-        if not math.isfinite(value) or not (value > 0 if name in POSITIVE else value >= 0):
-            return f"{option(name)}: expected a finite number {'> 0' if name in POSITIVE else '>= 0'}, got {value}"
-    if args.max_heading_age_s is not None and not (math.isfinite(args.max_heading_age_s)
-                                                   and args.max_heading_age_s > 0):
-        return f"--max-heading-age-s: expected a finite number of seconds > 0, got {args.max_heading_age_s}"
-    if args.heading is not None and not math.isfinite(args.heading):
-        return f"--heading: expected finite degrees clockwise from north, got {args.heading}"
-    if args.dry_run and not args.max_decisions:
-        return "--dry-run: needs --max-decisions (nothing moves, so no episode ends by itself)"
-    return None
 
 
 def main(argv: Sequence[str] | None = None) -> list[dict]:
@@ -739,9 +718,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     recording committed."""
     p = parser()
     args = p.parse_args(argv)
-    problem = argument_problem(args)
-    if problem is not None:
-        p.error(problem)
+    if args.dry_run and not args.max_decisions:
+        p.error("--dry-run: needs --max-decisions (nothing moves, so no episode ends by itself)")
     if args.robot == "cameras":
         try:
             actuators_lib.parse_options(args.actuator_option)

@@ -62,6 +62,7 @@ import numpy as np
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
+from urbanvla_jax import cli
 from urbanvla_jax.policy import registry, transforms
 from urbanvla_jax.policy.runtime import RuntimePolicy
 from urbanvla_jax.policy.transforms import CameraHistory
@@ -410,13 +411,13 @@ def main(argv: Sequence[str] | None = None) -> None:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policy", required=True, help="bundle:DIR | checkpoint:RUN")
     parser.add_argument("--host", default="127.0.0.1", help="interface to bind (default: localhost only)")
-    parser.add_argument("--port", type=int, default=8000)
+    parser.add_argument("--port", type=cli.port, default=8000, help="TCP port, 0 for any free one")
     parser.add_argument("--token-file", default=None, metavar="PATH",
                         help=f"file holding the token clients must send (default: ${TOKEN_ENV}, or none); "
                              "not the token itself: a command line is visible to every user in ps")
-    parser.add_argument("--max-batch", type=int, default=8)
-    parser.add_argument("--batch-wait-ms", type=float, default=5.0)
-    parser.add_argument("--max-message-mb", type=float, default=16.0)
+    parser.add_argument("--max-batch", type=cli.positive_int, default=8)
+    parser.add_argument("--batch-wait-ms", type=cli.non_negative_float, default=5.0)
+    parser.add_argument("--max-message-mb", type=cli.positive_float, default=16.0)
     parser.add_argument("--no-example-check", action="store_true",
                         help="load a bundle without running its example (see policy.bundle.load_bundle)")
     args = parser.parse_args(argv)
