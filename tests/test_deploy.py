@@ -510,7 +510,7 @@ def test_a_recorded_drive_replays_through_its_policy_and_as_a_video(served, sft_
     assert other["policy"]["max_waypoint_gap_m"] < 1e-4
     with pytest.raises(SystemExit):
         replay.main([str(root), "--policy", "expert"])                 # needs the simulator's privileged state
-    with pytest.raises(SystemExit):
+    with pytest.raises(ValueError, match=r"--episode: expected 0\.\.0, got 3"):   # one line from the command
         replay.main([str(root), "--episode", "3", "--video", str(tmp_path / "x.mp4")])
 
 

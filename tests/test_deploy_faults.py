@@ -13,6 +13,7 @@ import numpy as np
 import pynmea2
 import pytest
 from websockets.asyncio.server import serve
+from websockets.sync.client import connect as ws_connect
 
 from tests.test_deploy import ANYWHERE, ORIGIN, _gpx, _reading, _Recording, _SimRobots
 from urbanvla_jax.data import episodes as E
@@ -291,3 +292,23 @@ def test_deploy_through_the_server_answers_what_the_local_policy_computes_decisi
             local.reset(1)                                           # each episode starts a new history
         assert not restarted
         np.testing.assert_allclose(local(with_batch_axis(observation))[0], answered, atol=1e-5)
+
+
+# ----------------------------------------------------------------------------- the server's log
+
+def test_a_robot_that_leaves_mid_request_is_no_error_in_the_servers_log(served, caplog):
+    metadata = PolicyClient(served.url).connect()
+    observation = {"images": np.zeros((1, metadata["cameras"], *metadata["image_size"], 3), np.uint8),
+                   "gnss_pose": np.zeros((1, 3)), "nav_route": np.array([[[0.0, 0.0], [30.0, 0.0]]]),
+                   "nav_route_len": np.array([2], np.int32)}
+    with caplog.at_level("INFO"):
+        for request_id in range(3):
+            with ws_connect(served.url, compression=None) as websocket:
+                websocket.recv(timeout=10)                         # the metadata
+                websocket.send(wire.pack({"type": "infer", "id": request_id, "protocol": wire.PROTOCOL,
+                                          "observation": observation}))
+            # gone before the reply
+        time.sleep(0.5)
+        trajectory = PolicyClient(served.url, timeout_s=10).infer({k: v[0] for k, v in observation.items()})
+    assert np.isfinite(trajectory).all()
+    assert not [r for r in caplog.records if r.levelno >= 40], [r.getMessage() for r in caplog.records]

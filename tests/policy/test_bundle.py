@@ -14,12 +14,13 @@ from safetensors.numpy import load_file, save_file
 
 from urbanvla_jax import export as export_cli
 from urbanvla_jax.data.episodes import umask
-from urbanvla_jax.evaluation import closed_loop
+from urbanvla_jax.keys import OBSERVATION_KEYS
 from urbanvla_jax.policy import bundle as bundle_lib
 from urbanvla_jax.policy import checkpoint as policy_checkpoint
 from urbanvla_jax.policy import export, registry
 from urbanvla_jax.sim import env as env_lib
 from urbanvla_jax.sim import render as render_lib
+from urbanvla_jax.sim import rollout as rollout_lib
 from urbanvla_jax.train import config as config_lib
 from urbanvla_jax.train import recipe
 
@@ -320,19 +321,34 @@ def test_navfom7b_export_lowers_from_shapes_alone():
     assert report["input_shapes"]["images"] == ((1, 8, 4, 336, 336, 3), "uint8")
 
 
-def test_evaluate_drives_the_bundle_episode_for_episode_as_the_checkpoint(sft_run, bundle_dir):
+class _Seen:
+    """A policy that hands each observation to ``policy`` and keeps (observation, trajectory)."""
+
+    def __init__(self, policy):
+        self.policy, self.seen = policy, []
+
+    def reset(self, batch_size):
+        self.policy.reset(batch_size)
+
+    def __call__(self, observation):
+        trajectory = np.asarray(self.policy(observation))
+        self.seen.append(({k: np.asarray(getattr(observation, k)) for k in OBSERVATION_KEYS}, trajectory))
+        return trajectory
+
+
+def test_the_bundle_answers_what_the_checkpoint_computes_decision_by_decision(sft_run, bundle_dir):
+    # Decision by decision on the observations of a closed loop, not the ends of two closed loops
+    # (chaos amplifies the rounding of two compute paths).
     workdir, _, _ = sft_run
     env = env_lib.EnvConfig(task="pointnav", split="test", route_noise="app",
                             camera=render_lib.CameraConfig(height=64, width=64))
-    seeds = list(range(10, 15))
-    checkpoint_episodes, bundle_episodes = (
-        closed_loop.rollout(env, seeds, registry.make_policy(spec))
-        for spec in (f"checkpoint:{workdir}", f"bundle:{bundle_dir}"))
-    assert [e["seed"] for e in bundle_episodes] == seeds
-    for a, b in zip(checkpoint_episodes, bundle_episodes):
-        assert a["steps"] == b["steps"] and a["reached_goal"] == b["reached_goal"]
-        assert a["driven_length_m"] == pytest.approx(b["driven_length_m"], abs=1e-4)
-        assert a["route_completion"] == pytest.approx(b["route_completion"], abs=1e-6)
+    driving = _Seen(registry.make_policy(f"checkpoint:{workdir}"))
+    rollout_lib.run(env, [10, 11], driving, max_steps=10)
+    bundle = registry.make_policy(f"bundle:{bundle_dir}")
+    bundle.reset(2)
+    assert len(driving.seen) == 10
+    for observation, answered in driving.seen:
+        np.testing.assert_allclose(bundle(observation), answered, atol=1e-5)
 
 
 def test_a_bfloat16_bundle_drives_close_to_float32(sft_run, tmp_path, observation):
