@@ -26,10 +26,12 @@ import jax
 import numpy as np
 import pytest
 
+from urbanvla_jax.keys import OBSERVATION_KEYS
 from urbanvla_jax.parallel import mesh as mesh_lib
+from urbanvla_jax.policy import checkpoint as policy_checkpoint
 from urbanvla_jax.policy.transforms import InputSpec
 from urbanvla_jax.runs.checkpointer import Checkpointer
-from urbanvla_jax.serving import actuators
+from urbanvla_jax.serving import actuators, server
 from urbanvla_jax.train import config as config_lib
 from urbanvla_jax.train import loop, sft
 
@@ -54,6 +56,31 @@ def sft_run(tmp_path_factory):
     config = config_lib.load_config("configs/sft.py:tiny")
     state = _save_run(workdir, config, sft.make_task(config, make_data=lambda: None), rng_seed=123)
     return workdir, config, state
+
+
+@pytest.fixture(scope="module")
+def served(sft_run):
+    """The tiny run's policy behind a real server on a free localhost port (batch 1)."""
+    thread = server.PolicyServer(policy_checkpoint.load_policy(sft_run[0]), name="checkpoint:tiny",
+                                 port=0, max_batch=1).start_in_thread()
+    yield thread
+    thread.stop()
+
+
+class ObservedPolicy:
+    """A policy that hands each observation to ``policy`` and keeps (observation fields,
+    trajectory) in ``seen``: what another compute path must answer decision by decision."""
+
+    def __init__(self, policy):
+        self.policy, self.seen = policy, []
+
+    def reset(self, batch_size):
+        self.policy.reset(batch_size)
+
+    def __call__(self, observation):
+        trajectory = np.asarray(self.policy(observation))
+        self.seen.append(({k: np.asarray(getattr(observation, k)) for k in OBSERVATION_KEYS}, trajectory))
+        return trajectory
 
 
 @pytest.fixture

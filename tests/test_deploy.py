@@ -15,10 +15,10 @@ import pymap3d
 import pynmea2
 import pytest
 
+from tests.conftest import ObservedPolicy
 from urbanvla_jax.data import episodes as E
 from urbanvla_jax.data import pipeline
 from urbanvla_jax.evaluation import closed_loop
-from urbanvla_jax.keys import OBSERVATION_KEYS
 from urbanvla_jax.policy import checkpoint as policy_checkpoint
 from urbanvla_jax.policy import registry
 from urbanvla_jax.pytree import content_sha256
@@ -35,14 +35,6 @@ ORIGIN = (48.1372, 11.5756, 520.0)          # a pavement in Munich
 ANYWHERE = ["--max-backward-m", "1000", "--max-reach-m", "1000", "--max-reverse-m", "1000"]
 UNCHECKED = robot.safety.TrajectoryLimits(max_backward_m=1000.0, max_reach_m=1000.0)
 ANY_MOTION = {"limits": UNCHECKED, "max_reverse_m": 1000.0}
-
-
-@pytest.fixture(scope="module")
-def served(sft_run):
-    thread = server.PolicyServer(policy_checkpoint.load_policy(sft_run[0]), name="checkpoint:tiny",
-                                port=0, max_batch=1).start_in_thread()
-    yield thread
-    thread.stop()
 
 
 def _reading(now, **changes):
@@ -124,21 +116,6 @@ def test_a_server_killed_mid_drive_stops_the_robot_within_a_decision_and_it_resu
     assert resumed is not None and actuator.events[-1][0] == "command"
 
 
-class _Answers:
-    """A policy that hands each observation to ``policy`` and keeps (observation, trajectory)."""
-
-    def __init__(self, policy):
-        self.policy, self.seen = policy, []
-
-    def reset(self, batch_size):
-        self.policy.reset(batch_size)
-
-    def __call__(self, observation):
-        trajectory = np.asarray(self.policy(observation))
-        self.seen.append(({k: np.asarray(getattr(observation, k)) for k in OBSERVATION_KEYS}, trajectory))
-        return trajectory
-
-
 def test_evaluate_drives_the_simulator_through_a_running_server(served, sft_run):
     env = env_lib.EnvConfig(task="pointnav", split="test", route_noise="app",
                             camera=render_lib.CameraConfig(height=64, width=64))
@@ -146,7 +123,7 @@ def test_evaluate_drives_the_simulator_through_a_running_server(served, sft_run)
     assert result["policy"] == f"remote:{served.url}" and [e["seed"] for e in result["per_episode"]] == [10, 11]
     # Decision by decision, the server answers what the policy computes here on the same observations
     # (the ends of two long closed loops are not compared: chaos amplifies the rounding of two paths).
-    remote = _Answers(registry.make_policy(f"remote:{served.url}"))
+    remote = ObservedPolicy(registry.make_policy(f"remote:{served.url}"))
     rollout_lib.run(env, [10], remote, max_steps=12)
     reference = policy_checkpoint.load_policy(sft_run[0])          # the server computes at batch 1
     reference.reset(1)

@@ -25,14 +25,6 @@ from urbanvla_jax.serving.client import PolicyClient, with_batch_axis
 from urbanvla_jax.serving.sensors import NmeaGnss
 
 
-@pytest.fixture(scope="module")
-def served(sft_run):
-    thread = server.PolicyServer(policy_checkpoint.load_policy(sft_run[0]), name="checkpoint:tiny",
-                                 port=0, max_batch=1).start_in_thread()
-    yield thread
-    thread.stop()
-
-
 def _free_port():
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))

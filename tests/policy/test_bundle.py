@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from safetensors.numpy import load_file, save_file
 
+from tests.conftest import ObservedPolicy
 from urbanvla_jax import export as export_cli
 from urbanvla_jax.data.episodes import umask
-from urbanvla_jax.keys import OBSERVATION_KEYS
 from urbanvla_jax.policy import bundle as bundle_lib
 from urbanvla_jax.policy import checkpoint as policy_checkpoint
 from urbanvla_jax.policy import export, registry
@@ -321,28 +321,13 @@ def test_navfom7b_export_lowers_from_shapes_alone():
     assert report["input_shapes"]["images"] == ((1, 8, 4, 336, 336, 3), "uint8")
 
 
-class _Seen:
-    """A policy that hands each observation to ``policy`` and keeps (observation, trajectory)."""
-
-    def __init__(self, policy):
-        self.policy, self.seen = policy, []
-
-    def reset(self, batch_size):
-        self.policy.reset(batch_size)
-
-    def __call__(self, observation):
-        trajectory = np.asarray(self.policy(observation))
-        self.seen.append(({k: np.asarray(getattr(observation, k)) for k in OBSERVATION_KEYS}, trajectory))
-        return trajectory
-
-
 def test_the_bundle_answers_what_the_checkpoint_computes_decision_by_decision(sft_run, bundle_dir):
     # Decision by decision on the observations of a closed loop, not the ends of two closed loops
     # (chaos amplifies the rounding of two compute paths).
     workdir, _, _ = sft_run
     env = env_lib.EnvConfig(task="pointnav", split="test", route_noise="app",
                             camera=render_lib.CameraConfig(height=64, width=64))
-    driving = _Seen(registry.make_policy(f"checkpoint:{workdir}"))
+    driving = ObservedPolicy(registry.make_policy(f"checkpoint:{workdir}"))
     rollout_lib.run(env, [10, 11], driving, max_steps=10)
     bundle = registry.make_policy(f"bundle:{bundle_dir}")
     bundle.reset(2)
