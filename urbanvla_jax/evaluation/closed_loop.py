@@ -4,7 +4,7 @@
         --policy expert|noisy_expert|route_follower|checkpoint:DIR|bundle:DIR|remote:ws://HOST:PORT \\
         --task pointnav|socialnav --split test|unseen|c_turn --episodes N \\
         [--route-noise sim|app] [--ablate cameras|history|route] [--seed S] [--json OUT] \\
-        [--video DIR] [--batch B]
+        [--video DIR] [--rerun OUT.rrd] [--batch B]
 
 Episodes are generated with numpy (outside jit), then stepped in batches with the jitted,
 vmapped env. `--ablate` takes one input away from the policy, to show how much it carries:
@@ -14,7 +14,8 @@ sideways by ROUTE_SHIFT_M to the left of the direction of travel). STL's referen
 is the privileged expert's time on the same episode
 (for `--policy expert` its own time; otherwise an extra expert rollout without rendering).
 `remote:URL` drives the simulator through a running policy server, one connection per episode
-(what a robot fleet does: ``serving.client.RemotePolicy``).
+(what a robot fleet does: ``serving.client.RemotePolicy``). `--rerun` writes every episode, decision by
+decision, into one Rerun recording (``rerun_log.EvaluationLog``, ``docs/rerun.md``; the ``rerun`` extra).
 """
 from __future__ import annotations
 
@@ -30,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 import tqdm
 
-from urbanvla_jax import cli, viz
+from urbanvla_jax import cli, rerun_log, viz
 from urbanvla_jax.policy import registry
 from urbanvla_jax.policy.protocol import Policy, PrivilegedPolicy
 from urbanvla_jax.sim import env as env_lib
@@ -117,9 +118,11 @@ class AblatedPolicy:
 
 
 def rollout(config: env_lib.EnvConfig, seeds: Sequence[int], policy: Policy, *,
-            video_dir: str | None = None, progress: tqdm.tqdm | None = None) -> list[dict]:
+            video_dir: str | None = None, rerun: rerun_log.EvaluationLog | None = None,
+            progress: tqdm.tqdm | None = None) -> list[dict]:
     """Runs one batch of episodes to the end (``sim.rollout.run``); returns their outcomes
-    (``Rollout.outcome``), and with ``video_dir`` writes one mp4 per episode."""
+    (``Rollout.outcome``), with ``video_dir`` writes one mp4 per episode, and logs every decision
+    into ``rerun``."""
     video = None
     if video_dir:
         video = dict(frames=[[] for _ in seeds], birdseye=[[] for _ in seeds], paths=[[] for _ in seeds])
@@ -127,6 +130,8 @@ def rollout(config: env_lib.EnvConfig, seeds: Sequence[int], policy: Policy, *,
     def on_decision(run: rollout_lib.Rollout, decision: rollout_lib.Decision) -> None:
         if video is not None:
             _record_frames(video, run, decision.observation, ~decision.running)
+        if rerun is not None:
+            rerun.on_decision(run, decision)
         if progress is not None:
             progress.update(int((decision.done & decision.running).sum()))
 
@@ -159,15 +164,18 @@ def _record_frames(video: dict, run: rollout_lib.Rollout, obs: env_lib.Observati
 
 def evaluate(config: env_lib.EnvConfig, policy_spec: str, episodes: int, *, seed: int = 0,
              batch: int = 16, video_dir: str | None = None, show_progress: bool = True,
-             ablation: str = "none") -> dict:
+             ablation: str = "none", rerun_path: str | None = None) -> dict:
     """Evaluates a policy over `episodes` episodes (seeds seed .. seed+episodes-1), with one of
-    ABLATIONS applied to its inputs."""
+    ABLATIONS applied to its inputs; with `rerun_path`, writes the episodes there as a Rerun
+    recording (``rerun_log.EvaluationLog``)."""
     if episodes < 1:
         raise ValueError(f"episodes: expected >= 1, got {episodes}")
     if batch < 1:
         raise ValueError(f"batch: expected >= 1, got {batch}")
     if ablation not in ABLATIONS:
         raise ValueError(f"ablate: expected one of {ABLATIONS}, got {ablation!r}")
+    if rerun_path:
+        rerun_log.require()
     policy = registry.make_policy(policy_spec)
     image_size = [config.camera.height, config.camera.width]
     spec = getattr(policy, "spec", None)
@@ -182,12 +190,17 @@ def evaluate(config: env_lib.EnvConfig, policy_spec: str, episodes: int, *, seed
     chunks = [seeds[i:i + batch] for i in range(0, episodes, batch)]
     records = []
     label = policy_spec if ablation == "none" else f"{policy_spec} -{ablation}"
+    rerun = None
     try:
+        if rerun_path:
+            rerun = rerun_log.EvaluationLog(rerun_path, config, seeds, roadbook_m=rerun_log.roadbook_extent(spec))
         with tqdm.tqdm(total=episodes, desc=f"{label} {config.task}/{config.split}",
                        disable=not show_progress) as bar:
             for chunk in chunks:
-                records += rollout(config, chunk, policy, video_dir=video_dir, progress=bar)
+                records += rollout(config, chunk, policy, video_dir=video_dir, rerun=rerun, progress=bar)
     finally:
+        if rerun is not None:
+            rerun.close()
         if hasattr(policy, "close"):
             policy.close()                     # a remote policy's connections
     if policy_spec == "expert":
@@ -249,6 +262,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     parser.add_argument("--image-size", type=cli.positive_int, default=64, help="camera height = width, px")
     parser.add_argument("--json", default=None, help="write the result JSON here")
     parser.add_argument("--video", default=None, help="write one mp4 per episode into this folder")
+    parser.add_argument("--rerun", default=None, help="write the episodes as one Rerun recording (.rrd) here")
     args = parser.parse_args(argv)
     try:
         registry.check_spec(args.policy, field="--policy")
@@ -262,10 +276,14 @@ def main(argv: Sequence[str] | None = None) -> dict:
         parser.error(f"--json: {args.json} is a directory; expected the path of the result file")
     if args.video and os.path.exists(args.video) and not os.path.isdir(args.video):
         parser.error(f"--video: {args.video} is a file; expected a folder for the episodes' videos")
+    if args.rerun and os.path.isdir(args.rerun):
+        parser.error(f"--rerun: {args.rerun} is a directory; expected the path of an .rrd file")
+    if args.rerun:
+        rerun_log.require()
     config = env_lib.EnvConfig(task=args.task, split=args.split, route_noise=args.route_noise,
                                gnss_noise_m=args.gnss_noise, gnss_yaw_noise_rad=0.0, camera=camera)
     result = evaluate(config, args.policy, args.episodes, seed=args.seed, batch=args.batch,
-                      video_dir=args.video, ablation=args.ablate)
+                      video_dir=args.video, ablation=args.ablate, rerun_path=args.rerun)
     print(format_row(result))
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)

@@ -1,19 +1,23 @@
 """``python -m urbanvla_jax.replay``: see what a recorded drive saw and did, and what a policy
 would have done.
 
-    python -m urbanvla_jax.replay DRIVE [--episode 0] [--video drive.mp4]
+    python -m urbanvla_jax.replay DRIVE [--episode 0] [--video drive.mp4] [--rerun drive.rrd]
         [--policy bundle:DIR|checkpoint:RUN|remote:ws://HOST:PORT] [--json replay.json]
 
 ``DRIVE`` is a ``deploy --record`` folder. ``--video`` writes an mp4 with, per decision, the
 cameras above a map of the route (orange, dashed), the path driven so far (red), the executed
 trajectory (blue) and the policy's (magenta), captioned with the decision's stop reason and
-round trip. ``--policy`` plays the episode's observations (frames at their capture times, GNSS
-poses, the route and the app's turns) through the policy with a fresh camera history and
-reports, per decision the robot executed, how far the policy's waypoints lie from the executed
-ones (metres); the policy is given only the decisions whose reply the robot received, as the
-server's camera history held only those, and its history starts again where the server's did
-(a reconnect, a restarted history). Frames recorded as JPEG (the default for real cameras) differ from
-what was served by the codec's loss. The summary goes to stdout as JSON.
+round trip. ``--rerun`` writes the episode as a Rerun recording (``rerun_log.write_drive``,
+``docs/rerun.md``; the ``rerun`` extra): the cameras, the routes, the roadbook, the robot, the
+executed trajectory and the policy's, and the stops, late replies, takeovers and contacts as
+events, on a ``decision`` and a ``time`` timeline. ``--policy`` plays the episode's
+observations (frames at their capture times, GNSS poses, the route and the app's turns) through
+the policy with a fresh camera history and reports, per decision the robot executed, how far
+the policy's waypoints lie from the executed ones (metres); the policy is given only the
+decisions whose reply the robot received, as the server's camera history held only those, and
+its history starts again where the server's did (a reconnect, a restarted history). Frames
+recorded as JPEG (the default for real cameras) differ from what was served by the codec's
+loss. The summary goes to stdout as JSON.
 """
 from __future__ import annotations
 
@@ -27,7 +31,7 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
-from urbanvla_jax import geometry, viz
+from urbanvla_jax import geometry, rerun_log, viz
 from urbanvla_jax.data import episodes as E
 from urbanvla_jax.policy import registry
 from urbanvla_jax.serving import safety
@@ -145,16 +149,22 @@ def _caption(image: np.ndarray, lines: Sequence[str]) -> np.ndarray:
     return image
 
 
+def executed_trajectory(step: E.StepRecord, extra: dict) -> np.ndarray | None:
+    """The (N, 3) trajectory the robot executed at a recorded step; None where it executed none
+    (a stop, or an operator's takeover: zeros recorded)."""
+    return None if extra.get("stop") or not np.any(step.action) else step.action
+
+
 def write_video(path: str, steps, route, extras: list[dict], replayed: list[np.ndarray] | None, fps: float,
                 names: Sequence[str]) -> str:
     """The mp4 of an episode (``viz.write_episode_video``: the cameras above ``drive_map``)."""
     maps = []
     for t, step in enumerate(steps):
         extra = extras[t] if t < len(extras) else {}
-        executed = None if extra.get("stop") or not np.any(step.action) else step.action
         pose = np.asarray(step.gnss_pose if step.gnss_pose is not None else step.pose, np.float64)
         path_so_far = np.stack([np.asarray(s.pose[:2], np.float64) for s in steps[:t + 1]])
-        image = drive_map(route, path_so_far, pose, executed, None if replayed is None else replayed[t])
+        image = drive_map(route, path_so_far, pose, executed_trajectory(step, extra),
+                          None if replayed is None else replayed[t])
         rtt = extra.get("round_trip_ms")
         maps.append(_caption(image, [f"decision {t}  t={step.time_s:.2f} s" + (f"  rtt {rtt:.0f} ms" if rtt else ""),
                                      f"stop: {extra['stop']}" if extra.get("stop") else
@@ -169,12 +179,17 @@ def main(argv: Sequence[str] | None = None) -> dict:
     parser.add_argument("--episode", type=int, default=0)
     parser.add_argument("--video", default="", help="write the episode's mp4 here")
     parser.add_argument("--policy", default="", help="bundle:DIR | checkpoint:RUN | remote:ws://HOST:PORT")
+    parser.add_argument("--rerun", default="", help="write the episode as a Rerun recording (.rrd) here")
     parser.add_argument("--json", default="", help="write the summary here too")
     args = parser.parse_args(argv)
     if args.policy and not args.policy.startswith(registry.PREFIXES):
         parser.error(f"--policy: expected bundle:DIR, checkpoint:RUN or remote:URL, got {args.policy!r}")
-    if not (args.video or args.policy):
-        parser.error("nothing to do: give --video and / or --policy")
+    if not (args.video or args.policy or args.rerun):
+        parser.error("nothing to do: give --video, --rerun and / or --policy")
+    if args.rerun and os.path.isdir(args.rerun):
+        parser.error(f"--rerun: {args.rerun} is a directory; expected the path of an .rrd file")
+    if args.rerun:
+        rerun_log.require()
     dataset = E.open_dataset(args.drive)
     steps, route, meta = episode_of(dataset, args.episode)
     extras = step_extras(meta)
@@ -187,7 +202,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         summary["warning"] = (f"{len(steps) - len(extras)} of {len(steps)} steps have no per-step record "
                               f"({E.STEP_EXTRAS}); they count as not served and are not compared")
         print(f"replay: {args.drive} episode {args.episode}: {summary['warning']}", file=sys.stderr)
-    replayed = None
+    replayed, policy = None, None
     if args.policy:
         policy = registry.make_policy(args.policy, num_waypoints=dataset.info.num_waypoints)
         sent = served(extras, len(steps))
@@ -202,6 +217,14 @@ def main(argv: Sequence[str] | None = None) -> dict:
         names = [c.name for c in dataset.info.cameras]
         summary["video"] = write_video(args.video, steps, route, extras, replayed, 1.0 / dataset.info.decision_dt_s,
                                        names)
+    if args.rerun:
+        summary["rerun"] = rerun_log.write_drive(
+            args.rerun, f"{os.path.basename(os.path.abspath(args.drive))} episode {args.episode}", steps,
+            reference_route=dataset.route(steps[0].reference_route_id), nav_route=route, extras=extras,
+            executed=[executed_trajectory(s, extras[t] if t < len(extras) else {}) for t, s in enumerate(steps)],
+            predicted=replayed, turn_rows=meta.get("turns"), end=meta.get("end"),
+            camera_names=[c.name for c in dataset.info.cameras],
+            roadbook_m=rerun_log.roadbook_extent(getattr(policy, "spec", None)))
     print(json.dumps(summary))
     if args.json:
         with open(args.json, "w") as f:
