@@ -46,7 +46,7 @@ import jax
 import numpy as np
 
 from urbanvla_jax.sim import env as env_lib
-from urbanvla_jax.sim import metrics as metrics_lib
+from urbanvla_jax.sim import rollout as rollout_lib
 
 try:
     import gymnasium
@@ -176,17 +176,9 @@ class EpisodeBatch:
 
     def outcome(self, b: int) -> dict:
         """Slot ``b``'s episode so far, scored as ``rollout.Rollout.outcome`` scores it (its scalars)."""
-        s, p = self.state, self.params
-        completion = float(s.progress_m[b] / p.reference_length_m[b])
-        out_of_corridor = bool(s.out_of_corridor[b])
-        contact_steps = dict(zip(env_lib.CONTACT_KINDS, np.asarray(s.contact_steps[b]).tolist()))
-        return dict(
-            seed=int(self.seeds[b]), steps=int(s.t[b]), route_completion=completion,
-            out_of_corridor=out_of_corridor, reached_goal=bool(s.reached_goal[b]),
-            success=metrics_lib.succeeded(completion, out_of_corridor), driven_length_m=float(s.driven_m[b]),
-            reference_length_m=float(p.reference_length_m[b]), nav_noise_m=float(p.nav_noise_m[b]),
-            contact_steps=contact_steps, road_steps=contact_steps["road"],
-            invalid_actions=int(self.invalid_actions[b]))
+        outcome = rollout_lib.scalar_outcome(self.state, self.params, b, int(self.seeds[b]))
+        return {**outcome, "road_steps": outcome["contact_steps"]["road"],
+                "invalid_actions": int(self.invalid_actions[b])}
 
 
 def _reward(terms: dict, weights: dict[str, float]) -> np.ndarray:

@@ -87,16 +87,24 @@ class Rollout:
         contacts = np.stack([c[b] for c in self._contacts]) if self._contacts else np.zeros((0, 4), bool)
         clearance = np.stack([c[b] for c in self._clearance]) if self._clearance else np.zeros((0,), np.float32)
         invalid = np.stack([v[b] for v in self._invalid]) if self._invalid else np.zeros((0,), bool)
-        completion = float(s.progress_m[b] / p.reference_length_m[b])
-        out_of_corridor = bool(s.out_of_corridor[b])
-        return dict(
-            seed=self.seeds[b], steps=steps, route_completion=completion, out_of_corridor=out_of_corridor,
-            reached_goal=bool(s.reached_goal[b]), success=metrics_lib.succeeded(completion, out_of_corridor),
-            driven_length_m=float(s.driven_m[b]), reference_length_m=float(p.reference_length_m[b]),
-            nav_noise_m=float(p.nav_noise_m[b]),
-            contact_steps=dict(zip(env_lib.CONTACT_KINDS, np.asarray(s.contact_steps[b]).tolist())),
-            contacts=contacts[:steps, :3], road_steps=int(contacts[:steps, 3].sum()),
-            min_pedestrian_distance_m=clearance[:steps], invalid_actions=int(invalid[:steps].sum()))
+        return dict(**scalar_outcome(s, p, b, self.seeds[b]),
+                    contacts=contacts[:steps, :3], road_steps=int(contacts[:steps, 3].sum()),
+                    min_pedestrian_distance_m=clearance[:steps], invalid_actions=int(invalid[:steps].sum()))
+
+
+def scalar_outcome(state: env_lib.EnvState, params: env_lib.EnvParams, b: int, seed: int) -> dict:
+    """Episode ``b``'s outcome so far as the batched env's state holds it: seed, steps,
+    route_completion, out_of_corridor, reached_goal, success (``metrics.succeeded``),
+    driven_length_m and reference_length_m metres, nav_noise_m and contact_steps
+    (``env.CONTACT_KINDS`` -> steps)."""
+    completion = float(state.progress_m[b] / params.reference_length_m[b])
+    out_of_corridor = bool(state.out_of_corridor[b])
+    return dict(
+        seed=seed, steps=int(state.t[b]), route_completion=completion, out_of_corridor=out_of_corridor,
+        reached_goal=bool(state.reached_goal[b]), success=metrics_lib.succeeded(completion, out_of_corridor),
+        driven_length_m=float(state.driven_m[b]), reference_length_m=float(params.reference_length_m[b]),
+        nav_noise_m=float(params.nav_noise_m[b]),
+        contact_steps=dict(zip(env_lib.CONTACT_KINDS, np.asarray(state.contact_steps[b]).tolist())))
 
 
 def start(policy, rollout: Rollout) -> None:
