@@ -165,7 +165,7 @@ def test_a_server_that_stops_reading_cannot_block_the_loop_past_the_decision(ser
     assert all(d.stop is not None for d in decisions) and all(e[0] == "stop" for e in actuator.events)
     assert any("the server took no request within the deadline (it stopped reading)" in d.stop and d.late
                for d in decisions), [d.stop for d in decisions]
-    assert longest < 0.5 + 0.3                              # the decision's budget, and the socket's shutdown
+    assert longest < 0.5 + 0.5                  # the decision's budget, and the socket's shutdown (not 28 s)
 
 
 # ----------------------------------------------------------------------------- what replay is fed

@@ -6,7 +6,8 @@
         --cameras 0,1,2,3 --gnss /dev/ttyUSB0 --route route.gpx [--origin LAT,LON[,ALT]] \\
         [--actuator NAME [--actuator-option KEY=VALUE ...]] [--camera-fov 90] [--heading DEG]
     common: [--gnss NMEA_LOG] [--route route.gpx|route.geojson] [--dry-run] [--record DIR]
-            [--rate-hz 2] [--max-step-m 1.5] [--max-decisions K] [--json OUT]
+            [--rate-hz 2] [--max-step-m 1.5] [--max-reverse-m 1] [--max-heading-age-s S] [--max-decisions K]
+            [--json OUT]
 
 Each decision: read the cameras (front, left, right, rear: OpenCV device indices, video files
 or RTSP URLs; or the simulator's renders with ``--robot sim``) and the GNSS pose (NMEA from a
@@ -17,11 +18,15 @@ with an expiry of one decision plus ``--command-margin-s``.
 
 The robot stands still (a stop command, with its reason recorded) when:
 
-* a camera frame or the GNSS fix is older than one decision, or missing;
-* the heading is unknown (no motion yet, no HDT compass sentence, no ``--heading``);
-* the server cannot be reached, answers an error, or replies later than one decision after the
-  frames were captured (the reply is discarded and counted);
-* the trajectory is not (N, 3) finite numbers within ``safety.TrajectoryLimits``;
+* a camera frame or the GNSS fix is older than one decision, missing, or of unknown age;
+* the heading is unknown (no motion yet, no HDT compass sentence, no ``--heading``) or older than
+  ``--max-heading-age-s`` (one decision);
+* the server cannot be reached, answers an error, replies later than one decision after the
+  frames were captured (the reply is discarded and counted), or takes no request by then;
+* the server serves another model than the drive's (``model_identity``: the params' content
+  digest and the input spec), checked on every connection;
+* the trajectory is not (N, 3) finite numbers within ``safety.TrajectoryLimits``, or would back
+  the robot up past the drive's ``--max-reverse-m``;
 * the operator took over (``SIGUSR2`` toggles it; ``SIGUSR1`` marks a contact);
 * the loop ends for any reason: the drive's end, an error, Ctrl-C or SIGTERM (exit 130 / 143).
 
