@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from urbanvla_jax.data import pipeline
+from urbanvla_jax.parallel.distributed import DEFAULT_HEARTBEAT_S, HEARTBEAT_ENV
 from urbanvla_jax.policy.checkpoint import read_record
 from urbanvla_jax.train import config as config_lib
 from urbanvla_jax.train import datasets, loop, recipe
@@ -33,10 +34,11 @@ def _args(workdir, cache, *extra):
 
 
 def _env(**extra):
-    """The environment of a run: CPU devices, no coordinator of an outer run, and the launcher's
-    ``PYTHON`` the interpreter running the tests (not whichever ``python`` is on PATH)."""
+    """The environment of a run: CPU devices, no coordinator of an outer run, the launcher's
+    ``PYTHON`` the interpreter running the tests (not whichever ``python`` is on PATH), and a
+    heartbeat timeout a loaded 2-core machine's compiles stay within (30 s did not, once)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_COORDINATOR")}
-    return {**env, "JAX_PLATFORMS": "cpu", "PYTHON": sys.executable, **extra}
+    return {**env, "JAX_PLATFORMS": "cpu", "PYTHON": sys.executable, HEARTBEAT_ENV: "120", **extra}
 
 
 def one_process(workdir, cache, *extra, timeout=400, devices=8):
@@ -192,7 +194,8 @@ def test_a_dead_process_stops_the_other_and_the_run_resumes(runs, tmp_path):
     procs = [subprocess.Popen([sys.executable, "-m", "urbanvla_jax.train", *args], cwd=ROOT, stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL,
                               env=_env(XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_NUM_PROCESSES="2",
-                                       JAX_PROCESS_ID=str(i), JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}"))
+                                       JAX_PROCESS_ID=str(i), JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}",
+                                       **{HEARTBEAT_ENV: str(DEFAULT_HEARTBEAT_S)}))   # the death is what is timed
              for i in range(2)]
     try:
         deadline = time.monotonic() + 300
