@@ -179,6 +179,12 @@ class Deployment:
     operator: Operator = dataclasses.field(default_factory=Operator)
     model: dict | None = None
 
+    def adopt(self, metadata: dict) -> None:
+        """The model the metadata names (``served_model``) becomes the deployment's, when it has
+        none yet and the metadata names the model's content digest."""
+        if self.model is None and isinstance(model_identity(metadata)["sha256"], str):
+            self.model = served_model(metadata)
+
 
 class Driver:
     """The robot loop of one drive: sensors -> safety checks -> server -> checks -> actuator.
@@ -210,13 +216,17 @@ class Driver:
         self.decisions: list[Decision] = []
         self.contact_marks: set[int] = set()
         self.deployment = deployment or Deployment()
-        self.operator = self.deployment.operator
         self.reversed_m = 0.0                     # metres the drive's commands backed the robot up
 
     @property
     def model(self) -> dict | None:
         """The ``served_model`` the drive is driven by (None before the server named one)."""
         return self.deployment.model
+
+    @property
+    def operator(self) -> Operator:
+        """The operator's signals (the deployment's)."""
+        return self.deployment.operator
 
     @property
     def takeover(self) -> bool:
@@ -277,11 +287,10 @@ class Driver:
         (``model_identity``) than the drive's. The connection is then dropped, so that the next
         decision reads the metadata of whatever serves by then."""
         identity = model_identity(metadata)
+        self.deployment.adopt(metadata)
         problem = None
         if not isinstance(identity["sha256"], str):
             problem = "server: names no content digest of its model (model.sha256); cannot tell what would drive"
-        elif self.model is None:
-            self.deployment.model = served_model(metadata)
         elif identity != model_identity(self.model):
             ours = model_identity(self.model)["sha256"]
             what = "input spec" if identity["sha256"] == ours else "params"
@@ -611,8 +620,8 @@ def _driver(args, client, actuator, period, deployment: Deployment) -> Driver:
     server's metadata when the deployment knows none yet."""
     if deployment.model is None:
         metadata = _metadata(client)
-        if metadata is not None and isinstance(model_identity(metadata)["sha256"], str):
-            deployment.model = served_model(metadata)
+        if metadata is not None:
+            deployment.adopt(metadata)
     return Driver(client, actuator, period_s=period, max_step_m=args.max_step_m,
                   command_margin_s=args.command_margin_s, dry_run=args.dry_run,
                   limits=safety.TrajectoryLimits(max_backward_m=args.max_backward_m, max_reach_m=args.max_reach_m),
