@@ -40,6 +40,7 @@ went in). Import reads the videos with PyAV too, each camera's file forward, a f
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -177,11 +178,19 @@ def _check_out(out: str) -> None:
         raise ValueError(f"out: {out} exists and is not empty; expected a new or empty folder")
 
 
-def _staging(out: str) -> str:
-    """A new sibling folder of ``out`` to build it in."""
+@contextlib.contextmanager
+def _staged(out: str) -> Iterator[str]:
+    """A new sibling folder of ``out`` to build it in: renamed to ``out`` once the block completes
+    (``_publish``), removed when it raises."""
     parent = os.path.dirname(os.path.abspath(out))
     os.makedirs(parent, exist_ok=True)
-    return tempfile.mkdtemp(prefix=f".{os.path.basename(os.path.abspath(out))}.partial-", dir=parent)
+    staging = tempfile.mkdtemp(prefix=f".{os.path.basename(os.path.abspath(out))}.partial-", dir=parent)
+    try:
+        yield staging
+        _publish(staging, out)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
 
 
 def _publish(staging: str, out: str) -> None:
@@ -606,16 +615,12 @@ def export_dataset(root: str, out: str, *, video_codec: str = "av1") -> dict:
         camera_key(camera.name)
     if ds.num_episodes == 0:
         raise ValueError(f"dataset {root}: holds no episodes; expected at least one to export")
-    staging = _staging(out)
-    exporter = _Exporter(ds, staging, codec, fps)
     try:
-        for position in range(ds.num_episodes):
-            exporter.add_episode(position)
-        info = exporter.finish()
-        _publish(staging, out)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
+        with _staged(out) as staging:
+            exporter = _Exporter(ds, staging, codec, fps)
+            for position in range(ds.num_episodes):
+                exporter.add_episode(position)
+            info = exporter.finish()
     finally:
         ds.close()
     return {"out": str(out), "episodes": info["total_episodes"], "frames": info["total_frames"], "fps": fps,
@@ -1116,17 +1121,13 @@ def import_dataset(root: str, out: str, *, mapping: Mapping[str, str] | None = N
                                      decision_dt_s=dt, num_waypoints=num_waypoints, image_codec=image_codec or "png",
                                      attributes=attributes)
     rows = _episode_rows(root)
-    staging = _staging(out)
     importer = _Importer(root, info, fields, dataset_info, stride, own is not None)
     try:
-        writer = E.DatasetWriter(staging, dataset_info)
-        for row in rows:
-            importer.write_episode(writer, row)
-        manifest = writer.finalize()
-        _publish(staging, out)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
+        with _staged(out) as staging:
+            writer = E.DatasetWriter(staging, dataset_info)
+            for row in rows:
+                importer.write_episode(writer, row)
+            manifest = writer.finalize()
     finally:
         importer.close()
     return manifest
